@@ -1,0 +1,126 @@
+"""The systemd notify protocol, implemented directly (no library needed).
+
+A service of ``Type=notify`` tells systemd it is ready, alive and how it is doing by
+sending datagrams like ``READY=1`` to the AF_UNIX socket named in ``$NOTIFY_SOCKET``
+(a path, or an abstract socket when it starts with ``@``). ``$WATCHDOG_USEC`` asks for
+``WATCHDOG=1`` at least that often (we send at half the interval, as sd_watchdog_enabled(3)
+recommends); ``$WATCHDOG_PID``, when set, names the process meant.
+
+Outside systemd (no ``$NOTIFY_SOCKET``) every call is a no-op, so the daemon runs the same
+from a terminal.
+"""
+
+from __future__ import annotations
+
+import os
+import socket
+import time
+from collections.abc import Mapping
+
+
+class Notifier:
+    """Sends notify messages; thread-safe (one datagram per call), never raises.
+
+    Args:
+        environ: the environment to read (``os.environ`` by default).
+    """
+
+    def __init__(self, environ: Mapping[str, str] | None = None) -> None:
+        env = os.environ if environ is None else environ
+        self._address = _address(env.get("NOTIFY_SOCKET", ""))
+        self._sock: socket.socket | None = None
+        self.errors = 0
+        self.watchdog_interval_s = watchdog_interval_s(env)
+        self._last_watchdog = 0.0
+        if self._address is not None:
+            try:
+                self._sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM | socket.SOCK_CLOEXEC)
+            except OSError:
+                self._sock = None
+                self.errors += 1
+
+    @property
+    def enabled(self) -> bool:
+        """True when running under a notify socket."""
+        return self._sock is not None
+
+    def send(self, **fields: str | int) -> bool:
+        """Send ``KEY=value`` lines (e.g. ``send(READY=1, STATUS="ok")``); False if not sent."""
+        if self._sock is None or self._address is None:
+            return False
+        msg = "\n".join(f"{k}={v}" for k, v in fields.items()).encode("utf-8")
+        try:
+            self._sock.sendto(msg, self._address)
+        except OSError:
+            # systemd gone or socket full: the service must keep running regardless.
+            self.errors += 1
+            return False
+        return True
+
+    def ready(self, status: str | None = None) -> bool:
+        """READY=1 (optionally with a STATUS line)."""
+        return self.send(READY=1) if status is None else self.send(READY=1, STATUS=status)
+
+    def status(self, text: str) -> bool:
+        """STATUS=<one line>."""
+        return self.send(STATUS=text.replace("\n", " "))
+
+    def stopping(self) -> bool:
+        """STOPPING=1, at the start of shutdown."""
+        return self.send(STOPPING=1)
+
+    def watchdog_due(self, now: float | None = None) -> bool:
+        """True when a WATCHDOG=1 should be sent now (half the requested interval elapsed)."""
+        if self.watchdog_interval_s is None:
+            return False
+        t = time.monotonic() if now is None else now
+        return t - self._last_watchdog >= self.watchdog_interval_s / 2
+
+    def watchdog(self, now: float | None = None) -> bool:
+        """WATCHDOG=1 if due (call it from the loop whose liveness it vouches for)."""
+        t = time.monotonic() if now is None else now
+        if not self.watchdog_due(t):
+            return False
+        self._last_watchdog = t
+        return self.send(WATCHDOG=1)
+
+    def close(self) -> None:
+        """Close the socket; later calls are no-ops."""
+        if self._sock is not None:
+            self._sock.close()
+            self._sock = None
+
+
+def _address(value: str) -> str | bytes | None:
+    if not value:
+        return None
+    if value.startswith("@"):
+        # Abstract namespace: a leading NUL byte instead of the '@'.
+        return b"\0" + value[1:].encode("utf-8")
+    if value.startswith("/"):
+        return value
+    return None  # vsock and other forms are not supported here
+
+
+def watchdog_interval_s(environ: Mapping[str, str] | None = None) -> float | None:
+    """The watchdog interval systemd asks for, seconds, or None when not asked of this process.
+
+    ``WATCHDOG_USEC`` must be a positive integer; when ``WATCHDOG_PID`` is set it must be
+    this process's pid (the variable may have been inherited from a parent).
+    """
+    env = os.environ if environ is None else environ
+    usec = env.get("WATCHDOG_USEC", "")
+    try:
+        value = int(usec)
+    except ValueError:
+        return None
+    if value <= 0:
+        return None
+    pid = env.get("WATCHDOG_PID")
+    if pid:
+        try:
+            if int(pid) != os.getpid():
+                return None
+        except ValueError:
+            return None
+    return value / 1e6

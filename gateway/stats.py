@@ -1,0 +1,72 @@
+"""Running statistics for the status messages: percentiles over a sliding window.
+
+Values are appended from the real-time loop (O(1), a preallocated ring); percentiles are
+computed only when a status message is built, about once a second.
+"""
+
+from __future__ import annotations
+
+import threading
+from typing import Any
+
+import numpy as np
+
+#: Percentiles reported in status messages.
+PERCENTILES = (50.0, 90.0, 99.0)
+
+
+class SlidingWindow:
+    """The last ``size`` values of one quantity (e.g. latency in µs).
+
+    Raises:
+        ValueError: ``size`` < 1.
+    """
+
+    def __init__(self, size: int) -> None:
+        if size < 1:
+            raise ValueError(f"window size must be at least 1, got {size}")
+        self._buf = np.zeros(size, dtype=np.float64)
+        self._n = 0  # values ever added
+        self._lock = threading.Lock()
+        self.total = 0.0
+        self.maximum = float("-inf")
+
+    def __len__(self) -> int:
+        return min(self._n, self._buf.size)
+
+    @property
+    def count(self) -> int:
+        """Values added since creation (not only those still in the window)."""
+        return self._n
+
+    def add(self, value: float) -> None:
+        """Append one value, evicting the oldest when the window is full."""
+        with self._lock:
+            self._buf[self._n % self._buf.size] = value
+            self._n += 1
+            self.total += value
+            if value > self.maximum:
+                self.maximum = value
+
+    def values(self) -> np.ndarray:
+        """A copy of the values in the window (order not guaranteed)."""
+        with self._lock:
+            return self._buf[: len(self)].copy()
+
+    def percentiles(self, qs: tuple[float, ...] = PERCENTILES) -> dict[str, float | None]:
+        """``{"p50": ..., "p99": ..., "max": ..., "mean": ...}`` over the window; None if empty."""
+        v = self.values()
+        if v.size == 0:
+            return {**{f"p{q:g}": None for q in qs}, "max": None, "mean": None}
+        pv = np.percentile(v, qs)
+        out: dict[str, float | None] = {f"p{q:g}": float(p) for q, p in zip(qs, pv, strict=True)}
+        out["max"] = float(v.max())
+        out["mean"] = float(v.mean())
+        return out
+
+    def summary(self, qs: tuple[float, ...] = PERCENTILES) -> dict[str, Any]:
+        """Percentiles plus the lifetime count and maximum."""
+        out: dict[str, Any] = dict(self.percentiles(qs))
+        out["count"] = self._n
+        out["max_ever"] = None if self._n == 0 else self.maximum
+        return out

@@ -1,0 +1,211 @@
+"""The gateway's Zenoh interface (documented in ``docs/zenoh-api.md``).
+
+One session per process. Everything is declared once when the session opens: the pose,
+status and per-agent publishers, the liveliness token ``uwb/<id>`` and the queryable
+``uwb/<id>/info``. Publishing never blocks the real-time loop (congestion control DROP:
+a slow or absent subscriber loses samples, the loop does not wait). The queryable's
+callback only replies with a JSON text prepared beforehand by the daemon, so it holds
+Zenoh's thread for microseconds.
+
+Session configuration is built key by key with ``zenoh.Config.insert_json5``: start from
+the user's Zenoh config file if given (routers, TLS, access control live there), then set
+only what the gateway configuration states, with the defaults mode peer, listening on
+``tcp/127.0.0.1:7447``, multicast scouting off.
+"""
+
+from __future__ import annotations
+
+import json
+import threading
+from collections.abc import Callable, Sequence
+from typing import Any
+
+import zenoh
+
+from gateway.config import DEFAULT_LISTEN, GatewayConfig, ZenohConfig
+from gateway.errors import ZenohError
+
+#: Key prefix of everything the gateway publishes.
+PREFIX = "uwb"
+
+
+def pose_key(gateway_id: str) -> str:
+    """``uwb/<id>/pose``."""
+    return f"{PREFIX}/{gateway_id}/pose"
+
+
+def agent_key(gateway_id: str, agent: str) -> str:
+    """``uwb/<id>/agent/<name>/position``."""
+    return f"{PREFIX}/{gateway_id}/agent/{agent}/position"
+
+
+def status_key(gateway_id: str) -> str:
+    """``uwb/<id>/status``."""
+    return f"{PREFIX}/{gateway_id}/status"
+
+
+def info_key(gateway_id: str) -> str:
+    """``uwb/<id>/info`` (queryable)."""
+    return f"{PREFIX}/{gateway_id}/info"
+
+
+def liveliness_key(gateway_id: str) -> str:
+    """``uwb/<id>`` (liveliness token while the daemon runs)."""
+    return f"{PREFIX}/{gateway_id}"
+
+
+def session_config(zc: ZenohConfig) -> zenoh.Config:
+    """The ``zenoh.Config`` for a gateway configuration's ``[zenoh]`` section.
+
+    Raises:
+        ZenohError: the Zenoh config file cannot be loaded or a key is rejected.
+    """
+    try:
+        conf = zenoh.Config.from_file(zc.config_file) if zc.config_file else zenoh.Config()
+    except Exception as exc:  # zenoh raises ZError (an Exception) with its own message
+        raise ZenohError(f"zenoh.config_file {zc.config_file}: {exc}") from exc
+    from_file = zc.config_file is not None
+    mode = zc.mode if zc.mode is not None or from_file else "peer"
+    listen: Sequence[str] | None = zc.listen
+    if listen is None and not from_file and (mode or "peer") != "client":
+        listen = DEFAULT_LISTEN
+    settings: list[tuple[str, Any]] = []
+    if mode is not None:
+        settings.append(("mode", mode))
+    if listen is not None:
+        settings.append(("listen/endpoints", list(listen)))
+    if zc.connect is not None:
+        settings.append(("connect/endpoints", list(zc.connect)))
+    settings.append(("scouting/multicast/enabled", zc.multicast_scouting))
+    for key, value in settings:
+        try:
+            conf.insert_json5(key, json.dumps(value))
+        except Exception as exc:
+            raise ZenohError(f"zenoh: cannot set {key} = {value!r}: {exc}") from exc
+    return conf
+
+
+def client_config(*, mode: str = "peer", listen: Sequence[str] = (),
+                  connect: Sequence[str] = (), shared_memory: bool = True) -> zenoh.Config:
+    """A plain session configuration for watchers and tests: explicit endpoints only,
+    multicast scouting off. ``shared_memory=False`` avoids Zenoh's per-session /dev/shm
+    segment (which outlives ``close()`` in-process)."""
+    conf = zenoh.Config()
+    conf.insert_json5("mode", json.dumps(mode))
+    if listen:
+        conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
+    if connect:
+        conf.insert_json5("connect/endpoints", json.dumps(list(connect)))
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    if not shared_memory:
+        conf.insert_json5("transport/shared_memory/enabled", "false")
+    return conf
+
+
+def open_session(conf: zenoh.Config, what: str = "zenoh") -> zenoh.Session:
+    """Open a session, re-typing Zenoh's error.
+
+    Raises:
+        ZenohError: e.g. the listen endpoint is in use or a router is unreachable in
+            client mode.
+    """
+    try:
+        return zenoh.open(conf)
+    except Exception as exc:
+        raise ZenohError(f"{what}: cannot open the Zenoh session: {exc}") from exc
+
+
+class GatewayZenoh:
+    """The daemon's Zenoh side: open once, publish from the real-time loop, close at exit.
+
+    Args:
+        cfg: the gateway configuration (id, agents, Zenoh settings).
+        info: called from Zenoh's thread for each ``info`` query; must return quickly
+            (the daemon returns a JSON text it prepared earlier).
+
+    Raises:
+        ZenohError: the session cannot be opened or an entity declared.
+    """
+
+    def __init__(self, cfg: GatewayConfig, info: Callable[[], str]) -> None:
+        self._cfg = cfg
+        self._info = info
+        self._lock = threading.Lock()
+        self.publish_errors = 0
+        self.queries = 0
+        gid = cfg.gateway_id
+        zenoh.try_init_log_from_env()
+        self.session = open_session(session_config(cfg.zenoh), f"gateway {gid}")
+        try:
+            enc = zenoh.Encoding.APPLICATION_JSON
+            drop = zenoh.CongestionControl.DROP
+            self._pose = self.session.declare_publisher(
+                pose_key(gid), encoding=enc, congestion_control=drop, express=True)
+            self._agents = {
+                name: self.session.declare_publisher(
+                    agent_key(gid, name), encoding=enc, congestion_control=drop, express=True)
+                for name in cfg.body.agent_names
+            }
+            self._status = self.session.declare_publisher(
+                status_key(gid), encoding=enc, congestion_control=drop)
+            self._token = self.session.liveliness().declare_token(liveliness_key(gid))
+            self._queryable = self.session.declare_queryable(info_key(gid), self._on_query)
+        except Exception as exc:
+            self.session.close()
+            raise ZenohError(f"gateway {gid}: cannot declare Zenoh entities: {exc}") from exc
+        self._closed = False
+
+    def _on_query(self, query: zenoh.Query) -> None:
+        # Runs on a Zenoh thread: reply with prepared text, nothing else.
+        try:
+            query.reply(info_key(self._cfg.gateway_id), self._info(),
+                        encoding=zenoh.Encoding.APPLICATION_JSON)
+            self.queries += 1
+        except Exception:
+            self.publish_errors += 1
+
+    def _put(self, pub: zenoh.Publisher, text: str) -> None:
+        try:
+            pub.put(text)
+        except Exception:
+            # A closed session during shutdown, or a transient transport error: count it;
+            # the loop must go on.
+            self.publish_errors += 1
+
+    def publish_pose(self, pose_json: str, agents_json: dict[str, str]) -> None:
+        """Publish one round: the pose sample and one position sample per agent."""
+        if self._closed:
+            return
+        self._put(self._pose, pose_json)
+        for name, text in agents_json.items():
+            pub = self._agents.get(name)
+            if pub is not None:
+                self._put(pub, text)
+
+    def publish_status(self, status_json: str) -> None:
+        """Publish a status sample."""
+        if not self._closed:
+            self._put(self._status, status_json)
+
+    def close(self) -> None:
+        """Undeclare the token (subscribers see it go) and close the session."""
+        with self._lock:
+            if self._closed:
+                return
+            self._closed = True
+        entities: list[Any] = [self._queryable, self._token, self._status,
+                               *self._agents.values(), self._pose]
+        for obj in entities:
+            try:
+                obj.undeclare()
+            except Exception:
+                self.publish_errors += 1
+        try:
+            self.session.close()
+        except Exception:
+            self.publish_errors += 1
+
+
+def dumps(obj: Any) -> str:
+    """Compact JSON for the wire (UTF-8 text; NaN is not JSON, callers map it to null)."""
+    return json.dumps(obj, separators=(",", ":"), ensure_ascii=False, allow_nan=False)

@@ -1,0 +1,140 @@
+"""Configuration loading: the shipped default, overrides, and errors that name the key."""
+
+from __future__ import annotations
+
+import tomllib
+from pathlib import Path
+
+import pytest
+
+from gateway.config import (
+    config_from_dict,
+    default_config,
+    default_config_text,
+    load_config,
+    with_overrides,
+)
+from gateway.errors import ConfigError
+
+
+def _default_data() -> dict:
+    return tomllib.loads(default_config_text())
+
+
+def test_default_config_is_the_paper_arm() -> None:
+    cfg = default_config()
+    assert cfg.body.name == "paper_arm"
+    assert cfg.body.agent_names == ("elbow", "wrist")
+    assert cfg.zenoh.mode == "peer"
+    assert cfg.zenoh.listen == ("tcp/127.0.0.1:7447",)
+    assert cfg.zenoh.multicast_scouting is False
+    assert cfg.record.dir is None
+    d = cfg.to_dict()
+    assert d["body"]["name"] == "paper_arm"
+    assert d["serial"]["baudrate"] == 921600
+
+
+@pytest.mark.parametrize(
+    ("patch", "key"),
+    [
+        ({"serial": {"baudrate": "fast"}}, "serial.baudrate"),
+        ({"serial": {"baudrate": 0}}, "serial.baudrate"),
+        ({"serial": {"parity": "N"}}, "serial.parity"),
+        ({"gateway": {"id": "a/b"}}, "gateway.id"),
+        ({"solver": {"name": "magic"}}, "solver.name"),
+        ({"solver": {"deadline_fraction": -1.0}}, "solver.deadline_fraction"),
+        ({"solver": {"deadline_min_s": 1.0, "deadline_max_s": 0.1}}, "solver.deadline_min_s"),
+        ({"predictor": {"name": "oracle"}}, "predictor.name"),
+        ({"zenoh": {"mode": "broker"}}, "zenoh.mode"),
+        ({"zenoh": {"listen": ["127.0.0.1:7447"]}}, "zenoh.listen[0]"),
+        ({"antenna_delays": {"rx_ticks": [0.0, 1.0]}}, "antenna_delays.rx_ticks"),
+        ({"antenna_delays": {"tx_ticks": {"knee": 3.0}}}, "antenna_delays.tx_ticks.knee"),
+        ({"clock_groups": {"ankle": "x"}}, "clock_groups.ankle"),
+        ({"body": {"builtin": "paper_arm", "clock_case": "sometimes"}}, "body.clock_case"),
+        ({"body": {"builtin": "octopus"}}, "body"),
+        ({"record": {"max_file_bytes": 10}}, "record.max_file_bytes"),
+        ({"surprise": {}}, "surprise"),
+    ],
+)
+def test_errors_name_the_key(patch: dict, key: str) -> None:
+    data = _default_data()
+    for section, values in patch.items():
+        if section == "body":
+            data["body"] = values
+        else:
+            data.setdefault(section, {}).update(values)
+    with pytest.raises(ConfigError) as err:
+        config_from_dict(data, where="cfg.toml")
+    assert str(err.value).startswith(f"cfg.toml: {key}"), str(err.value)
+
+
+def test_body_needs_exactly_one_source() -> None:
+    data = _default_data()
+    data["body"] = {"builtin": "paper_arm", "file": "x.toml"}
+    with pytest.raises(ConfigError, match="body: give exactly one"):
+        config_from_dict(data)
+
+
+def test_inline_body_errors_name_the_body_key() -> None:
+    data = _default_data()
+    data["body"] = {
+        "name": "b",
+        "anchors": [{"name": "A", "position_m": [0, 0, 0]}],
+        "joints": [{"name": "J", "position_m": [0, 0, 0]}],
+        "agents": [{"name": "x", "radio_id": 1, "length_m": 0.3, "parent": "nowhere"}],
+    }
+    with pytest.raises(ConfigError, match=r"body\.agents\[0\]\.parent"):
+        config_from_dict(data)
+
+
+def test_clock_case_groups_and_delays_apply() -> None:
+    data = _default_data()
+    data["body"] = {"builtin": "paper_arm", "clock_case": "synchronous"}
+    data["clock_groups"] = {"wrist": "arm"}
+    data["antenna_delays"] = {"rx_ticks": [1.0, 2.0, 3.0, 4.0], "tx_ticks": {"elbow": 5.5}}
+    cfg = config_from_dict(data)
+    assert [a.clock_group for a in cfg.body.agents] == ["anchors", "arm"]
+    assert [a.rx_delay_ticks for a in cfg.body.anchors] == [1.0, 2.0, 3.0, 4.0]
+    assert cfg.body.agents[0].tx_delay_ticks == 5.5
+
+
+def test_load_file_resolves_relative_paths(tmp_path: Path) -> None:
+    body = tmp_path / "bodies" / "arm.toml"
+    body.parent.mkdir()
+    from importlib import resources
+
+    body.write_text(resources.files("solver").joinpath("bodies", "paper_arm.toml")
+                    .read_text("utf-8"))
+    cfg_file = tmp_path / "gw.toml"
+    cfg_file.write_text(
+        '[gateway]\nid = "left"\n[body]\nfile = "bodies/arm.toml"\n'
+        '[record]\ndir = "rec"\n[zenoh]\nconfig_file = "z.json5"\n'
+    )
+    cfg = load_config(cfg_file)
+    assert cfg.gateway_id == "left"
+    assert cfg.record.dir == str(tmp_path / "rec")
+    assert cfg.zenoh.config_file == str(tmp_path / "z.json5")
+    assert cfg.zenoh.mode is None and cfg.zenoh.listen is None
+
+
+def test_load_errors_name_the_file(tmp_path: Path) -> None:
+    with pytest.raises(ConfigError, match="cannot read"):
+        load_config(tmp_path / "missing.toml")
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[serial\n")
+    with pytest.raises(ConfigError, match="not valid TOML"):
+        load_config(bad)
+
+
+def test_overrides() -> None:
+    cfg = with_overrides(default_config(), port="/dev/ttyUSB3", gateway_id="right",
+                         mode="client", listen=[], connect=["tcp/127.0.0.1:7448"])
+    assert cfg.serial.port == "/dev/ttyUSB3"
+    assert cfg.gateway_id == "right"
+    assert cfg.zenoh.mode == "client"
+    assert cfg.zenoh.listen == ()
+    assert cfg.zenoh.connect == ("tcp/127.0.0.1:7448",)
+    with pytest.raises(ConfigError, match="--connect"):
+        with_overrides(cfg, connect=["7448"])
+    with pytest.raises(ConfigError, match="--id"):
+        with_overrides(cfg, gateway_id="a b")
