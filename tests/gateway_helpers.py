@@ -48,8 +48,20 @@ def zenoh_runtime() -> Iterator[None]:
 
     from gateway.zenoh_io import client_config
 
-    s = zenoh.open(client_config(listen=[endpoint(free_port())], shared_memory=False))
-    s.close()
+    ep = endpoint(free_port())
+    a = zenoh.open(client_config(listen=[ep], shared_memory=False))
+    b = zenoh.open(client_config(connect=[ep], shared_memory=False))
+    # Exercise every kind of entity once: Zenoh creates some pools lazily.
+    q = a.declare_queryable("warmup/q", lambda query: query.reply("warmup/q", "x"))
+    tok = a.liveliness().declare_token("warmup/t")
+    sub = b.declare_subscriber("warmup/**", lambda s: None)
+    lsub = b.liveliness().declare_subscriber("warmup/*", lambda s: None, history=True)
+    a.put("warmup/p", "x")
+    list(b.get("warmup/q", timeout=5.0))
+    for obj in (lsub, sub, tok, q):
+        obj.undeclare()
+    b.close()
+    a.close()
     yield
 
 
@@ -69,14 +81,29 @@ class Collector:
 
     def __init__(self) -> None:
         self.q: queue.Queue[tuple[str, Any, float]] = queue.Queue()
+        self.deletes: queue.Queue[str] = queue.Queue()
 
     def __call__(self, sample: Any) -> None:
         t = time.perf_counter()
+        if str(sample.kind).endswith("DELETE"):
+            self.deletes.put(str(sample.key_expr))
+            return
         try:
             value = json.loads(sample.payload.to_string())
         except ValueError:
             value = None
         self.q.put((str(sample.key_expr), value, t))
+
+    def wait_delete(self, key: str, timeout_s: float = EVENT_TIMEOUT_S) -> None:
+        """Wait for a DELETE sample (e.g. a liveliness token going away) on ``key``."""
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            try:
+                if self.deletes.get(timeout=0.5) == key:
+                    return
+            except queue.Empty:
+                continue
+        pytest.fail(f"no DELETE of {key} within {timeout_s} s")
 
     def wait_for(self, pred: Callable[[str, Any], bool], timeout_s: float = EVENT_TIMEOUT_S
                  ) -> tuple[str, Any]:

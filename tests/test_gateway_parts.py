@@ -1,0 +1,153 @@
+"""The daemon's building blocks: notify protocol, newest-wins hand-off, statistics, recorder."""
+
+from __future__ import annotations
+
+import os
+import threading
+from pathlib import Path
+
+import numpy as np
+import pytest
+from gateway_helpers import NotifySocket
+from hypothesis import given
+from hypothesis import strategies as st
+
+from gateway.errors import CaptureError
+from gateway.handoff import NewestWins
+from gateway.recorder import Recorder, capture_files, read_capture
+from gateway.sd_notify import Notifier, watchdog_interval_s
+from gateway.stats import SlidingWindow
+
+
+@pytest.mark.parametrize("abstract", [False, True])
+def test_notify_reaches_socket(tmp_path: Path, abstract: bool) -> None:
+    sock = NotifySocket(tmp_path, abstract=abstract)
+    try:
+        n = Notifier({"NOTIFY_SOCKET": sock.address, "WATCHDOG_USEC": "200000"})
+        assert n.enabled
+        assert n.watchdog_interval_s == pytest.approx(0.2)
+        assert n.ready(status="starting")
+        assert sock.wait_for("READY=1", timeout_s=5) == "READY=1\nSTATUS=starting"
+        assert n.watchdog(now=100.0)
+        assert not n.watchdog(now=100.05)  # not due before half the interval
+        assert n.watchdog(now=100.11)
+        sock.wait_for("WATCHDOG=1", timeout_s=5)
+        n.status("line one\nline two")
+        assert sock.wait_for("STATUS=line one line two", timeout_s=5)
+        n.close()
+        assert not n.ready()
+    finally:
+        sock.close()
+
+
+def test_notify_without_socket_is_a_noop() -> None:
+    n = Notifier({})
+    assert not n.enabled
+    assert not n.ready()
+    assert not n.watchdog()
+    n.close()
+
+
+def test_notify_to_vanished_socket_counts_error(tmp_path: Path) -> None:
+    n = Notifier({"NOTIFY_SOCKET": str(tmp_path / "gone.sock")})
+    assert not n.ready()
+    assert n.errors == 1
+    n.close()
+
+
+def test_watchdog_interval_rules() -> None:
+    assert watchdog_interval_s({}) is None
+    assert watchdog_interval_s({"WATCHDOG_USEC": "x"}) is None
+    assert watchdog_interval_s({"WATCHDOG_USEC": "0"}) is None
+    assert watchdog_interval_s({"WATCHDOG_USEC": "5000000"}) == 5.0
+    pid = str(os.getpid())
+    assert watchdog_interval_s({"WATCHDOG_USEC": "1000", "WATCHDOG_PID": pid}) == 0.001
+    assert watchdog_interval_s({"WATCHDOG_USEC": "1000", "WATCHDOG_PID": "1"}) is None
+
+
+def test_handoff_newest_wins_and_counts() -> None:
+    h: NewestWins[int] = NewestWins()
+    assert h.get(timeout_s=0.0) is None
+    assert not h.put(1)
+    assert h.put(2)
+    assert h.put(3)
+    assert h.get(0.0) == 3
+    assert h.get(0.0) is None
+    assert (h.put_count, h.taken, h.skipped) == (3, 1, 2)
+
+
+def test_handoff_wakes_getter_and_close() -> None:
+    h: NewestWins[str] = NewestWins()
+    got: list[str | None] = []
+    t = threading.Thread(target=lambda: got.append(h.get(timeout_s=30)))
+    t.start()
+    h.put("x")
+    t.join(30)
+    assert got == ["x"]
+    t = threading.Thread(target=lambda: got.append(h.get(timeout_s=30)))
+    t.start()
+    h.close()
+    t.join(30)
+    assert got == ["x", None]
+
+
+@given(st.lists(st.integers(0, 3), min_size=1, max_size=200))
+def test_handoff_accounting_property(ops: list[int]) -> None:
+    """Every item put is either taken or skipped, or is the one still pending."""
+    h: NewestWins[int] = NewestWins()
+    last_taken = -1
+    for i, op in enumerate(ops):
+        if op == 0:
+            item = h.get(0.0)
+            if item is not None:
+                assert item > last_taken
+                last_taken = item
+        else:
+            h.put(i)
+    assert h.put_count == h.taken + h.skipped + (1 if h.pending else 0)
+
+
+@given(st.lists(st.floats(-1e6, 1e6), min_size=1, max_size=300), st.integers(1, 50))
+def test_sliding_window_matches_numpy(values: list[float], size: int) -> None:
+    w = SlidingWindow(size)
+    for v in values:
+        w.add(v)
+    window = np.array(values[-size:])
+    p = w.percentiles()
+    assert p["p50"] == pytest.approx(float(np.percentile(window, 50)))
+    assert p["p99"] == pytest.approx(float(np.percentile(window, 99)))
+    assert p["max"] == max(values[-size:])
+    s = w.summary()
+    assert s["count"] == len(values)
+    assert s["max_ever"] == max(values)
+
+
+def test_sliding_window_empty_and_bad_size() -> None:
+    assert SlidingWindow(3).percentiles()["p50"] is None
+    with pytest.raises(ValueError):
+        SlidingWindow(0)
+
+
+def test_recorder_rotates_keeps_every_byte_and_prunes(tmp_path: Path) -> None:
+    rec = Recorder(tmp_path / "rec", prefix="hub0", max_file_bytes=100, max_files=0)
+    data = bytes(range(256)) * 10
+    for i in range(0, len(data), 37):
+        rec.write(data[i:i + 37])
+    rec.close()
+    files = capture_files(tmp_path / "rec")
+    assert len(files) > 1
+    assert b"".join(read_capture(tmp_path / "rec", chunk_bytes=13)) == data
+    assert rec.stats()["bytes"] == len(data)
+
+    rec = Recorder(tmp_path / "few", prefix="hub0", max_file_bytes=100, max_files=3)
+    for i in range(0, len(data), 50):
+        rec.write(data[i:i + 50])
+    rec.close()
+    assert len(capture_files(tmp_path / "few")) == 3
+
+
+def test_capture_errors(tmp_path: Path) -> None:
+    with pytest.raises(CaptureError, match="no such capture"):
+        capture_files(tmp_path / "nope.bin")
+    with pytest.raises(CaptureError, match=r"no \.bin record files"):
+        capture_files(tmp_path)

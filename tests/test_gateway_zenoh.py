@@ -1,0 +1,97 @@
+"""The gateway's Zenoh layer with real sessions on loopback."""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import pytest
+from gateway_helpers import (
+    Collector,
+    endpoint,
+    free_port,
+    open_test_session,
+    zenoh_runtime,  # noqa: F401 - session fixture, see its docstring
+)
+
+from gateway.config import default_config, with_overrides
+from gateway.errors import ZenohError
+from gateway.zenoh_io import GatewayZenoh, agent_key, info_key, pose_key, session_config
+
+
+def test_session_config_defaults_and_file(tmp_path: Path) -> None:
+    cfg = default_config()
+    conf = session_config(cfg.zenoh)
+    assert json.loads(conf.get_json("mode")) == "peer"
+    assert json.loads(conf.get_json("listen/endpoints")) == ["tcp/127.0.0.1:7447"]
+    assert json.loads(conf.get_json("scouting/multicast/enabled")) is False
+
+    zfile = tmp_path / "z.json5"
+    zfile.write_text('{ mode: "client", connect: { endpoints: ["tcp/127.0.0.1:7999"] } }')
+    file_only = replace(cfg.zenoh, config_file=str(zfile), mode=None, listen=None)
+    conf = session_config(file_only)
+    assert json.loads(conf.get_json("mode")) == "client"
+    assert json.loads(conf.get_json("connect/endpoints")) == ["tcp/127.0.0.1:7999"]
+    assert json.loads(conf.get_json("scouting/multicast/enabled")) is False
+    # An explicit gateway setting wins over the file.
+    conf = session_config(replace(file_only, mode="peer", listen=("tcp/127.0.0.1:7998",)))
+    assert json.loads(conf.get_json("mode")) == "peer"
+    assert json.loads(conf.get_json("listen/endpoints")) == ["tcp/127.0.0.1:7998"]
+
+
+def test_bad_zenoh_file_is_a_gateway_error(tmp_path: Path) -> None:
+    zfile = tmp_path / "z.json5"
+    zfile.write_text("{ mode: ")
+    with pytest.raises(ZenohError, match=r"zenoh\.config_file"):
+        session_config(replace(default_config().zenoh, config_file=str(zfile)))
+
+
+def test_publish_liveliness_and_info() -> None:
+    port = free_port()
+    cfg = with_overrides(default_config(), gateway_id="t1", listen=[endpoint(port)])
+    watcher = open_test_session(connect=[endpoint(port)])
+    alive = Collector()
+    samples = Collector()
+    try:
+        lsub = watcher.liveliness().declare_subscriber("uwb/*", alive)
+        sub = watcher.declare_subscriber("uwb/t1/**", samples)
+        gz = GatewayZenoh(cfg, info=lambda: json.dumps({"version": "x"}))
+        try:
+            key, _ = alive.wait_for(lambda k, v: True)
+            assert key == "uwb/t1"
+            # The subscriber may need a moment to be known to the gateway's session.
+            deadline = time.monotonic() + 30
+            got = None
+            while got is None and time.monotonic() < deadline:
+                gz.publish_pose('{"seq":1}', {"elbow": '{"seq":1,"name":"elbow"}'})
+                for k, v, _ in samples.drain():
+                    if k == pose_key("t1"):
+                        got = v
+                time.sleep(0.1)
+            assert got == {"seq": 1}
+            k, v = samples.wait_for(lambda k, v: k == agent_key("t1", "elbow"))
+            assert v["name"] == "elbow"
+            replies = list(watcher.get(info_key("t1"), timeout=10.0))
+            assert [json.loads(r.ok.payload.to_string()) for r in replies] == [{"version": "x"}]
+            assert replies[0].ok.encoding == __import__("zenoh").Encoding.APPLICATION_JSON
+        finally:
+            gz.close()
+        # The token goes with the gateway.
+        alive.wait_delete("uwb/t1")
+        sub.undeclare()
+        lsub.undeclare()
+    finally:
+        watcher.close()
+
+
+def test_listen_port_in_use_is_reported() -> None:
+    port = free_port()
+    holder = open_test_session(listen=[endpoint(port)])
+    try:
+        cfg = with_overrides(default_config(), listen=[endpoint(port)])
+        with pytest.raises(ZenohError, match="cannot open the Zenoh session"):
+            GatewayZenoh(cfg, info=lambda: "{}")
+    finally:
+        holder.close()
