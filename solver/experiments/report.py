@@ -1,0 +1,243 @@
+"""Tables and the paper's six findings, computed from the rows (never typed in).
+
+:func:`summarise` gives the median and 90th percentile of the position error per
+experiment, clock case, ``method@start`` and agent; :func:`findings` checks each of the
+paper's six qualitative findings (``../shared/paper-notes.md``) with an explicit,
+documented criterion and returns the numbers behind the verdict; :func:`render_markdown`
+writes both as the ``summary.md`` of a run.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import defaultdict
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from solver.experiments import config
+from solver.experiments.records import Row
+from solver.experiments.stats import failure_fraction, percentile
+
+#: "Close" (findings 1, 6): the larger median is at most this times the smaller one.
+CLOSE_RATIO = 1.25
+#: "Clearly worse" / "large gain" (findings 4, 5): 90th percentiles differ by this factor.
+CLEAR_RATIO = 1.5
+#: Finding 6: a start "cannot follow" when its median error is this many times larger.
+FOLLOW_RATIO = 3.0
+
+
+@dataclass(frozen=True)
+class SummaryLine:
+    """Error statistics of one group of rows; lengths in metres."""
+
+    experiment: str
+    clock_case: str
+    label: str
+    agent: str
+    n: int
+    median_m: float
+    p90_m: float
+    failed: float
+    crlb_median_m: float
+    iterations_median: float
+    converged: float
+
+
+Key = tuple[str, str, str, str]
+
+
+def group_rows(rows: Iterable[Row]) -> dict[Key, list[Row]]:
+    """Rows by (experiment, clock_case, method@start, agent), in first-seen order."""
+    out: dict[Key, list[Row]] = defaultdict(list)
+    for r in rows:
+        out[(r.experiment, r.clock_case, r.label, r.agent)].append(r)
+    return dict(out)
+
+
+def summarise(rows: Iterable[Row]) -> list[SummaryLine]:
+    """One :class:`SummaryLine` per group of :func:`group_rows`."""
+    lines = []
+    for (exp, case, label, agent), group in group_rows(rows).items():
+        err = [r.error_m for r in group]
+        lines.append(SummaryLine(
+            experiment=exp, clock_case=case, label=label, agent=agent, n=len(group),
+            median_m=percentile(err, 50), p90_m=percentile(err, 90),
+            failed=failure_fraction(err),
+            crlb_median_m=float(np.median([r.crlb_m for r in group])),
+            iterations_median=float(np.median([r.iterations for r in group])),
+            converged=float(np.mean([r.converged for r in group])),
+        ))
+    return lines
+
+
+@dataclass(frozen=True)
+class Finding:
+    """One of the paper's findings with our verdict.
+
+    ``verdict`` is ``reproduced``, ``partly reproduced``, ``not reproduced`` or
+    ``not run`` (the experiment behind it was not part of this run).
+    """
+
+    number: int
+    claim: str
+    verdict: str
+    evidence: str
+
+
+_CLAIMS = {
+    1: "TS is close to ML for the elbow in every clock case.",
+    2: "Errors grow from synchronous to group to asynchronous, for both ML and TS.",
+    3: "The wrist is worse than the elbow.",
+    4: "With random starts and 100 iterations TS is clearly worse than ML for the wrist.",
+    5: "Starting from the true position gives a large gain (Fig. 3).",
+    6: "Random starts cannot follow the trajectory; predicted and previous-estimate "
+       "starts both can, and they are nearly equal.",
+}
+
+
+class _Stats:
+    def __init__(self, rows: Iterable[Row]) -> None:
+        self._groups = group_rows(rows)
+
+    def get(self, exp: str, case: str, label: str, agent: str, q: float) -> float | None:
+        group = self._groups.get((exp, case, label, agent))
+        if not group:
+            return None
+        return percentile([r.error_m for r in group], q)
+
+
+def _cm(x: float) -> str:
+    return "inf" if math.isinf(x) else f"{100 * x:.2f}"
+
+
+def _ratio(a: float, b: float) -> float:
+    if b == 0:
+        return math.inf if a > 0 else 1.0
+    return a / b if math.isfinite(a) or math.isfinite(b) else 1.0
+
+
+def _verdict(oks: Sequence[bool]) -> str:
+    if not oks:
+        return "not run"
+    if all(oks):
+        return "reproduced"
+    return "partly reproduced" if any(oks) else "not reproduced"
+
+
+def findings(rows: Iterable[Row]) -> list[Finding]:
+    """Check the paper's six findings on these rows.
+
+    Criteria (TS = ``paper@random`` unless said otherwise, ML = ``ml@own``, medians
+    unless said otherwise, the paper's arm):
+    1. per clock case, elbow TS median ≤ ``CLOSE_RATIO`` × ML median;
+    2. per method and agent, medians strictly increase synchronous < group < asynchronous;
+    3. per case and method, wrist median > elbow median;
+    4. per case, wrist TS p90 ≥ ``CLEAR_RATIO`` × ML p90;
+    5. asynchronous wrist, ``paper@random`` p90 ≥ ``CLEAR_RATIO`` × ``paper@true`` p90;
+    6. Fig. 4 wrist: ``paper@random`` median ≥ ``FOLLOW_RATIO`` × each warm start's
+       median, and the two warm-start medians within ``CLOSE_RATIO`` of each other.
+    """
+    s = _Stats(rows)
+    out = []
+    cases = config.ARM_CASES
+    ml, ts = "ml@own", "paper@random"
+
+    # 1
+    oks, ev = [], []
+    for case in cases:
+        a, b = s.get("arm", case, ts, "elbow", 50), s.get("arm", case, ml, "elbow", 50)
+        if a is None or b is None:
+            continue
+        oks.append(_ratio(a, b) <= CLOSE_RATIO)
+        ev.append(f"{case}: TS {_cm(a)} vs ML {_cm(b)} cm (x{_ratio(a, b):.2f})")
+    out.append(Finding(1, _CLAIMS[1], _verdict(oks), "; ".join(ev)))
+
+    # 2
+    oks, ev = [], []
+    for label in (ml, ts):
+        for agent in ("elbow", "wrist"):
+            med = [s.get("arm", case, label, agent, 50) for case in cases]
+            if any(m is None for m in med):
+                continue
+            vals = [float(m) for m in med if m is not None]
+            oks.append(vals[0] < vals[1] < vals[2])
+            ev.append(f"{label} {agent}: " + " < ".join(_cm(v) for v in vals) + " cm"
+                      + ("" if oks[-1] else " (not increasing)"))
+    out.append(Finding(2, _CLAIMS[2], _verdict(oks), "; ".join(ev)))
+
+    # 3
+    oks, ev = [], []
+    for label in (ml, ts):
+        for case in cases:
+            e, w = s.get("arm", case, label, "elbow", 50), s.get("arm", case, label, "wrist", 50)
+            if e is None or w is None:
+                continue
+            oks.append(w > e)
+            ev.append(f"{label} {case}: wrist {_cm(w)} vs elbow {_cm(e)} cm")
+    out.append(Finding(3, _CLAIMS[3], _verdict(oks), "; ".join(ev)))
+
+    # 4
+    oks, ev = [], []
+    for case in cases:
+        a, b = s.get("arm", case, ts, "wrist", 90), s.get("arm", case, ml, "wrist", 90)
+        am, bm = s.get("arm", case, ts, "wrist", 50), s.get("arm", case, ml, "wrist", 50)
+        if a is None or b is None or am is None or bm is None:
+            continue
+        oks.append(_ratio(a, b) >= CLEAR_RATIO)
+        ev.append(f"{case}: p90 TS {_cm(a)} vs ML {_cm(b)} cm (x{_ratio(a, b):.2f}), "
+                  f"median {_cm(am)} vs {_cm(bm)} cm")
+    out.append(Finding(4, _CLAIMS[4], _verdict(oks), "; ".join(ev)))
+
+    # 5
+    oks, ev = [], []
+    a = s.get("arm", "asynchronous", ts, "wrist", 90)
+    b = s.get("arm", "asynchronous", "paper@true", "wrist", 90)
+    if a is not None and b is not None:
+        am = s.get("arm", "asynchronous", ts, "wrist", 50)
+        bm = s.get("arm", "asynchronous", "paper@true", "wrist", 50)
+        oks.append(_ratio(a, b) >= CLEAR_RATIO)
+        ev.append(f"asynchronous wrist p90: random {_cm(a)} vs true {_cm(b)} cm "
+                  f"(x{_ratio(a, b):.2f}); median {_cm(am or 0)} vs {_cm(bm or 0)} cm")
+    out.append(Finding(5, _CLAIMS[5], _verdict(oks), "; ".join(ev)))
+
+    # 6
+    oks, ev = [], []
+    r = s.get("trajectory", "asynchronous", "paper@random", "wrist", 50)
+    p = s.get("trajectory", "asynchronous", "paper@predicted", "wrist", 50)
+    v = s.get("trajectory", "asynchronous", "paper@previous", "wrist", 50)
+    if r is not None and p is not None and v is not None:
+        oks.append(_ratio(r, p) >= FOLLOW_RATIO and _ratio(r, v) >= FOLLOW_RATIO)
+        oks.append(max(_ratio(p, v), _ratio(v, p)) <= CLOSE_RATIO)
+        ev.append(f"wrist median: random {_cm(r)}, predicted {_cm(p)}, previous {_cm(v)} cm "
+                  f"(random/predicted x{_ratio(r, p):.1f}, predicted/previous "
+                  f"x{_ratio(p, v):.2f})")
+    out.append(Finding(6, _CLAIMS[6], _verdict(oks), "; ".join(ev)))
+    return out
+
+
+def _fmt_cm(x: float) -> str:
+    return "∞" if math.isinf(x) else f"{100 * x:.3f}"
+
+
+def render_markdown(rows: Sequence[Row], header: str = "") -> str:
+    """``summary.md``: the per-group table (cm) and the findings with their evidence."""
+    lines = [f"# Experiment summary\n\n{header}".rstrip() + "\n"]
+    lines.append("## Position error per method and case (cm)\n")
+    lines.append("| experiment | clock case | method@start | agent | n | median | p90 | "
+                 "failed | CRLB median | iterations (median) | converged |")
+    lines.append("|---|---|---|---|---:|---:|---:|---:|---:|---:|---:|")
+    for sl in summarise(rows):
+        if sl.experiment == "full_body" and sl.agent not in ("left_elbow", "left_wrist"):
+            continue
+        lines.append(
+            f"| {sl.experiment} | {sl.clock_case} | {sl.label} | {sl.agent} | {sl.n} | "
+            f"{_fmt_cm(sl.median_m)} | {_fmt_cm(sl.p90_m)} | {100 * sl.failed:.1f}% | "
+            f"{_fmt_cm(sl.crlb_median_m)} | {sl.iterations_median:.0f} | "
+            f"{100 * sl.converged:.0f}% |"
+        )
+    lines.append("\n## The paper's findings\n")
+    for f in findings(rows):
+        lines.append(f"{f.number}. **{f.claim}** — {f.verdict}. {f.evidence}")
+    return "\n".join(lines) + "\n"
