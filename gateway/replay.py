@@ -1,0 +1,93 @@
+"""The daemon's pipeline run over a capture, without threads, skipping nothing.
+
+The bytes go through exactly the reader's code (:class:`gateway.daemon.Reader` ``feed``:
+decoder, range converter, period estimate, reboot epochs) and every round through the
+same :class:`~gateway.pipeline.Pipeline`, so a record made by ``run --record`` replays
+to the poses ``run`` published (up to rounds the live solver skipped or cut short at a
+deadline, which the replay solves in full).
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass, field
+from typing import Any
+
+from gateway.config import GatewayConfig
+from gateway.daemon import Reader
+from gateway.pipeline import Pipeline, RoundItem
+
+
+@dataclass
+class ReplayStats:
+    """What a replay did."""
+
+    bytes: int = 0
+    rounds: int = 0
+    converged: int = 0
+    wall_s: float = 0.0
+    decoder: dict[str, int] = field(default_factory=dict)
+
+
+class _Direct:
+    """Takes the reader's hand-off puts and processes each round at once."""
+
+    def __init__(self, fn: Callable[[RoundItem], None]) -> None:
+        self._fn = fn
+        self.skipped = 0
+
+    def put(self, item: RoundItem) -> bool:
+        self._fn(item)
+        return False
+
+
+def replay(cfg: GatewayConfig, chunks: Iterable[bytes],
+           on_pose: Callable[[dict[str, Any]], None], *, realtime: bool = False,
+           use_deadline: bool = False, pipeline: Pipeline | None = None,
+           speed: float = 1.0) -> ReplayStats:
+    """Decode and solve a byte stream, calling ``on_pose`` with each pose message.
+
+    Args:
+        cfg: configuration (body, solver, predictor...).
+        chunks: the capture's bytes (e.g. :func:`gateway.recorder.read_capture`).
+        on_pose: receives the same plain data the daemon publishes on ``uwb/<id>/pose``.
+        realtime: pace the rounds by their hub time (``speed`` × real time).
+        use_deadline: apply the daemon's deadline too (default: solve every round in full).
+    """
+    pipe = pipeline or Pipeline(cfg)
+    stats = ReplayStats()
+    t0_wall = time.perf_counter()
+    pace: list[float] = []  # [wall start, hub time start]
+
+    def handle(item: RoundItem) -> None:
+        if realtime:
+            t = item.ranges.hub_time_s
+            if not pace:
+                pace.extend((time.perf_counter(), t))
+            target = pace[0] + (t - pace[1]) / speed
+            delay = target - time.perf_counter()
+            if delay > 0:
+                time.sleep(delay)
+        start = time.perf_counter()
+        deadline = None
+        if use_deadline:
+            deadline = start + pipe.deadline_budget_s(item.period_s)
+        out = pipe.process(item.ranges, epoch=item.epoch, deadline=deadline,
+                           received_unix_s=time.time())
+        pose = out.pose
+        pose["skipped"] = 0
+        pose["latency_us"] = round((time.perf_counter() - start) * 1e6, 1)
+        stats.rounds += 1
+        stats.converged += int(out.result.converged)
+        on_pose(pose)
+
+    reader = Reader(cfg, _Direct(handle), None, threading.Event())  # type: ignore[arg-type]
+    for chunk in chunks:
+        stats.bytes += len(chunk)
+        now = time.perf_counter_ns()
+        reader.feed(chunk, now, time.time())
+    stats.decoder = reader.decoder.counters()
+    stats.wall_s = time.perf_counter() - t0_wall
+    return stats
