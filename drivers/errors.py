@@ -51,5 +51,15 @@ class FieldError(FrameError):
     reason = "bad_field"
 
 
+class OversizeError(FrameError):
+    """A run of non-zero bytes longer than any legal frame encoding: junk, dropped."""
+
+    reason = "oversize"
+
+
+class RangeError(DriverError):
+    """A ranging round does not fit the range configuration (e.g. its anchor count)."""
+
+
 class TransportError(DriverError):
     """The serial device or URL could not be opened or read."""

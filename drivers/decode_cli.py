@@ -1,0 +1,241 @@
+"""``uwb-gateway decode [PATH|URL|-]``: hub frames to JSON lines.
+
+Reads a capture file, a serial device / pyserial URL, or stdin (``-``) and prints one
+JSON object per valid frame, every field under its name in the protocol spec
+(timestamps as integer ticks), then one final line ``{"counters": {...}}``. With
+``--ranges`` each ranging round also carries its pseudo-ranges for a body definition.
+See ``docs/decode.md``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import math
+import os
+import signal
+import stat
+import sys
+import time
+from collections.abc import Callable, Iterator
+from types import FrameType as _PyFrame
+from typing import IO, Any
+
+from drivers.decoder import DecodedFrame, StreamDecoder
+from drivers.errors import DriverError, FrameError, RangeError
+from drivers.protocol import FrameType, Hello, HubStatus, RangingRound
+from drivers.ranges import RangeConfig, RangeConverter, RoundRanges
+from drivers.transport import is_url, open_transport
+
+_log = logging.getLogger("uwb-gateway.decode")
+
+#: Bytes read from a file or stdin per call.
+CHUNK = 1 << 20
+
+
+def frame_record(df: DecodedFrame, *, raw: bool = False) -> dict[str, Any]:
+    """The JSON object of one decoded frame (field names as in the protocol spec)."""
+    f = df.frame
+    rec: dict[str, Any] = {
+        "version": f.version,
+        "type": int(f.type),
+        "type_name": FrameType(f.type).name,
+        "seq": f.seq,
+        "hub_time": f.hub_time,
+    }
+    if isinstance(f, RangingRound):
+        rec["n_anchors"] = f.n_anchors
+        rec["n_agents"] = f.n_agents
+        rec["agents"] = [
+            {
+                "agent_id": a.agent_id,
+                "flags": a.flags,
+                "tx_time": a.tx_time,
+                "rx": [
+                    {"rx_time": t, "quality": q}
+                    for t, q in zip(a.rx_times, a.qualities, strict=True)
+                ],
+            }
+            for a in f.agents
+        ]
+    elif isinstance(f, HubStatus):
+        rec["n_anchors"] = f.n_anchors
+        rec["anchor_ok"] = f.anchor_ok
+        rec["blinks_lost"] = f.blinks_lost
+        rec["temperature"] = f.temperature
+    elif isinstance(f, Hello):
+        rec["hub_serial"] = f.hub_serial
+        rec["firmware_version"] = f.firmware_version
+        rec["n_anchors"] = f.n_anchors
+    rec["lost_before"] = df.lost_before
+    rec["reboot"] = df.reboot
+    if raw:
+        rec["raw"] = df.raw.hex()
+    return rec
+
+
+def ranges_record(rr: RoundRanges) -> dict[str, Any]:
+    """The JSON object of one round's pseudo-ranges (NaN as null)."""
+
+    def num(v: float) -> float | None:
+        return None if math.isnan(v) else round(float(v), 6)
+
+    return {
+        "hub_time_s": round(rr.hub_time_s, 9),
+        "agent_ids": list(rr.agent_ids),
+        "groups": list(rr.groups),
+        "ranges_m": [[num(v) for v in row] for row in rr.ranges_m.tolist()],
+        "clocks": {
+            g: {"rate_ppm": round(c.rate_ppm, 4), "locked": c.locked}
+            for g, c in rr.clocks.items()
+        },
+        "unknown_agents": list(rr.unknown_agents),
+    }
+
+
+def configure(parser: argparse.ArgumentParser) -> None:
+    """Add the ``decode`` options to ``parser``."""
+    parser.add_argument(
+        "source", nargs="?", default="-",
+        help="capture file, serial device (/dev/ttyUSB0, /dev/serial/by-id/...), "
+        "pyserial URL (socket://host:port, rfc2217://, spy://...) or - for stdin "
+        "(default)",
+    )
+    parser.add_argument("--baud", type=int, default=921600,
+                        help="serial line rate, bit/s (default 921600)")
+    parser.add_argument("--strict", action="store_true",
+                        help="stop at the first invalid frame (exit status 1)")
+    parser.add_argument("--ranges", action="store_true",
+                        help="add the pseudo-ranges of each ranging round")
+    parser.add_argument("--body", default="paper_arm", metavar="NAME|FILE",
+                        help="body definition for --ranges: a built-in name or a TOML "
+                        "file (default paper_arm)")
+    parser.add_argument("--raw", action="store_true",
+                        help="add each frame's wire bytes as hex")
+    parser.add_argument("--max-idle", type=float, default=None, metavar="S",
+                        help="serial sources: stop after S seconds without data")
+
+
+def _chunks_from_file(stream: IO[bytes]) -> Iterator[bytes]:
+    read = getattr(stream, "read1", stream.read)
+    while True:
+        data = read(CHUNK)
+        if not data:
+            return
+        yield data
+
+
+def _chunks_from_port(port: str, baud: int, max_idle_s: float | None) -> Iterator[bytes]:
+    def on_state(state: str) -> None:
+        _log.warning("%s: %s", port, state)
+
+    transport = open_transport(port, baud, on_state=on_state)
+    try:
+        idle_since = time.monotonic()
+        while True:
+            data = transport.read(0.25)
+            if data:
+                idle_since = time.monotonic()
+                yield data
+            elif max_idle_s is not None and time.monotonic() - idle_since >= max_idle_s:
+                return
+    finally:
+        transport.close()
+
+
+def _is_port(source: str) -> bool:
+    if is_url(source):
+        return True
+    try:
+        return stat.S_ISCHR(os.stat(source).st_mode)
+    except FileNotFoundError:
+        return source.startswith("/dev/")  # a device not plugged in yet: wait for it
+
+
+def _range_converter(spec: str) -> RangeConverter:
+    # solver is imported only here: plain decoding never pays for it
+    from solver.body import resolve_body
+
+    return RangeConverter(RangeConfig.from_body(resolve_body(spec)))
+
+
+def _raise_interrupt(signum: int, frame: _PyFrame | None) -> None:
+    raise KeyboardInterrupt
+
+
+def main(args: argparse.Namespace) -> int:
+    """Run ``decode``; returns the exit status (0 ok, 1 strict error, 2 bad input)."""
+    logging.basicConfig(level=logging.WARNING, format="decode: %(levelname)s %(message)s")
+    try:
+        converter = _range_converter(args.body) if args.ranges else None
+    except Exception as exc:  # BodyError or a bad file: report, do not trace back
+        print(f"decode: cannot load body {args.body!r}: {exc}", file=sys.stderr)
+        return 2
+    source: str = args.source
+    port = source != "-" and _is_port(source)
+    if not port and source != "-" and not os.path.exists(source):
+        print(f"decode: no such file: {source}", file=sys.stderr)
+        return 2
+    out = sys.stdout
+    decoder = StreamDecoder(strict=args.strict)
+    if port:
+        decoder.resync()  # opened mid-stream: the first partial frame is no error
+    emit = _emitter(out, converter, args.raw, flush=port or source == "-")
+    status = 0
+    previous = signal.signal(signal.SIGTERM, _raise_interrupt)
+    try:
+        if port:
+            chunks = _chunks_from_port(source, args.baud, args.max_idle)
+        elif source == "-":
+            chunks = _chunks_from_file(sys.stdin.buffer)
+        else:
+            chunks = _chunks_from_file(open(source, "rb"))  # noqa: SIM115 - closed below
+        try:
+            for chunk in chunks:
+                for df in decoder.feed(chunk):
+                    emit(df)
+        finally:
+            close = getattr(chunks, "close", None)
+            if close is not None:
+                close()
+    except FrameError as exc:
+        print(f"decode: invalid frame ({exc.reason}): {exc}", file=sys.stderr)
+        status = 1
+    except KeyboardInterrupt:
+        pass
+    except BrokenPipeError:
+        # the reader went away (e.g. `| head`): nothing more to say
+        sys.stderr.close()
+        return 0
+    except (DriverError, OSError) as exc:
+        print(f"decode: {source}: {exc}", file=sys.stderr)
+        status = 2
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+    final: dict[str, Any] = {"counters": decoder.counters()}
+    if converter is not None:
+        final["range_counters"] = converter.counters()
+    out.write(json.dumps(final) + "\n")
+    out.flush()
+    return status
+
+
+def _emitter(
+    out: IO[str], converter: RangeConverter | None, raw: bool, flush: bool
+) -> Callable[[DecodedFrame], None]:
+    def emit(df: DecodedFrame) -> None:
+        rec = frame_record(df, raw=raw)
+        if converter is not None:
+            try:
+                rr = converter.feed(df)
+            except RangeError as exc:
+                rec["ranges_error"] = str(exc)
+            else:
+                if rr is not None:
+                    rec["ranges"] = ranges_record(rr)
+        out.write(json.dumps(rec) + "\n")
+        if flush:
+            out.flush()
+
+    return emit

@@ -1,0 +1,275 @@
+"""Streaming decoder of the hub byte stream: framing, validation, counters, seq tracking.
+
+:class:`StreamDecoder` is fed chunks of any size (one byte or megabytes, as they come
+off the serial port) and returns the complete, valid frames they finish, each wrapped
+in a :class:`DecodedFrame` with the number of frames lost on the link before it and
+whether it announces a hub reboot. Everything that is not a valid frame is counted by
+reason (see :data:`COUNTER_KEYS`) and, by default, logged (rate-limited); with
+``strict=True`` the first error is raised instead (pyubx2's ``quitonerror`` idea).
+
+Framing works on whole blocks: ``bytes.split`` finds every 0x00 delimiter of a chunk
+at C speed, and only the bytes of the one unfinished frame are kept between calls. A
+run of non-zero bytes longer than :data:`drivers.protocol.MAX_ENCODED` cannot be a
+frame; it is dropped as it arrives (never buffered whole) and the decoder
+resynchronises at the next 0x00. Memory is therefore bounded by
+``MAX_ENCODED`` plus the chunk the caller passes in.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+
+from drivers import cobs
+from drivers.errors import FrameError, OversizeError
+from drivers.protocol import MAX_ENCODED, Frame, Hello, HubStatus, RangingRound, parse
+
+_log = logging.getLogger(__name__)
+
+#: Keys of :meth:`StreamDecoder.counters`, in a stable order.
+COUNTER_KEYS: tuple[str, ...] = (
+    "bytes",  # bytes fed in
+    "frames",  # valid frames returned (ranging_round + hub_status + hello)
+    "ranging_round",
+    "hub_status",
+    "hello",
+    "unknown_type",  # valid frames of a type this version does not know: skipped
+    "cobs_error",
+    "crc_error",
+    "bad_length",
+    "bad_version",
+    "bad_field",
+    "oversize",  # runs of junk longer than MAX_ENCODED, each counted once
+    "seq_gaps",  # frames lost on the link, from seq gaps (16-bit wrap)
+    "hub_reboots",  # HELLO frames whose seq did not follow
+)
+
+#: Modulus of the 16-bit frame sequence number.
+SEQ_MOD = 1 << 16
+
+#: Called with the error and the wire bytes of the dropped frame (without delimiter).
+ErrorHandler = Callable[[FrameError, bytes], None]
+
+
+@dataclass(frozen=True, slots=True)
+class DecodedFrame:
+    """One valid frame off the wire.
+
+    Attributes:
+        frame: the parsed frame (never an :class:`~drivers.protocol.UnknownFrame`).
+        lost_before: frames lost on the link between the previous valid frame and this
+            one, from the 16-bit seq (0 for the first frame and after a reboot).
+        reboot: this is a HELLO whose seq does not follow the previous frame: the hub
+            restarted, seq and hub_time start afresh.
+        raw: the wire bytes of this frame, COBS-encoded, including the 0x00 delimiter.
+    """
+
+    frame: Frame
+    lost_before: int
+    reboot: bool
+    raw: bytes
+
+
+class _RateLimitedLog:
+    """Logs frame errors: each at DEBUG, and at most one WARNING per interval per reason.
+
+    A noisy link can produce thousands of errors a second; the warning says how many
+    of that reason were suppressed since the last one, so nothing is hidden.
+    """
+
+    def __init__(self, logger: logging.Logger, interval_s: float) -> None:
+        self._logger = logger
+        self._interval_s = interval_s
+        self._last: dict[str, float] = {}
+        self._suppressed: dict[str, int] = {}
+
+    def __call__(self, err: FrameError) -> None:
+        reason = err.reason
+        self._logger.debug("dropped frame (%s): %s", reason, err)
+        now = time.monotonic()
+        last = self._last.get(reason)
+        if last is not None and now - last < self._interval_s:
+            self._suppressed[reason] = self._suppressed.get(reason, 0) + 1
+            return
+        self._last[reason] = now
+        more = self._suppressed.pop(reason, 0)
+        suffix = f" ({more} more {reason} since the last report)" if more else ""
+        self._logger.warning("dropped frame (%s): %s%s", reason, err, suffix)
+
+
+class StreamDecoder:
+    """Incremental decoder of ``COBS(payload || crc32) 0x00`` frames.
+
+    Args:
+        strict: raise the first :class:`~drivers.errors.FrameError` instead of counting
+            and logging it. The error is counted first; the frames decoded before it in
+            the same chunk and the bytes after it are kept, so calling ``feed(b"")``
+            afterwards returns those frames and carries on where the error stopped.
+        on_error: called with every error and the dropped frame's bytes, before the
+            logging / raising (e.g. to save bad frames for a bug report).
+        logger: where errors are logged (DEBUG each, WARNING rate-limited).
+        log_interval_s: at most one WARNING per reason per this many seconds.
+    """
+
+    def __init__(
+        self,
+        *,
+        strict: bool = False,
+        on_error: ErrorHandler | None = None,
+        logger: logging.Logger | None = None,
+        log_interval_s: float = 5.0,
+    ) -> None:
+        self.strict = strict
+        self._on_error = on_error
+        self._log = _RateLimitedLog(logger or _log, log_interval_s)
+        self._counts = dict.fromkeys(COUNTER_KEYS, 0)
+        self._buf = bytearray()  # the unfinished frame: at most MAX_ENCODED bytes
+        self._discarding = False  # inside an oversize run or a resync: drop to next 0x00
+        self._last_seq: int | None = None
+        self._carry = b""  # strict mode: bytes after the frame that raised
+        self._carry_frames: list[DecodedFrame] = []
+
+    # --- public ----------------------------------------------------------------------
+    def feed(self, chunk: bytes | bytearray | memoryview) -> list[DecodedFrame]:
+        """Consume ``chunk`` and return the valid frames it completes, in wire order.
+
+        Raises:
+            FrameError: only with ``strict=True``, for the first invalid frame.
+        """
+        self._counts["bytes"] += len(chunk)
+        out = self._carry_frames
+        self._carry_frames = []
+        if self._carry:
+            data = self._carry + bytes(chunk)
+            self._carry = b""
+        else:
+            data = bytes(chunk)
+        if not data:
+            return out
+        parts = data.split(b"\x00")
+        tail = parts.pop()  # bytes after the last delimiter: an unfinished frame
+        for k, part in enumerate(parts):
+            try:
+                self._frame_end(part, out)
+            except FrameError:
+                # strict: keep what is decoded and what follows for the next feed()
+                self._carry_frames = out
+                self._carry = b"\x00".join([*parts[k + 1 :], tail])
+                raise
+        self._extend(tail)
+        return out
+
+    def counters(self) -> dict[str, int]:
+        """A copy of the counters, keys as in :data:`COUNTER_KEYS`."""
+        return dict(self._counts)
+
+    def resync(self) -> None:
+        """Drop the unfinished frame and ignore bytes up to the next 0x00, uncounted.
+
+        Call it after (re)opening a port, where the first bytes are usually the tail of
+        a frame sent before the port was opened; they then cost no error count.
+        """
+        self._buf.clear()
+        self._discarding = True
+
+    def reset_seq(self) -> None:
+        """Forget the last seq, so the next frame counts no gap (e.g. after a reconnect)."""
+        self._last_seq = None
+
+    @property
+    def buffered(self) -> int:
+        """Bytes of the unfinished frame currently held (≤ MAX_ENCODED)."""
+        return len(self._buf)
+
+    # --- internals -------------------------------------------------------------------
+    def _extend(self, tail: bytes) -> None:
+        """Append bytes of the unfinished frame; drop them once they are too long."""
+        if self._discarding or not tail:
+            return
+        n = len(self._buf) + len(tail)
+        if n > MAX_ENCODED:
+            self._buf.clear()
+            self._discarding = True  # the rest of the run goes up to the next 0x00
+            self._oversize(n)
+            return
+        self._buf += tail
+
+    def _oversize(self, n: int) -> None:
+        self._error(
+            OversizeError(
+                f"run of more than {MAX_ENCODED} non-zero bytes (at least {n}): "
+                "junk, dropped up to the next 0x00"
+            ),
+            b"",
+        )
+
+    def _frame_end(self, part: bytes, out: list[DecodedFrame]) -> None:
+        """A 0x00 arrived: ``part`` are the bytes between it and the previous one."""
+        if self._discarding:
+            self._discarding = False
+            self._buf.clear()
+            return
+        if self._buf:
+            n = len(self._buf) + len(part)
+            enc = bytes(self._buf) + part if n <= MAX_ENCODED else b""
+            self._buf.clear()
+        else:
+            n = len(part)
+            enc = part
+        if n > MAX_ENCODED:
+            # a junk run that ends at this 0x00; counted once, never buffered beyond the limit
+            self._oversize(n)
+            return
+        if not enc:
+            return  # keep-alive / flush: not a frame
+        try:
+            frame = parse(cobs.decode(enc))
+        except FrameError as err:
+            self._error(err, enc)
+            return
+        counts = self._counts
+        seq = frame.seq
+        last = self._last_seq
+        self._last_seq = seq
+        lost = 0 if last is None else (seq - last - 1) % SEQ_MOD
+        reboot = False
+        if isinstance(frame, RangingRound):
+            counts["ranging_round"] += 1
+        elif isinstance(frame, HubStatus):
+            counts["hub_status"] += 1
+        elif isinstance(frame, Hello):
+            counts["hello"] += 1
+            if lost:
+                # the hub restarted: seq starts afresh, nothing was lost
+                reboot = True
+                lost = 0
+                counts["hub_reboots"] += 1
+        else:
+            # a newer hub's frame type: its seq still counts, the frame is skipped
+            counts["unknown_type"] += 1
+            counts["seq_gaps"] += lost
+            return
+        counts["frames"] += 1
+        counts["seq_gaps"] += lost
+        out.append(DecodedFrame(frame, lost, reboot, enc + b"\x00"))
+
+    def _error(self, err: FrameError, enc: bytes) -> None:
+        self._counts[err.reason] += 1
+        if self._on_error is not None:
+            self._on_error(err, enc)
+        if self.strict:
+            raise err
+        self._log(err)
+
+
+def decode_all(data: bytes, *, strict: bool = False) -> tuple[list[DecodedFrame], dict[str, int]]:
+    """Decode a complete capture in one go; returns the frames and the final counters.
+
+    Raises:
+        FrameError: only with ``strict=True``.
+    """
+    dec = StreamDecoder(strict=strict)
+    frames = dec.feed(data)
+    return frames, dec.counters()

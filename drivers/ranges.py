@@ -1,0 +1,566 @@
+"""From RANGING_ROUND timestamps to pseudo-ranges, per clock group, with drift removed.
+
+For anchor i and agent j (protocol spec, "From timestamps to ranges")::
+
+    rho_ij = c * T * (wrap40(rx_ij - tx_j) - rx_delay_i - tx_delay_j)
+
+* Agents synchronised with the anchors (``AgentClock.group is None``): ``wrap40`` is
+  the signed difference modulo 2^40 in [-2^39, 2^39); the result is a true range.
+* Agents on their own clock: ``D_ij = (rx_ij - tx_j) mod 2^40`` is the time of flight
+  plus the group's clock offset, which is anything in 0..17.2 s. One coarse reference
+  ``C_k`` per clock group (never per agent, which would destroy the offset the group
+  shares) is taken from the group's *reference blink* (its first member in the round
+  with a valid blink), and every member's ``D_ij`` is expressed as the signed
+  difference ``wrap40(D_ij - C_k)``; members that straddle a 40-bit wrap therefore
+  come out right.
+* Clocks drift (up to ±20 ppm) and the blinks of one group are milliseconds apart, so
+  the offset moves between them (10 ppm × 1 ms ≈ 3 m). Each group's rate against the
+  anchors' clock is tracked across rounds (:class:`GroupClock`) and each member is
+  referred to the reference blink's instant: ``- rate × (tau_j - tau_ref)``.
+
+The result for a group member is ``d_ij + b_k + e_ij`` with ``b_k`` the residual
+offset: bounded by the body's size (metres), the same for every member of the group
+within a round, and left for the solver to estimate.
+
+No solver import: :meth:`RangeConfig.from_body` reads a body by duck typing.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from types import MappingProxyType
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from drivers.decoder import DecodedFrame
+from drivers.errors import RangeError
+from drivers.protocol import (
+    FLAG_TX_VALID,
+    M_PER_TICK,
+    MAX_ANCHORS,
+    TICK_S,
+    WRAP40,
+    Hello,
+    RangingRound,
+)
+
+_log = logging.getLogger(__name__)
+
+_HALF40 = WRAP40 >> 1
+#: Clock-group name a body uses for "synchronised with the anchors" (solver.body.ANCHOR_CLOCK).
+ANCHOR_CLOCK = "anchors"
+
+FloatArray = NDArray[np.float64]
+
+
+def wrap40_signed(ticks: int) -> int:
+    """``ticks`` modulo 2^40 as a signed value in [-2^39, 2^39)."""
+    return ((ticks + _HALF40) % WRAP40) - _HALF40
+
+
+# --- configuration -----------------------------------------------------------------
+@dataclass(frozen=True, slots=True)
+class AgentClock:
+    """Clock and antenna delay of one agent.
+
+    Attributes:
+        group: clock-group name, or None for an agent synchronised with the anchors.
+            Agents naming the same group share one clock (and one range offset).
+        tx_delay_ticks: transmit antenna delay, ticks (calibration; 0 by default).
+    """
+
+    group: str | None = None
+    tx_delay_ticks: float = 0.0
+
+    def __post_init__(self) -> None:
+        if self.group is not None and not self.group:
+            raise ValueError("AgentClock.group must be None or a non-empty name")
+        if not math.isfinite(self.tx_delay_ticks):
+            raise ValueError(f"AgentClock.tx_delay_ticks {self.tx_delay_ticks} is not finite")
+
+
+@dataclass(frozen=True, slots=True)
+class RangeConfig:
+    """Everything range conversion needs to know about the hardware.
+
+    Attributes:
+        rx_delay_ticks: receive antenna delay per anchor, ticks, in anchor index order;
+            its length is the number of anchors the hub must report.
+        agents: radio id (0..254) → :class:`AgentClock`.
+
+    Raises:
+        ValueError: an anchor count outside 1..16, a non-finite delay, a bad radio id.
+    """
+
+    rx_delay_ticks: tuple[float, ...]
+    agents: Mapping[int, AgentClock]
+
+    def __post_init__(self) -> None:
+        delays = tuple(float(d) for d in self.rx_delay_ticks)
+        if not 1 <= len(delays) <= MAX_ANCHORS:
+            raise ValueError(f"RangeConfig needs 1..{MAX_ANCHORS} anchors, got {len(delays)}")
+        for i, d in enumerate(delays):
+            if not math.isfinite(d):
+                raise ValueError(f"RangeConfig.rx_delay_ticks[{i}] = {d} is not finite")
+        agents = dict(self.agents)
+        for rid, clock in agents.items():
+            if not isinstance(rid, int) or not 0 <= rid <= 254:
+                raise ValueError(f"RangeConfig.agents: radio id {rid!r} outside 0..254")
+            if not isinstance(clock, AgentClock):
+                raise ValueError(f"RangeConfig.agents[{rid}] is not an AgentClock: {clock!r}")
+        object.__setattr__(self, "rx_delay_ticks", delays)
+        object.__setattr__(self, "agents", MappingProxyType(agents))
+
+    @property
+    def n_anchors(self) -> int:
+        """Number of anchors rounds must carry."""
+        return len(self.rx_delay_ticks)
+
+    @property
+    def groups(self) -> tuple[str, ...]:
+        """Names of the offset-carrying clock groups, in order of first appearance."""
+        seen: dict[str, None] = {}
+        for c in self.agents.values():
+            if c.group is not None:
+                seen.setdefault(c.group, None)
+        return tuple(seen)
+
+    @classmethod
+    def from_body(cls, body: Any, *, anchor_clock: str = ANCHOR_CLOCK) -> RangeConfig:
+        """Build the configuration from a body definition (duck-typed ``solver.body.Body``).
+
+        Reads ``body.anchors[i].rx_delay_ticks`` and ``body.agents[j].radio_id``,
+        ``.clock_group`` and ``.tx_delay_ticks``; the group named ``anchor_clock``
+        means synchronised with the anchors.
+
+        Raises:
+            ValueError: the body lacks one of those attributes or has a bad value.
+        """
+        try:
+            rx = tuple(float(a.rx_delay_ticks) for a in body.anchors)
+            agents = {
+                int(a.radio_id): AgentClock(
+                    None if a.clock_group == anchor_clock else str(a.clock_group),
+                    float(a.tx_delay_ticks),
+                )
+                for a in body.agents
+            }
+        except AttributeError as exc:
+            raise ValueError(f"not a body definition: {exc}") from exc
+        if len(agents) != len(body.agents):
+            raise ValueError("body has two agents with the same radio_id")
+        return cls(rx, agents)
+
+
+# --- clock tracking ----------------------------------------------------------------
+@dataclass(frozen=True, slots=True)
+class ClockEstimate:
+    """State of one clock group's rate tracker after a round.
+
+    Attributes:
+        rate_ppm: how fast the group's clock runs relative to the anchors' clock, parts
+            per million (+15 = the agents' crystal gains 15 µs per second).
+        locked: enough consistent observations for the drift correction to be trusted.
+        observations: rounds that contributed to the estimate since (re)acquisition.
+    """
+
+    rate_ppm: float
+    locked: bool
+    observations: int
+
+
+@dataclass(frozen=True, slots=True)
+class ClockTrackerConfig:
+    """Tuning of :class:`GroupClock` (defaults suit 10..1000 rounds/s and ±20 ppm crystals).
+
+    Attributes:
+        gain_min: floor of the update gain; the estimate is a running mean for the first
+            ``1/gain_min`` rounds, then an exponential average of that time constant.
+        max_rate_ppm: a pair slope beyond this is physically impossible (a clock restart
+            or a corrupted timestamp) and is dropped before anything else.
+        gate_ppm: once locked, a round's rate further than this from the estimate is an
+            outlier and rejected.
+        relock_after: this many consecutive rejected rounds mean the clock really changed:
+            the tracker restarts from the latest observation.
+        lock_observations: observations needed before ``locked`` is reported.
+    """
+
+    gain_min: float = 0.02
+    max_rate_ppm: float = 200.0
+    gate_ppm: float = 2.0
+    relock_after: int = 5
+    lock_observations: int = 3
+
+    def __post_init__(self) -> None:
+        if not 0.0 < self.gain_min <= 1.0:
+            raise ValueError(f"gain_min {self.gain_min} outside (0, 1]")
+        if not (self.max_rate_ppm > 0 and self.gate_ppm > 0):
+            raise ValueError("max_rate_ppm and gate_ppm must be positive")
+        if self.relock_after < 1 or self.lock_observations < 1:
+            raise ValueError("relock_after and lock_observations must be at least 1")
+
+
+class GroupClock:
+    """Rate of one clock group against the anchors' clock, tracked across rounds.
+
+    Observation: for every (agent, anchor) pair of the group heard in two rounds, the
+    slope ``Δ(rx - tx) / Δtau`` where ``tau`` is the pair's rx time on the continuous
+    (unwrapped) anchor time base. Between rounds the body moves millimetres while
+    ``rx - tx`` moves by rate × Δtau (metres at 10 ppm and 10 ms per round), so one
+    pair slope is accurate to a few ppb; the median over the group's pairs ignores a
+    member whose clock jumped. Rounds are combined by a running mean that turns into an
+    exponential average (gain ``max(1/n, gain_min)``), with outlier gating once locked.
+    """
+
+    __slots__ = ("_cfg", "_prev", "n_obs", "rate", "rejects", "relocks")
+
+    def __init__(self, cfg: ClockTrackerConfig) -> None:
+        self._cfg = cfg
+        self._prev: dict[tuple[int, int], tuple[int, int]] = {}  # pair -> (tau, D) ticks
+        self.rate = 0.0  # dimensionless, d(rx - tx)/dtau
+        self.n_obs = 0
+        self.rejects = 0
+        self.relocks = 0
+
+    @property
+    def locked(self) -> bool:
+        """Enough observations for the rate to be trusted."""
+        return self.n_obs >= self._cfg.lock_observations
+
+    def estimate(self) -> ClockEstimate:
+        """The current estimate as a value."""
+        return ClockEstimate(-self.rate * 1e6, self.locked, self.n_obs)
+
+    def forget_pairs(self) -> None:
+        """Drop the previous round's pairs (after a hub reboot); the rate is kept."""
+        self._prev.clear()
+
+    def update(self, pairs: dict[tuple[int, int], tuple[int, int]]) -> None:
+        """Add one round: ``pairs`` maps (agent id, anchor) to (tau, D) in ticks."""
+        cfg = self._cfg
+        lim = cfg.max_rate_ppm * 1e-6
+        slopes = []
+        prev = self._prev
+        for key, (tau, d) in pairs.items():
+            old = prev.get(key)
+            if old is None:
+                continue
+            dt = tau - old[0]
+            if dt <= 0:
+                continue
+            s = wrap40_signed(d - old[1]) / dt
+            if -lim < s < lim:
+                slopes.append(s)
+        self._prev = pairs
+        if not slopes:
+            return
+        slopes.sort()
+        obs = slopes[len(slopes) // 2]
+        if self.n_obs and self.locked and abs(obs - self.rate) > cfg.gate_ppm * 1e-6:
+            self.rejects += 1
+            if self.rejects < cfg.relock_after:
+                return
+            # the clock really changed (or the estimate was wrong): start afresh
+            self.relocks += 1
+            self.n_obs = 0
+        self.rejects = 0
+        self.n_obs += 1
+        gain = max(1.0 / self.n_obs, cfg.gain_min)
+        self.rate += gain * (obs - self.rate)
+
+
+# --- output ------------------------------------------------------------------------
+@dataclass(frozen=True, slots=True)
+class RoundRanges:
+    """Pseudo-ranges of one ranging round (rows in the order of the frame's agents).
+
+    Attributes:
+        seq: the frame's seq.
+        hub_time_s: continuous hub time of the frame, seconds: unwrapped across the
+            17.2 s wrap and continued (never backwards) across hub reboots.
+        agent_ids: radio ids of the rows (agents known to the configuration only).
+        ranges_m: (n_agents, n_anchors) pseudo-ranges, metres; NaN where missing
+            (quality 0, tx_time invalid, implausible). Group members carry their
+            group's residual offset b_k, the same within the round.
+        quality: (n_agents, n_anchors) quality bytes as received (0 = not heard).
+        groups: clock group of each row (None = synchronised with the anchors).
+        clocks: clock group → :class:`ClockEstimate` after this round.
+        unknown_agents: radio ids in the frame that the configuration does not know
+            (their blocks are dropped).
+        reboot: the hub restarted just before this round.
+    """
+
+    seq: int
+    hub_time_s: float
+    agent_ids: tuple[int, ...]
+    ranges_m: FloatArray
+    quality: NDArray[np.uint8]
+    groups: tuple[str | None, ...]
+    clocks: Mapping[str, ClockEstimate] = field(default_factory=dict)
+    unknown_agents: tuple[int, ...] = ()
+    reboot: bool = False
+
+    @property
+    def valid(self) -> NDArray[np.bool_]:
+        """(n_agents, n_anchors) True where a range is present."""
+        return ~np.isnan(self.ranges_m)
+
+    def row(self, agent_id: int) -> FloatArray:
+        """The ranges of one agent, metres.
+
+        Raises:
+            KeyError: the agent is not in this round.
+        """
+        try:
+            return self.ranges_m[self.agent_ids.index(agent_id)]
+        except ValueError:
+            raise KeyError(f"agent {agent_id} is not in round {self.seq}") from None
+
+
+#: Keys of :meth:`RangeConverter.counters`.
+RANGE_COUNTER_KEYS: tuple[str, ...] = (
+    "rounds",
+    "reboots",
+    "unknown_agents",  # agent blocks whose radio id the configuration does not know
+    "tx_invalid",  # agent blocks whose tx_time flag is clear
+    "missing",  # (agent, anchor) pairs with quality 0
+    "implausible",  # ranges beyond max_abs_range_m, set to NaN
+    "clock_rejects",  # rounds whose rate observation a group's tracker rejected
+    "clock_relocks",  # times a group's tracker restarted
+)
+
+
+class RangeConverter:
+    """Stateful converter of ranging rounds to :class:`RoundRanges`.
+
+    Feed it every decoded frame (:meth:`feed`), or rounds via :meth:`convert` and the
+    other frames' times via :meth:`note_hub_time`, so the continuous time base and the
+    reboot handling see everything the hub sends.
+
+    Args:
+        config: anchors' and agents' delays and clock groups.
+        tracker: tuning of the per-group rate trackers.
+        max_abs_range_m: a pseudo-range of larger magnitude is set to NaN (a corrupted
+            timestamp, or a clock glitch) and counted as ``implausible``.
+    """
+
+    def __init__(
+        self,
+        config: RangeConfig,
+        *,
+        tracker: ClockTrackerConfig | None = None,
+        max_abs_range_m: float = 100.0,
+    ) -> None:
+        self.config = config
+        self._tracker_cfg = tracker or ClockTrackerConfig()
+        self._max_ticks = max_abs_range_m / M_PER_TICK
+        self._clocks = {g: GroupClock(self._tracker_cfg) for g in config.groups}
+        self._agent = {rid: (c.group, c.tx_delay_ticks) for rid, c in config.agents.items()}
+        self._rx_delay = config.rx_delay_ticks
+        self._last_raw: int | None = None
+        self._total_ticks = 0
+        self._counts = dict.fromkeys(RANGE_COUNTER_KEYS, 0)
+        self._warned_unknown: set[int] = set()
+
+    # --- time base -------------------------------------------------------------------
+    def note_hub_time(self, hub_time: int, reboot: bool = False) -> float:
+        """Advance the continuous time base with a frame's hub_time; returns it in seconds.
+
+        Across the 40-bit wrap the time is unwrapped (consecutive frames must be less
+        than 17.2 s apart). After a reboot the hub's clock starts afresh; the time then
+        continues from the last value plus the new hub_time (the hub's time since boot,
+        a lower bound of the outage), so it never goes backwards.
+        """
+        last = self._last_raw
+        if last is None:
+            self._total_ticks = hub_time
+        elif reboot:
+            self._total_ticks += hub_time
+            self._counts["reboots"] += 1
+            for clock in self._clocks.values():
+                clock.forget_pairs()
+        else:
+            self._total_ticks += (hub_time - last) % WRAP40
+        self._last_raw = hub_time
+        return self._total_ticks * TICK_S
+
+    @property
+    def hub_time_s(self) -> float | None:
+        """Continuous hub time of the latest frame, seconds (None before the first)."""
+        return None if self._last_raw is None else self._total_ticks * TICK_S
+
+    # --- conversion ------------------------------------------------------------------
+    def feed(self, decoded: DecodedFrame) -> RoundRanges | None:
+        """Take any decoded frame: ranges for a round, None for the others.
+
+        Raises:
+            RangeError: a round's anchor count differs from the configuration's.
+        """
+        frame = decoded.frame
+        if isinstance(frame, RangingRound):
+            return self.convert(frame, decoded.reboot)
+        self.note_hub_time(frame.hub_time, decoded.reboot and isinstance(frame, Hello))
+        return None
+
+    def convert(self, round: RangingRound, reboot: bool = False) -> RoundRanges:
+        """Pseudo-ranges of one round (see the module docstring for the method).
+
+        Raises:
+            RangeError: the round's anchor count differs from the configuration's.
+        """
+        m = len(self._rx_delay)
+        if round.n_anchors != m:
+            raise RangeError(
+                f"round seq {round.seq} has {round.n_anchors} anchors, "
+                f"the configuration has {m}"
+            )
+        counts = self._counts
+        counts["rounds"] += 1
+        hub_raw = round.hub_time
+        hub_s = self.note_hub_time(hub_raw, reboot)
+        hub_total = self._total_ticks
+        rx_delay = self._rx_delay
+        agent_cfg = self._agent
+        max_ticks = self._max_ticks
+        nan = math.nan
+
+        ids: list[int] = []
+        groups: list[str | None] = []
+        rows: list[list[float]] = []
+        quals: list[tuple[int, ...]] = []
+        unknown: list[int] = []
+        # clock group -> (reference C, reference rx) and its pairs for the tracker
+        refs: dict[str, tuple[int, int]] = {}
+        pairs: dict[str, dict[tuple[int, int], tuple[int, int]]] = {}
+        pending: list[tuple[int, str, int, list[int | None]]] = []  # group members
+
+        for blk in round.agents:
+            aid = blk.agent_id
+            cfg = agent_cfg.get(aid)
+            if cfg is None:
+                unknown.append(aid)
+                continue
+            group, tx_delay = cfg
+            q = blk.qualities
+            ids.append(aid)
+            groups.append(group)
+            quals.append(q)
+            row_idx = len(rows)
+            rows.append([nan] * m)
+            if not blk.flags & FLAG_TX_VALID:
+                counts["tx_invalid"] += 1
+                continue
+            tx = blk.tx_time
+            rx_times = blk.rx_times
+            row = rows[row_idx]
+            if group is None:
+                for i in range(m):
+                    if q[i]:
+                        r = wrap40_signed(rx_times[i] - tx) - rx_delay[i] - tx_delay
+                        if -max_ticks < r < max_ticks:
+                            row[i] = r * M_PER_TICK
+                        else:
+                            counts["implausible"] += 1
+                    else:
+                        counts["missing"] += 1
+                continue
+            raw: list[int | None] = [None] * m
+            gp = pairs.setdefault(group, {})
+            first_rx: int | None = None
+            for i in range(m):
+                if q[i]:
+                    rx = rx_times[i]
+                    d = (rx - tx) % WRAP40
+                    raw[i] = d
+                    gp[(aid, i)] = (hub_total + wrap40_signed(rx - hub_raw), d)
+                    if first_rx is None:
+                        first_rx = rx
+                else:
+                    counts["missing"] += 1
+            if first_rx is None:
+                continue
+            if group not in refs:
+                # the group's one coarse reference: the median D of its reference blink
+                ds = [v for v in raw if v is not None]
+                piv = ds[0]
+                diffs = sorted(wrap40_signed(v - piv) for v in ds)
+                refs[group] = ((piv + diffs[(len(diffs) - 1) // 2]) % WRAP40, first_rx)
+            pending.append((row_idx, group, first_rx, raw))
+
+        for group, gp in pairs.items():
+            clock = self._clocks[group]
+            before = (clock.rejects, clock.relocks)
+            clock.update(gp)
+            if clock.rejects > before[0]:
+                counts["clock_rejects"] += 1
+            if clock.relocks > before[1]:
+                counts["clock_relocks"] += 1
+
+        for row_idx, group, first_rx, raw in pending:
+            c_ref, rx_ref = refs[group]
+            tx_delay = agent_cfg[ids[row_idx]][1]
+            # refer the blink to the reference blink's instant with the tracked rate
+            drift = self._clocks[group].rate * wrap40_signed(first_rx - rx_ref)
+            row = rows[row_idx]
+            for i in range(m):
+                dr = raw[i]
+                if dr is not None:
+                    r = wrap40_signed(dr - c_ref) - drift - rx_delay[i] - tx_delay
+                    if -max_ticks < r < max_ticks:
+                        row[i] = r * M_PER_TICK
+                    else:
+                        counts["implausible"] += 1
+
+        if unknown:
+            counts["unknown_agents"] += len(unknown)
+            for aid in unknown:
+                if aid not in self._warned_unknown:
+                    self._warned_unknown.add(aid)
+                    _log.warning("round seq %d: agent %d is not in the configuration; "
+                                 "its blocks are dropped", round.seq, aid)
+        ranges = np.array(rows, dtype=np.float64).reshape(len(rows), m)
+        quality = np.array(quals, dtype=np.uint8).reshape(len(quals), m)
+        ranges.flags.writeable = False
+        quality.flags.writeable = False
+        return RoundRanges(
+            seq=round.seq,
+            hub_time_s=hub_s,
+            agent_ids=tuple(ids),
+            ranges_m=ranges,
+            quality=quality,
+            groups=tuple(groups),
+            clocks={g: c.estimate() for g, c in self._clocks.items()},
+            unknown_agents=tuple(unknown),
+            reboot=reboot,
+        )
+
+    def counters(self) -> dict[str, int]:
+        """A copy of the counters, keys as in :data:`RANGE_COUNTER_KEYS`."""
+        return dict(self._counts)
+
+    def clock(self, group: str) -> ClockEstimate:
+        """Current rate estimate of one clock group.
+
+        Raises:
+            KeyError: no such group in the configuration.
+        """
+        return self._clocks[group].estimate()
+
+
+__all__ = [
+    "ANCHOR_CLOCK",
+    "RANGE_COUNTER_KEYS",
+    "AgentClock",
+    "ClockEstimate",
+    "ClockTrackerConfig",
+    "GroupClock",
+    "RangeConfig",
+    "RangeConverter",
+    "RoundRanges",
+    "wrap40_signed",
+]
