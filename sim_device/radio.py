@@ -1,0 +1,163 @@
+"""Radio model: what the anchors timestamp when an agent blinks.
+
+For agent j blinking at true instant t (simulation ticks) the anchors' continuous
+arrival time at anchor i is
+
+    rx_ij = t + d_ij / (c·T) + rx_delay_i + tx_delay_j + nlos_ij / (c·T) + e_ij
+
+(hub clock, ticks; T the tick) and the wire carries it rounded to an integer tick.
+
+Noise budget. One tick is c·T ≈ 4.69 mm of range, so rounding alone adds a uniform
+error of variance q²/12 (std ≈ 1.35 mm), comparable to the paper's σ = 3.16 mm. The
+sub-tick phase of ``rx`` is effectively random (Gaussian noise of more than half a
+tick plus an agent clock's arbitrary phase), which makes the rounding error uniform
+and independent of the Gaussian part. With ``compensate_quantisation`` (default) the
+Gaussian part is drawn with σ_g = sqrt(σ² − q²/12), so the **total** error of the
+ranges the gateway computes has standard deviation σ, the body's ``range_sigma_m``
+(or the override). Without it, or when σ < q/√12, the total is
+sqrt(σ_g² + q²/12): :meth:`RadioConfig.effective_sigma_m` reports it and the truth
+file carries it. The agent's tx timestamp itself is exact (it transmits on an
+integer tick of its own clock); optional tx jitter adds a common error to all of an
+agent's ranges in one round.
+
+Multipath/NLOS: with probability ``nlos_prob`` per reception a positive bias
+uniform in ``nlos_bias_m`` is added and the quality byte is low (``nlos_quality``).
+Missed receptions (probability ``miss_prob``): quality 0 and rx_time 0.
+Line-of-sight receptions have quality in ``los_quality``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from drivers.protocol import M_PER_TICK
+from sim_device.clocks import TICKS_PER_S
+from sim_device.errors import ConfigError
+
+FloatArray = NDArray[np.float64]
+
+#: Variance of the rounding of a uniformly distributed phase to integer ticks, m².
+QUANTISATION_VAR_M2 = M_PER_TICK**2 / 12.0
+
+
+def _check_prob(name: str, p: float) -> None:
+    if not (math.isfinite(p) and 0.0 <= p <= 1.0):
+        raise ConfigError(f"{name}: {p} must be a probability in 0..1")
+
+
+def _check_qrange(name: str, r: tuple[int, int], lo: int) -> None:
+    if not (lo <= r[0] <= r[1] <= 255):
+        raise ConfigError(f"{name}: {r} must be (low, high) with {lo} <= low <= high <= 255")
+
+
+@dataclass(frozen=True)
+class RadioConfig:
+    """Ranging errors and reception faults.
+
+    ``sigma_m``: total ranging standard deviation (m) for every range; None = the
+    body's (per agent). ``jitter_s``: std of a transmit-instant jitter unknown to the
+    receivers (s), 0 by default. See the module docstring for the rest.
+
+    Raises:
+        ConfigError: a value out of range, naming it.
+    """
+
+    sigma_m: float | None = None
+    compensate_quantisation: bool = True
+    nlos_prob: float = 0.0
+    nlos_bias_m: tuple[float, float] = (0.05, 0.50)
+    nlos_quality: tuple[int, int] = (5, 60)
+    los_quality: tuple[int, int] = (200, 255)
+    miss_prob: float = 0.0
+    jitter_s: float = 0.0
+
+    def __post_init__(self) -> None:
+        if self.sigma_m is not None and not (math.isfinite(self.sigma_m) and self.sigma_m >= 0):
+            raise ConfigError(f"sigma_m: {self.sigma_m} must be a non-negative number (m)")
+        _check_prob("nlos_prob", self.nlos_prob)
+        _check_prob("miss_prob", self.miss_prob)
+        lo, hi = self.nlos_bias_m
+        if not (math.isfinite(lo) and math.isfinite(hi) and 0.0 <= lo <= hi):
+            raise ConfigError(f"nlos_bias_m: {self.nlos_bias_m} must be 0 <= low <= high (m)")
+        _check_qrange("nlos_quality", self.nlos_quality, 1)
+        _check_qrange("los_quality", self.los_quality, 1)
+        if not (math.isfinite(self.jitter_s) and self.jitter_s >= 0):
+            raise ConfigError(f"jitter_s: {self.jitter_s} must be a non-negative time (s)")
+
+    def total_sigma_m(self, body_sigma_m: FloatArray) -> FloatArray:
+        """The requested total σ per measurement (m): the override or the body's."""
+        if self.sigma_m is None:
+            return np.asarray(body_sigma_m, dtype=np.float64)
+        return np.full_like(np.asarray(body_sigma_m, dtype=np.float64), self.sigma_m)
+
+    def gaussian_sigma_m(self, body_sigma_m: FloatArray) -> FloatArray:
+        """σ of the Gaussian part drawn before rounding (m), per measurement."""
+        total = self.total_sigma_m(body_sigma_m)
+        if not self.compensate_quantisation:
+            return total
+        return np.sqrt(np.maximum(total**2 - QUANTISATION_VAR_M2, 0.0))
+
+    def effective_sigma_m(self, body_sigma_m: FloatArray) -> FloatArray:
+        """Standard deviation of the total range error incl. rounding (m), per measurement.
+
+        Excludes tx jitter, which is common to an agent's ranges (reported separately
+        as ``jitter_s``), and NLOS biases.
+        """
+        g = self.gaussian_sigma_m(body_sigma_m)
+        return np.sqrt(g**2 + QUANTISATION_VAR_M2)
+
+
+@dataclass(frozen=True)
+class Reception:
+    """One blink as heard by every anchor.
+
+    ``rx_excess_ticks``: arrival minus transmit instant in the hub clock (ticks,
+    continuous, incl. delays, bias and noise), shape (n_anchors,); ``quality``: uint8;
+    ``nlos`` / ``missed``: boolean masks.
+    """
+
+    rx_excess_ticks: FloatArray
+    quality: NDArray[np.uint8]
+    nlos: NDArray[np.bool_]
+    missed: NDArray[np.bool_]
+
+
+class Radio:
+    """Draws receptions for a body's anchors with one random generator."""
+
+    def __init__(self, config: RadioConfig, rx_delay_ticks: FloatArray,
+                 rng: np.random.Generator) -> None:
+        self.config = config
+        self.rx_delay_ticks = np.asarray(rx_delay_ticks, dtype=np.float64)
+        self.rng = rng
+
+    def receive(self, distances_m: FloatArray, tx_delay_ticks: float,
+                gaussian_sigma_m: FloatArray) -> Reception:
+        """Receptions of one blink at distances ``distances_m`` (n_anchors,), m."""
+        cfg = self.config
+        rng = self.rng
+        n = distances_m.shape[0]
+        excess = (distances_m / M_PER_TICK + self.rx_delay_ticks + tx_delay_ticks
+                  + rng.standard_normal(n) * (gaussian_sigma_m / M_PER_TICK))
+        if cfg.jitter_s > 0.0:
+            # Jitter moves the transmit instant: one draw shared by every anchor.
+            excess = excess - rng.standard_normal() * cfg.jitter_s * TICKS_PER_S
+        nlos: NDArray[np.bool_] = np.zeros(n, dtype=bool)
+        missed: NDArray[np.bool_] = np.zeros(n, dtype=bool)
+        if cfg.nlos_prob > 0:
+            nlos = np.asarray(rng.random(n) < cfg.nlos_prob)
+        if cfg.miss_prob > 0:
+            missed = np.asarray(rng.random(n) < cfg.miss_prob)
+        q = np.asarray(rng.integers(cfg.los_quality[0], cfg.los_quality[1] + 1, size=n))
+        if nlos.any():
+            bias = rng.uniform(cfg.nlos_bias_m[0], cfg.nlos_bias_m[1], size=n)
+            excess = excess + np.where(nlos, bias / M_PER_TICK, 0.0)
+            low = rng.integers(cfg.nlos_quality[0], cfg.nlos_quality[1] + 1, size=n)
+            q = np.where(nlos, low, q)
+        quality = np.where(missed, 0, q).astype(np.uint8)
+        return Reception(rx_excess_ticks=excess, quality=quality, nlos=nlos & ~missed,
+                         missed=missed)
