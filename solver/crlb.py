@@ -38,9 +38,11 @@ BoolArray = NDArray[np.bool_]
 
 #: Relative eigenvalue threshold below which a direction of F counts as unobservable.
 REL_EIG_TOL = 1e-12
-#: A null direction moving an agent by more than this fraction of the chain's total
-#: length per radian makes that agent unobservable.
-REL_POS_TOL = 1e-6
+#: A null direction moving an agent by more than this fraction of its chain's total
+#: length per radian makes that agent unobservable. Physically unobservable directions
+#: (missing ranges) move an agent by O(its chain length) per radian; the parametrisation's
+#: null direction near a pole only by l·sin φ, so 1e-3 separates them with a wide margin.
+REL_POS_TOL = 1e-3
 
 
 @dataclass(frozen=True)

@@ -47,7 +47,12 @@ from solver.api import Angles, Measurements, SolveResult
 from solver.body import Body
 from solver.crlb import information_bound
 from solver.errors import SolverError
-from solver.offsets import group_offsets, measurement_weights, offsets_per_measurement
+from solver.offsets import (
+    group_offsets,
+    measurement_weights,
+    offsets_per_measurement,
+    project_out_offsets,
+)
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
@@ -167,6 +172,34 @@ def paper_iteration(
         z=z.reshape(-1),
         singular=singular,
     )
+
+
+def iteration_rate(body: Body, angles: Angles, weights: FloatArray | None = None) -> float:
+    """Spectral radius of the paper iteration's linearisation at a noise-free fixed point.
+
+    At the true pose of noise-free data z = 0, and the iteration map ω ↦ ω + δ(ω) has
+    Jacobian ``I − (ΓᵀWΓ)⁻¹ΓᵀW P J`` (Γ block-diagonal, J the full chain Jacobian, P the
+    offset projection). Its spectral radius ρ is the asymptotic linear convergence
+    factor: ρ = 0 in the synchronous case (the block-lower-triangular error map is
+    nilpotent), close to 1 in the offset cases, and ρ > 1 means the true pose repels
+    the iteration (it cannot converge there from any nearby start). ``weights`` are
+    1/σ² (n_agents, n_anchors), default from the body; inf when a block is singular.
+    """
+    az = np.asarray(angles.azimuth, dtype=np.float64)
+    po = np.asarray(angles.polar, dtype=np.float64)
+    w_mat = 1.0 / body.sigma_matrix**2 if weights is None else np.asarray(weights, float)
+    jac = kinematics.range_jacobian(body, az, po)
+    n, m = body.n_agents, body.n_anchors
+    block = np.zeros_like(jac)
+    for j in range(n):
+        block[j * m : (j + 1) * m, 2 * j : 2 * j + 2] = jac[j * m : (j + 1) * m, 2 * j : 2 * j + 2]
+    w = w_mat.reshape(-1)
+    pj = project_out_offsets(body.group_index, body.n_groups, jac, w_mat)
+    try:
+        step = np.linalg.solve(block.T @ (w[:, None] * block), block.T @ (w[:, None] * pj))
+    except np.linalg.LinAlgError:
+        return float("inf")
+    return float(np.max(np.abs(np.linalg.eigvals(np.eye(2 * n) - step))))
 
 
 def summarize_fit(
