@@ -1,0 +1,211 @@
+"""Many frames in one compiled call: offline replay, simulation studies, benchmarks.
+
+:func:`solve_batch` runs the production solver's per-frame kernel over every frame in a
+compiled loop (one workspace for the whole batch). Each frame starts from its own row of
+``initial`` (warm), from a global search (``initial=None``), or — ``tracking=True`` — from
+the previous frame's estimate, the way the daemon runs live.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from solver.api import Angles
+from solver.body import Body
+from solver.production import STATUS_NAMES, ProductionSolver
+
+FloatArray = NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class BatchResult:
+    """Per-frame results as arrays (frame index first).
+
+    Attributes:
+        azimuth, polar: (n_frames, n_agents), rad; azimuth in (-π, π], polar in [0, π].
+        positions_m: (n_frames, n_agents, 3), m.
+        offsets_m: (n_frames, n_groups), m, columns in ``groups`` order (NaN: no data).
+        groups: clock-group names of the offset columns.
+        iterations: (n_frames,) LM iterations (max over components, initialiser included).
+        converged: (n_frames,) bool.
+        residual_rms_m: (n_frames,) weighted residual RMS, m (NaN without data).
+        chi2_per_dof: (n_frames,) (NaN without degrees of freedom).
+        valid: (n_frames, n_agents) bool.
+        status: (n_frames,) status codes; ``STATUS_NAMES[code]`` is the string.
+    """
+
+    azimuth: FloatArray
+    polar: FloatArray
+    positions_m: FloatArray
+    offsets_m: FloatArray
+    groups: tuple[str, ...]
+    iterations: NDArray[np.int64]
+    converged: NDArray[np.bool_]
+    residual_rms_m: FloatArray
+    chi2_per_dof: FloatArray
+    valid: NDArray[np.bool_]
+    status: NDArray[np.int64]
+
+    def angles(self, frame: int) -> Angles:
+        """The estimate of one frame as :class:`Angles`."""
+        return Angles(azimuth=self.azimuth[frame].copy(), polar=self.polar[frame].copy())
+
+    def status_name(self, frame: int) -> str:
+        """The status string of one frame."""
+        return STATUS_NAMES[int(self.status[frame])]
+
+
+_batch_kernel: Any = None
+
+
+def _kernel() -> Any:
+    global _batch_kernel
+    if _batch_kernel is None:
+        from numba import njit
+
+        from solver import _kernels as k
+
+        @njit(cache=True, nogil=True, fastmath=False, error_model="numpy")
+        def run(anchors: Any, lengths: Any, base: Any, parent: Any, group: Any, comp_ptr: Any,
+                comp_agents: Any, comp_gptr: Any, comp_groups: Any, loc: Any, anc_ptr: Any,
+                anc_idx: Any, dirs: Any, chi2_thr: Any, ranges: Any, sigma: Any,
+                quality: Any, use_quality: bool, quality_power: float, U0: Any,
+                cold: Any, tracking: bool, max_iter: int, tol: float, robust: int,
+                huber_k: float, rank_rtol: float, beam: int, n_seeds: int, nms_cos: float,
+                init_iter: int, reinit: bool, az: Any, po: Any, pos: Any, off: Any,
+                valid: Any, summ: Any) -> None:
+            nf = ranges.shape[0]
+            na = lengths.shape[0]
+            nc = comp_ptr.shape[0] - 1
+            ws = k.workspace_for(anchors, lengths, group, comp_ptr, anc_ptr)
+            U = np.empty((na, 3))
+            cov = np.zeros((na, 3, 3))
+            cstats = np.zeros((nc, k.N_CS))
+            for f in range(nf):
+                if not tracking or f == 0:
+                    for a in range(na):
+                        for x in range(3):
+                            U[a, x] = U0[f, a, x]
+                    c0 = cold[f]
+                else:
+                    c0 = False  # U holds the previous frame's estimate
+                qf = quality[f] if use_quality else quality[0]
+                sf = sigma[f] if sigma.shape[0] == nf else sigma[0]
+                k.solve_frame_ws(anchors, lengths, base, parent, group, comp_ptr, comp_agents,
+                                 comp_gptr, comp_groups, loc, anc_ptr, anc_idx, dirs, chi2_thr,
+                                 ranges[f], sf, qf, use_quality, quality_power, U, c0,
+                                 max_iter, tol, robust, huber_k, rank_rtol, beam, n_seeds,
+                                 nms_cos, init_iter, reinit, False, ws, az[f], po[f], pos[f],
+                                 cov, valid[f], off[f], cstats, summ[f])
+
+        _batch_kernel = run
+    return _batch_kernel
+
+
+def solve_batch(
+    body: Body,
+    ranges: FloatArray,
+    initial: Angles | None = None,
+    *,
+    tracking: bool = False,
+    sigma_m: FloatArray | None = None,
+    quality: NDArray[np.uint8] | None = None,
+    max_iterations: int = 20,
+    **options: Any,
+) -> BatchResult:
+    """Solve every frame of ``ranges`` (n_frames, n_agents, n_anchors), metres, NaN missing.
+
+    Args:
+        body: the body model.
+        ranges: pseudo-ranges per frame, agents in body order.
+        initial: warm starts, ``Angles`` with (n_frames, n_agents) arrays (or (n_agents,)
+            arrays, used for every frame); None: global search per frame (or for the first
+            frame only with ``tracking``). Non-finite rows are cold-started.
+        tracking: start each frame from the previous frame's estimate (live replay).
+        sigma_m: per-measurement σ, (n_agents, n_anchors) or per frame; default the body's.
+        quality: quality bytes per frame (n_frames, n_agents, n_anchors); 0 = missing.
+        max_iterations: LM iteration cap per frame.
+        **options: further :class:`~solver.production.ProductionSolver` options
+            (``robust``, ``step_tol_rad``, ``chi2_lost``, ``init_directions``, …).
+
+    Raises:
+        ValueError: shapes that do not match the body, or bad options.
+    """
+    solver = ProductionSolver(body, max_iterations=max_iterations, **options)
+    k = solver._kernels()
+    na, nr = body.n_agents, body.n_anchors
+    r = np.ascontiguousarray(ranges, dtype=np.float64)
+    if r.ndim != 3 or r.shape[1:] != (na, nr):
+        raise ValueError(f"ranges: shape {r.shape}, expected (n_frames, {na}, {nr})")
+    nf = r.shape[0]
+    U0 = np.zeros((nf, na, 3))
+    cold = np.ones(nf, dtype=np.bool_)
+    if initial is not None:
+        az = np.asarray(initial.azimuth, dtype=np.float64)
+        po = np.asarray(initial.polar, dtype=np.float64)
+        if az.shape == (na,):
+            az = np.broadcast_to(az, (nf, na))
+        if po.shape == (na,):
+            po = np.broadcast_to(po, (nf, na))
+        if az.shape != (nf, na) or po.shape != (nf, na):
+            raise ValueError(f"initial: shapes {az.shape}/{po.shape}, expected ({nf}, {na})")
+        sp = np.sin(po)
+        U0[..., 0] = np.cos(az) * sp
+        U0[..., 1] = np.sin(az) * sp
+        U0[..., 2] = np.cos(po)
+        cold = ~np.all(np.isfinite(U0), axis=(1, 2))
+        U0[cold] = 0.0
+    if sigma_m is None:
+        sig = solver._sigma[None]
+    else:
+        sig = np.ascontiguousarray(sigma_m, dtype=np.float64)
+        if sig.shape == (na, nr):
+            sig = sig[None]
+        if sig.shape not in ((1, na, nr), (nf, na, nr)):
+            raise ValueError(f"sigma_m: shape {sig.shape}, expected ({na}, {nr}) or "
+                             f"({nf}, {na}, {nr})")
+    use_q = quality is not None
+    if quality is None:
+        q = np.zeros((1, 1, 1), dtype=np.uint8)
+        qpow = 0.0
+    else:
+        q = np.ascontiguousarray(quality, dtype=np.uint8)
+        if q.shape != (nf, na, nr):
+            raise ValueError(f"quality: shape {q.shape}, expected ({nf}, {na}, {nr})")
+        qpow = solver.quality_power if solver.robust == "quality" else 0.0
+    ng = max(body.n_groups, 1)
+    out_az = np.empty((nf, na))
+    out_po = np.empty((nf, na))
+    out_pos = np.empty((nf, na, 3))
+    out_off = np.full((nf, ng), np.nan)
+    out_valid = np.empty((nf, na), dtype=np.bool_)
+    summ = np.zeros((nf, 7))
+    _kernel()(*solver._args, solver._dirs, solver._chi2, r, sig, q, use_q, qpow, U0, cold,
+              tracking, max_iterations, solver.step_tol_rad, solver._robust_code,
+              solver.huber_k, solver.rank_rtol, solver.init_beam, solver.init_seeds,
+              solver._nms_cos, solver.init_iterations, solver.reinitialise, out_az, out_po,
+              out_pos, out_off, out_valid, summ)
+    _ = k
+    cost = summ[:, 2]
+    dof = summ[:, 3]
+    sumw = summ[:, 4]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        rms = np.where(sumw > 0, np.sqrt(cost / np.where(sumw > 0, sumw, 1.0)), np.nan)
+        chi2 = np.where(dof > 0, cost / np.where(dof > 0, dof, 1.0), np.nan)
+    return BatchResult(
+        azimuth=out_az,
+        polar=out_po,
+        positions_m=out_pos,
+        offsets_m=out_off[:, : body.n_groups],
+        groups=body.groups,
+        iterations=summ[:, 0].astype(np.int64),
+        converged=summ[:, 1] > 0,
+        residual_rms_m=rms,
+        chi2_per_dof=chi2,
+        valid=out_valid,
+        status=summ[:, 5].astype(np.int64),
+    )

@@ -1,0 +1,431 @@
+"""The production solver: Gauss-Newton/Levenberg–Marquardt with offsets eliminated exactly.
+
+:class:`ProductionSolver` implements :class:`solver.api.Solver`. Per frame it
+
+* weights every range by 1/σ² (0 for missing: NaN/inf ranges, quality 0, bad σ),
+* parametrises each limb by a unit direction updated on the sphere (tangent step, then
+  the exponential map) — no singularity at the poles; azimuth/polar only at the output,
+* eliminates the clock offsets by weighted variable projection (per-group weighted
+  means of residual and Jacobian rows), which is exact, not an alternation,
+* takes Levenberg–Marquardt steps on the full kinematic-chain Jacobian, so the elbow's
+  angles see the wrist's ranges and poor starts cannot diverge,
+* checks observability (rank of the projected normal matrix), reports the position
+  covariance K (JᵀΣ⁻¹PJ)⁻¹ Kᵀ, and
+* runs a global initialiser on cold starts and whenever the warm-started fit fails the
+  χ² residual test (status "reinitialised"/"lost").
+
+All the per-frame arithmetic is one compiled numba call (:mod:`solver._kernels`);
+nothing is compiled at import. :func:`warmup` compiles (or loads the on-disk cache of)
+every kernel. The method is described in ``docs/solver.md``.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from solver.api import Angles, Measurements, SolveResult
+from solver.body import Body
+from solver.init import fibonacci_sphere, grid_spacing_rad, lost_threshold_table
+
+FloatArray = NDArray[np.float64]
+IntArray = NDArray[np.int64]
+
+#: Status strings by kernel status code (solver._kernels.ST_*).
+STATUS_NAMES = ("ok", "max_iterations", "reinitialised", "lost", "unobservable", "no_data",
+                "deadline")
+ROBUST_MODES = (None, "huber", "quality")
+
+
+@dataclass(frozen=True)
+class PackedBody:
+    """A body flattened into the arrays the compiled kernels take.
+
+    ``components``: agents linked by the kinematic chain or a shared clock group; they
+    share no parameter or offset and are solved independently. ``comp_agents`` lists the
+    agents component by component, parents first; ``loc[a]`` is the local index of agent
+    a in its component; ``anc_idx[anc_ptr[a]:anc_ptr[a+1]]`` are a's chain (ancestors and
+    a itself, root first).
+    """
+
+    anchors: FloatArray
+    lengths: FloatArray
+    base: FloatArray
+    parent: IntArray
+    group: IntArray
+    comp_ptr: IntArray
+    comp_agents: IntArray
+    comp_gptr: IntArray
+    comp_groups: IntArray
+    loc: IntArray
+    anc_ptr: IntArray
+    anc_idx: IntArray
+    n_agents: int
+    n_anchors: int
+    n_groups: int
+    max_comp_agents: int
+    max_depth: int
+
+    def args(self) -> tuple[Any, ...]:
+        """The leading kernel arguments, in kernel order."""
+        return (self.anchors, self.lengths, self.base, self.parent, self.group, self.comp_ptr,
+                self.comp_agents, self.comp_gptr, self.comp_groups, self.loc, self.anc_ptr,
+                self.anc_idx)
+
+
+def pack_body(body: Body) -> PackedBody:
+    """Flatten ``body`` for the kernels (components, chains, local indices)."""
+    na = body.n_agents
+    parent = np.ascontiguousarray(body.parent_index, dtype=np.int64)
+    group = np.ascontiguousarray(body.group_index, dtype=np.int64)
+    # union-find over chain links and shared clock groups
+    root = list(range(na))
+
+    def find(x: int) -> int:
+        while root[x] != x:
+            root[x] = root[root[x]]
+            x = root[x]
+        return x
+
+    first_of_group: dict[int, int] = {}
+    for a in range(na):
+        if parent[a] >= 0:
+            root[find(a)] = find(int(parent[a]))
+        g = int(group[a])
+        if g >= 0:
+            if g in first_of_group:
+                root[find(a)] = find(first_of_group[g])
+            else:
+                first_of_group[g] = a
+    comps: dict[int, list[int]] = {}
+    for a in range(na):
+        comps.setdefault(find(a), []).append(a)  # body order is parents first
+    ordered = sorted(comps.values(), key=lambda m: m[0])
+    comp_ptr = [0]
+    comp_agents: list[int] = []
+    comp_gptr = [0]
+    comp_groups: list[int] = []
+    loc = np.zeros(na, dtype=np.int64)
+    for members in ordered:
+        for k, a in enumerate(members):
+            loc[a] = k
+        comp_agents.extend(members)
+        comp_ptr.append(len(comp_agents))
+        gs: list[int] = []
+        for a in members:
+            g = int(group[a])
+            if g >= 0 and g not in gs:
+                gs.append(g)
+        comp_groups.extend(gs)
+        comp_gptr.append(len(comp_groups))
+    anc_ptr = [0]
+    anc_idx: list[int] = []
+    depth = 1
+    for a in range(na):
+        chain = []
+        k = a
+        while k >= 0:
+            chain.append(k)
+            k = int(parent[k])
+        chain.reverse()
+        depth = max(depth, len(chain))
+        anc_idx.extend(chain)
+        anc_ptr.append(len(anc_idx))
+    return PackedBody(
+        anchors=np.ascontiguousarray(body.anchor_positions, dtype=np.float64),
+        lengths=np.ascontiguousarray(body.lengths, dtype=np.float64),
+        base=np.ascontiguousarray(body.base_points, dtype=np.float64),
+        parent=parent,
+        group=group,
+        comp_ptr=np.array(comp_ptr, dtype=np.int64),
+        comp_agents=np.array(comp_agents, dtype=np.int64),
+        comp_gptr=np.array(comp_gptr, dtype=np.int64),
+        comp_groups=np.array(comp_groups, dtype=np.int64),
+        loc=loc,
+        anc_ptr=np.array(anc_ptr, dtype=np.int64),
+        anc_idx=np.array(anc_idx, dtype=np.int64),
+        n_agents=na,
+        n_anchors=body.n_anchors,
+        n_groups=body.n_groups,
+        max_comp_agents=max(len(m) for m in ordered),
+        max_depth=depth,
+    )
+
+
+class ProductionSolver:
+    """The default per-frame solver (see the module docstring and ``docs/solver.md``).
+
+    Args:
+        body: the body model (anchors, chain, clock groups, σ).
+        max_iterations: LM iteration cap per component and solve (default 20).
+        step_tol_rad: converged when no proposed step rotates a limb by more (rad).
+        robust: None (Gaussian ML), ``"huber"`` (Huber IRLS on standardised projected
+            residuals) or ``"quality"`` (σ inflated by (255/q)^quality_power).
+        huber_k: Huber threshold in standard deviations (1.345: 95 % efficiency).
+        quality_power: exponent of the quality down-weighting.
+        chi2_lost: tail probability p; a warm-started component whose cost/dof exceeds
+            the p-quantile of χ²(dof)/dof is searched globally again (default 0.999).
+        reinitialise: run that lost-track test at all.
+        rank_rtol: relative eigenvalue (pivot) threshold of the observability test.
+        covariance: compute the position covariance (a few µs on the full body).
+        init_directions: grid directions of the global initialiser (Fibonacci sphere).
+        init_beam: partial solutions kept per level of the initialiser.
+        init_seeds: complete candidates refined by LM.
+        init_iterations: LM iterations per refined candidate.
+        deadline_chunk: LM iterations per compiled call when a deadline is given.
+
+    Raises:
+        ValueError: an option out of range (named in the message).
+    """
+
+    name = "production"
+
+    def __init__(
+        self,
+        body: Body,
+        *,
+        max_iterations: int = 20,
+        step_tol_rad: float = 1e-6,
+        robust: str | None = None,
+        huber_k: float = 1.345,
+        quality_power: float = 1.0,
+        chi2_lost: float = 0.999,
+        reinitialise: bool = True,
+        rank_rtol: float = 1e-9,
+        covariance: bool = True,
+        init_directions: int = 128,
+        init_beam: int = 16,
+        init_seeds: int = 4,
+        init_iterations: int = 30,
+        deadline_chunk: int = 4,
+    ) -> None:
+        _check_int("max_iterations", max_iterations, 1)
+        _check_pos("step_tol_rad", step_tol_rad)
+        if robust not in ROBUST_MODES:
+            raise ValueError(f"robust: {robust!r} is not one of {ROBUST_MODES}")
+        _check_pos("huber_k", huber_k)
+        if not (math.isfinite(quality_power) and quality_power >= 0):
+            raise ValueError(f"quality_power: {quality_power} must be a number ≥ 0")
+        if not 0.0 < chi2_lost < 1.0:
+            raise ValueError(f"chi2_lost: {chi2_lost} must be a probability in (0, 1)")
+        if not 0.0 < rank_rtol < 1.0:
+            raise ValueError(f"rank_rtol: {rank_rtol} must be in (0, 1)")
+        _check_int("init_directions", init_directions, 8)
+        _check_int("init_beam", init_beam, 1)
+        _check_int("init_seeds", init_seeds, 1)
+        _check_int("init_iterations", init_iterations, 1)
+        _check_int("deadline_chunk", deadline_chunk, 1)
+        self.body = body
+        self.max_iterations = max_iterations
+        self.step_tol_rad = float(step_tol_rad)
+        self.robust = robust
+        self.huber_k = float(huber_k)
+        self.quality_power = float(quality_power)
+        self.chi2_lost = float(chi2_lost)
+        self.reinitialise = bool(reinitialise)
+        self.rank_rtol = float(rank_rtol)
+        self.covariance = bool(covariance)
+        self.init_directions = init_directions
+        self.init_beam = init_beam
+        self.init_seeds = min(init_seeds, init_beam)
+        self.init_iterations = init_iterations
+        self.deadline_chunk = deadline_chunk
+        pb = pack_body(body)
+        self._packed = pb
+        self._args = pb.args()
+        self._shape = (pb.n_agents, pb.n_anchors)
+        self._sigma = np.ascontiguousarray(body.sigma_matrix, dtype=np.float64)
+        self._no_quality = np.zeros((1, 1), dtype=np.uint8)
+        self._dirs = fibonacci_sphere(init_directions)
+        # Two grid cells: candidates closer than that are the same basin for the beam.
+        self._nms_cos = math.cos(1.5 * grid_spacing_rad(init_directions))
+        self._chi2 = lost_threshold_table(self.chi2_lost, pb.max_comp_agents * pb.n_anchors)
+        self._robust_code = 1 if robust == "huber" else 0
+        self._groups = body.groups
+        self._ng = max(pb.n_groups, 1)
+        self._nc = len(pb.comp_ptr) - 1
+        self._mmax = 2 * pb.max_comp_agents
+        self._kern: Any = None
+
+    # ------------------------------------------------------------------------------
+    def _kernels(self) -> Any:
+        if self._kern is None:
+            from solver import _kernels  # deferred: importing numba costs ~0.3 s
+
+            self._kern = _kernels
+        return self._kern
+
+    def _workspace(self) -> tuple[Any, ...]:
+        pb = self._packed
+        k = self._kernels()
+        return tuple(k.make_workspace(pb.n_agents, pb.n_anchors, pb.n_groups, self._mmax,
+                                      pb.max_depth))
+
+    def solve(
+        self,
+        measurements: Measurements,
+        initial: Angles | None = None,
+        *,
+        max_iterations: int | None = None,
+        deadline: float | None = None,
+    ) -> SolveResult:
+        """Estimate one frame (see :meth:`solver.api.Solver.solve`).
+
+        Never raises for bad data (missing/non-finite ranges, too few ranges, degenerate
+        geometry, non-finite start: cold start instead).
+
+        Raises:
+            ValueError: arrays of the wrong shape (a caller bug, not bad data).
+        """
+        k = self._kernels()
+        na = self._shape[0]
+        ranges = measurements.ranges_m
+        if ranges.shape != self._shape:
+            raise ValueError(f"ranges_m: shape {ranges.shape}, expected {self._shape} "
+                             "(n_agents, n_anchors) in body order")
+        if ranges.dtype != np.float64 or not ranges.flags.c_contiguous:
+            ranges = np.ascontiguousarray(ranges, dtype=np.float64)
+        sigma = self._sigma
+        if measurements.sigma_m is not None:
+            sigma = np.ascontiguousarray(measurements.sigma_m, dtype=np.float64)
+            if sigma.shape != self._shape:
+                raise ValueError(f"sigma_m: shape {sigma.shape}, expected {self._shape}")
+        quality = self._no_quality
+        use_quality = False
+        qpow = 0.0
+        if measurements.quality is not None:
+            quality = np.ascontiguousarray(measurements.quality, dtype=np.uint8)
+            if quality.shape != self._shape:
+                raise ValueError(f"quality: shape {quality.shape}, expected {self._shape}")
+            use_quality = True  # quality 0 = not received, always
+            qpow = self.quality_power if self.robust == "quality" else 0.0
+        U = np.empty((na, 3))
+        cold = True
+        if initial is not None:
+            az = initial.azimuth
+            po = initial.polar
+            if np.shape(az) != (na,) or np.shape(po) != (na,):
+                raise ValueError(f"initial: azimuth/polar shapes {np.shape(az)}/{np.shape(po)}, "
+                                 f"expected ({na},)")
+            cold = not k.angles_to_unit(np.asarray(az, dtype=np.float64),
+                                        np.asarray(po, dtype=np.float64), U)
+        mi = self.max_iterations if max_iterations is None else int(max_iterations)
+        if mi < 1:
+            raise ValueError(f"max_iterations: {max_iterations} must be ≥ 1")
+        out_az = np.empty(na)
+        out_po = np.empty(na)
+        out_pos = np.empty((na, 3))
+        out_cov = np.zeros((na, 3, 3))
+        out_valid = np.empty(na, dtype=np.bool_)
+        out_off = np.full(self._ng, np.nan)
+        cstats = np.zeros((self._nc, k.N_CS))
+        summary = np.empty(7)
+        if deadline is None:
+            k.solve_frame(*self._args, self._dirs, self._chi2, ranges, sigma, quality,
+                          use_quality, qpow, U, cold, mi, self.step_tol_rad, self._robust_code,
+                          self.huber_k, self.rank_rtol, self.init_beam, self.init_seeds,
+                          self._nms_cos, self.init_iterations, self.reinitialise,
+                          self.covariance, out_az, out_po, out_pos, out_cov, out_valid,
+                          out_off, cstats, summary)
+        else:
+            self._solve_deadline(k, self._workspace(), ranges, sigma, quality, use_quality,
+                                 qpow, U, cold, mi, deadline, out_az, out_po, out_pos,
+                                 out_cov, out_valid, out_off, cstats, summary)
+        return self._result(out_az, out_po, out_pos, out_cov, out_valid, out_off, summary)
+
+    def _solve_deadline(self, k: Any, ws: tuple[Any, ...], ranges: FloatArray,
+                        sigma: FloatArray, quality: NDArray[np.uint8], use_quality: bool,
+                        qpow: float, U: FloatArray, cold: bool, mi: int, deadline: float,
+                        out_az: FloatArray, out_po: FloatArray, out_pos: FloatArray,
+                        out_cov: FloatArray, out_valid: NDArray[np.bool_], out_off: FloatArray,
+                        cstats: FloatArray, summary: FloatArray) -> None:
+        """The same phases as ``solve_frame``, in compiled chunks with the clock checked
+        between them; components still iterating at the deadline get status "deadline"."""
+        args = self._args
+        k.compute_weights(ranges, sigma, quality, use_quality, qpow, ws[19])
+        lam = np.zeros((self._nc, 2))
+        active = np.ones(self._nc, dtype=np.bool_)
+        tol = self.step_tol_rad
+        rc = self._robust_code
+        if cold:
+            k.init_all(*args, ranges, ws, self._dirs, self.init_beam, self.init_seeds,
+                       self._nms_cos, self.init_iterations, tol, rc, self.huber_k, U, lam, cstats)
+        used = 0
+        hit = False
+        while used < mi:
+            if time.perf_counter() >= deadline:
+                hit = True
+                break
+            n = min(self.deadline_chunk, mi - used)
+            if k.iterate_all(*args, ranges, ws, n, tol, rc, self.huber_k, U, lam, active,
+                             cstats):
+                break
+            used += n
+        if hit:
+            for c in range(self._nc):
+                if active[c]:
+                    cstats[c, k.CS_STATUS] = k.ST_DEADLINE
+        elif self.reinitialise and not cold and time.perf_counter() < deadline:
+            k.reinit_all(*args, ranges, ws, self._dirs, self._chi2, self.init_beam,
+                         self.init_seeds, self._nms_cos, self.init_iterations, mi, tol, rc,
+                         self.huber_k, U, lam, cstats)
+        k.finalize_all(*args, ranges, ws, rc, self.huber_k, self.rank_rtol, self.covariance, U,
+                       out_az, out_po, out_pos, out_cov, out_valid, out_off, cstats, summary)
+
+    def _result(self, out_az: FloatArray, out_po: FloatArray, out_pos: FloatArray,
+                out_cov: FloatArray, out_valid: NDArray[np.bool_], out_off: FloatArray,
+                summary: FloatArray) -> SolveResult:
+        iters, conv, cost, dof, sumw, st, _nvalid = summary.tolist()
+        offs = out_off.tolist()
+        return SolveResult(
+            angles=Angles(azimuth=out_az, polar=out_po),
+            positions_m=out_pos,
+            offsets_m={g: offs[i] for i, g in enumerate(self._groups)},
+            iterations=int(iters),
+            converged=conv > 0.0,
+            residual_rms_m=math.sqrt(cost / sumw) if sumw > 0.0 else math.nan,
+            covariance_m2=out_cov,
+            valid=out_valid,
+            chi2_per_dof=cost / dof if dof > 0.0 else math.nan,
+            status=STATUS_NAMES[int(st)],
+        )
+
+
+def _check_int(name: str, v: object, lo: int) -> None:
+    if isinstance(v, bool) or not isinstance(v, int) or v < lo:
+        raise ValueError(f"{name}: {v!r} must be an integer ≥ {lo}")
+
+
+def _check_pos(name: str, v: float) -> None:
+    if not (isinstance(v, int | float) and math.isfinite(v) and v > 0):
+        raise ValueError(f"{name}: {v!r} must be a positive number")
+
+
+def warmup(body: Body, **options: Any) -> float:
+    """Compile (or load from the numba cache) every kernel the solver and batch use.
+
+    Solves a synthetic frame cold, warm, with a deadline and as a 2-frame batch.
+    Returns the seconds it took. Safe to call more than once.
+    """
+    from solver.batch import solve_batch
+    from solver.kinematics import distances, positions
+
+    t0 = time.perf_counter()
+    s = ProductionSolver(body, **options)
+    na = body.n_agents
+    az = np.linspace(-2.0, 2.0, na)
+    po = np.full(na, 1.2)
+    r = distances(body, positions(body, az, po))
+    r = r + np.where(body.group_index[:, None] >= 0, 0.01, 0.0)
+    m = Measurements(ranges_m=r)
+    res = s.solve(m, None)
+    s.solve(m, res.angles)
+    s.solve(m, res.angles, deadline=time.perf_counter() + 1.0)
+    s.solve(Measurements(ranges_m=r, quality=np.full(r.shape, 200, dtype=np.uint8)), res.angles)
+    solve_batch(body, np.stack([r, r]), None)
+    return time.perf_counter() - t0
