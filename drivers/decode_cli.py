@@ -200,6 +200,8 @@ def main(args: argparse.Namespace) -> int:
             if close is not None:
                 close()
     except FrameError as exc:
+        for df in decoder.drain():
+            emit(df)
         print(f"decode: invalid frame ({exc.reason}): {exc}", file=sys.stderr)
         status = 1
     except KeyboardInterrupt:

@@ -105,8 +105,9 @@ class StreamDecoder:
     Args:
         strict: raise the first :class:`~drivers.errors.FrameError` instead of counting
             and logging it. The error is counted first; the frames decoded before it in
-            the same chunk and the bytes after it are kept, so calling ``feed(b"")``
-            afterwards returns those frames and carries on where the error stopped.
+            the same chunk and the bytes after it are kept: ``feed(b"")`` afterwards
+            returns those frames and carries on where the error stopped, and
+            :meth:`drain` returns just those frames.
         on_error: called with every error and the dropped frame's bytes, before the
             logging / raising (e.g. to save bad frames for a bug report).
         logger: where errors are logged (DEBUG each, WARNING rate-limited).
@@ -159,6 +160,14 @@ class StreamDecoder:
                 self._carry = b"\x00".join([*parts[k + 1 :], tail])
                 raise
         self._extend(tail)
+        return out
+
+    def drain(self) -> list[DecodedFrame]:
+        """After a strict error: the frames decoded before it, without decoding further.
+
+        The bytes after the error stay queued for the next :meth:`feed`.
+        """
+        out, self._carry_frames = self._carry_frames, []
         return out
 
     def counters(self) -> dict[str, int]:

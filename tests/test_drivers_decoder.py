@@ -1,0 +1,285 @@
+"""StreamDecoder: framing, counters, seq gaps, reboots, strict mode; property tests."""
+
+from __future__ import annotations
+
+import itertools
+import logging
+import zlib
+
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from drivers import cobs
+from drivers.decoder import COUNTER_KEYS, StreamDecoder, decode_all
+from drivers.errors import CrcError, FrameError, OversizeError
+from drivers.protocol import (
+    MAX_ENCODED,
+    WRAP40,
+    AgentBlock,
+    Frame,
+    Hello,
+    HubStatus,
+    RangingRound,
+    UnknownFrame,
+    encode_frame,
+    encode_payload,
+    with_crc,
+)
+
+u40 = st.integers(0, WRAP40 - 1)
+
+
+@st.composite
+def rounds(draw: st.DrawFn, seq: int = 0) -> RangingRound:
+    n_an = draw(st.integers(1, 16))
+    ids = draw(st.lists(st.integers(0, 254), min_size=1, max_size=6, unique=True))
+    agents = tuple(
+        AgentBlock(
+            aid,
+            draw(st.integers(0, 255)),
+            draw(u40),
+            tuple(draw(st.lists(u40, min_size=n_an, max_size=n_an))),
+            tuple(draw(st.lists(st.integers(0, 255), min_size=n_an, max_size=n_an))),
+        )
+        for aid in ids
+    )
+    return RangingRound(seq, draw(u40), n_an, agents)
+
+
+@st.composite
+def frames(draw: st.DrawFn, seq: int = 0) -> Frame:
+    kind = draw(st.sampled_from(["round", "round", "status", "hello"]))
+    if kind == "round":
+        return draw(rounds(seq))
+    if kind == "status":
+        return HubStatus(seq, draw(u40), draw(st.integers(1, 16)), draw(st.integers(0, 0xFFFF)),
+                         draw(st.integers(0, 2**32 - 1)), draw(st.integers(-(2**15), 2**15 - 1)))
+    return Hello(seq, draw(u40), draw(st.integers(0, 2**32 - 1)), draw(st.integers(0, 0xFFFF)),
+                 draw(st.integers(1, 16)))
+
+
+@st.composite
+def frame_lists(draw: st.DrawFn, max_size: int = 8) -> list[Frame]:
+    """Consecutive seqs (from a random start, so the 16-bit wrap occurs)."""
+    n = draw(st.integers(1, max_size))
+    start = draw(st.integers(0, 65535))
+    return [draw(frames((start + k) % 65536)) for k in range(n)]
+
+
+def _status(seq: int, t: int = 1000) -> HubStatus:
+    return HubStatus(seq, t, 4, 15, 0, 2000)
+
+
+# --- properties -----------------------------------------------------------------------
+@given(frame_lists())
+@settings(max_examples=150, deadline=None)
+def test_encode_decode_round_trip(fs: list[Frame]) -> None:
+    wire = [encode_frame(f) for f in fs]
+    out, counts = decode_all(b"".join(wire), strict=True)
+    assert [d.frame for d in out] == fs
+    assert [d.raw for d in out] == wire
+    assert all(d.lost_before == 0 and not d.reboot for d in out)
+    assert counts["frames"] == len(fs) and counts["seq_gaps"] == 0
+
+
+@st.composite
+def noisy_streams(draw: st.DrawFn) -> bytes:
+    """Valid frames mixed with keep-alives, junk, oversize runs and damaged frames."""
+    parts: list[bytes] = []
+    for f in draw(frame_lists(6)):
+        parts.append(encode_frame(f))
+        extra = draw(st.sampled_from(["", "", "keepalive", "junk", "oversize", "damaged"]))
+        if extra == "keepalive":
+            parts.append(b"\x00" * draw(st.integers(1, 3)))
+        elif extra == "junk":
+            parts.append(draw(st.binary(max_size=40)))
+        elif extra == "oversize":
+            parts.append(b"\x5a" * draw(st.integers(MAX_ENCODED + 1, MAX_ENCODED + 300)) + b"\x00")
+        elif extra == "damaged":
+            w = bytearray(encode_frame(f))
+            w[draw(st.integers(0, len(w) - 2))] ^= draw(st.integers(1, 255))
+            parts.append(bytes(w))
+    return b"".join(parts)
+
+
+@given(noisy_streams(), st.lists(st.integers(0, 10_000), max_size=12), st.booleans())
+@settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+def test_any_split_decodes_the_same(stream: bytes, cuts: list[int], byte_wise: bool) -> None:
+    whole, counts = decode_all(stream)
+    dec = StreamDecoder()
+    got = []
+    if byte_wise and len(stream) < 3000:
+        for k in range(len(stream)):
+            got += dec.feed(stream[k : k + 1])
+    else:
+        points = sorted({0, len(stream), *(c % (len(stream) + 1) for c in cuts)})
+        for a, b in itertools.pairwise(points):
+            got += dec.feed(stream[a:b])
+            got += dec.feed(b"")  # empty chunks change nothing
+    assert got == whole
+    assert dec.counters() == counts
+    assert dec.buffered <= MAX_ENCODED
+
+
+def _crc_ok(raw: bytes) -> bool:
+    data = cobs.decode(raw[:-1])
+    return int.from_bytes(data[-4:], "little") == zlib.crc32(data[:-4])
+
+
+@given(frame_lists(10), st.lists(st.tuples(st.integers(0, 10**6), st.integers(0, 255)),
+                                 min_size=1, max_size=6))
+@settings(max_examples=200, deadline=None)
+def test_random_corruption_costs_only_what_it_touched(
+    fs: list[Frame], hits: list[tuple[int, int]]
+) -> None:
+    wire = [encode_frame(f) for f in fs]
+    stream = bytearray(b"".join(wire))
+    touched_pos = set()
+    for pos, value in hits:
+        p = pos % len(stream)
+        if stream[p] != value:
+            stream[p] = value
+            touched_pos.add(p)
+    out, counts = decode_all(bytes(stream))  # must not raise
+    assert all(_crc_ok(d.raw) for d in out)
+    originals = {w: f for w, f in zip(wire, fs, strict=True)}
+    assert all(originals.get(d.raw) == d.frame for d in out)  # nothing invented
+    # frame k is intact when neither its bytes nor the delimiter before it were touched
+    start = 0
+    intact = []
+    for w, f in zip(wire, fs, strict=True):
+        span = set(range(max(0, start - 1), start + len(w)))
+        if not span & touched_pos:
+            intact.append(f)
+        start += len(w)
+    got = [d.frame for d in out]
+    assert all(f in got for f in intact)
+    errors = sum(counts[k] for k in ("cobs_error", "crc_error", "bad_length", "bad_version",
+                                      "bad_field", "oversize"))
+    assert len(out) + counts["unknown_type"] + errors >= len(intact)
+    assert len(out) >= len(fs) - 2 * len(touched_pos)
+
+
+# --- counters and reasons ---------------------------------------------------------------
+def test_counter_keys_are_the_published_ones() -> None:
+    assert set(StreamDecoder().counters()) == set(COUNTER_KEYS)
+    assert set(COUNTER_KEYS) >= {
+        "bytes", "frames", "ranging_round", "hub_status", "hello", "unknown_type",
+        "cobs_error", "crc_error", "bad_length", "bad_version", "bad_field", "oversize",
+        "seq_gaps", "hub_reboots",
+    }
+
+
+def test_unknown_type_is_skipped_but_its_seq_counts() -> None:
+    stream = (encode_frame(_status(1)) + encode_frame(UnknownFrame(2, 5, 0x42, b"x"))
+              + encode_frame(_status(3)))
+    out, c = decode_all(stream)
+    assert [d.frame.seq for d in out] == [1, 3]
+    assert out[1].lost_before == 0
+    assert c["unknown_type"] == 1 and c["frames"] == 2 and c["seq_gaps"] == 0
+
+
+def test_seq_gap_wraps_at_16_bits() -> None:
+    out, c = decode_all(encode_frame(_status(65533)) + encode_frame(_status(2)))
+    assert out[1].lost_before == 4  # 65534, 65535, 0, 1
+    assert c["seq_gaps"] == 4
+
+
+def test_hello_that_does_not_follow_is_a_reboot_without_gap() -> None:
+    stream = (encode_frame(_status(500)) + encode_frame(Hello(0, 7, 1, 1, 4))
+              + encode_frame(_status(1)) + encode_frame(Hello(2, 9, 1, 1, 4)))
+    out, c = decode_all(stream)
+    assert [(d.lost_before, d.reboot) for d in out] == [(0, False), (0, True), (0, False),
+                                                         (0, False)]
+    assert c["hub_reboots"] == 1 and c["seq_gaps"] == 0
+
+
+def test_first_frame_has_no_gap_and_reset_seq_forgets() -> None:
+    dec = StreamDecoder()
+    assert dec.feed(encode_frame(_status(77)))[0].lost_before == 0
+    dec.reset_seq()
+    assert dec.feed(encode_frame(_status(10)))[0].lost_before == 0
+    assert dec.feed(encode_frame(_status(12)))[0].lost_before == 1
+
+
+def test_oversize_junk_is_never_buffered_whole() -> None:
+    dec = StreamDecoder()
+    junk = b"\x99" * 65536
+    for _ in range(160):  # 10 MiB without a delimiter
+        assert dec.feed(junk) == []
+        assert dec.buffered <= MAX_ENCODED
+    out = dec.feed(b"\x99\x00" + encode_frame(_status(1)))
+    assert [d.frame.seq for d in out] == [1]
+    c = dec.counters()
+    assert c["oversize"] == 1 and c["bytes"] == 160 * 65536 + 2 + len(encode_frame(_status(1)))
+    assert sum(c[k] for k in ("cobs_error", "crc_error", "bad_length")) == 0
+
+
+def test_run_of_exactly_max_encoded_is_not_oversize() -> None:
+    out, c = decode_all(b"\x01" * MAX_ENCODED + b"\x00")
+    assert out == [] and c["oversize"] == 0 and c["bad_length"] == 1  # 4096 + 1 zeros
+
+
+def test_resync_drops_the_partial_frame_uncounted() -> None:
+    dec = StreamDecoder()
+    w = encode_frame(_status(4))
+    dec.resync()
+    out = dec.feed(w[5:] + w)
+    assert [d.frame.seq for d in out] == [4]
+    c = dec.counters()
+    assert sum(c[k] for k in ("cobs_error", "crc_error", "bad_length", "oversize")) == 0
+
+
+# --- error handling chosen by the caller ------------------------------------------------
+def _bad_crc(seq: int) -> bytes:
+    p = with_crc(encode_payload(_status(seq)))
+    return cobs.encode(p[:-1] + bytes([p[-1] ^ 1])) + b"\x00"
+
+
+def test_strict_raises_and_loses_nothing_after_it() -> None:
+    dec = StreamDecoder(strict=True)
+    stream = encode_frame(_status(1)) + _bad_crc(2) + encode_frame(_status(3))
+    with pytest.raises(CrcError) as info:
+        dec.feed(stream[:-3])
+    assert info.value.reason == "crc_error"
+    rest = dec.feed(b"") + dec.feed(stream[-3:])
+    assert [d.frame.seq for d in rest] == [1, 3]
+    c = dec.counters()
+    assert c["crc_error"] == 1 and c["bytes"] == len(stream) and c["seq_gaps"] == 1
+
+
+def test_drain_returns_only_the_frames_before_a_strict_error() -> None:
+    dec = StreamDecoder(strict=True)
+    with pytest.raises(CrcError):
+        dec.feed(encode_frame(_status(1)) + _bad_crc(2) + encode_frame(_status(3)))
+    assert [d.frame.seq for d in dec.drain()] == [1]
+    assert dec.drain() == []
+    assert [d.frame.seq for d in dec.feed(b"")] == [3]
+
+
+def test_strict_raises_on_oversize() -> None:
+    dec = StreamDecoder(strict=True)
+    with pytest.raises(OversizeError):
+        dec.feed(b"\x11" * (MAX_ENCODED + 1))
+    assert [d.frame.seq for d in dec.feed(b"\x00" + encode_frame(_status(9)))] == [9]
+
+
+def test_error_handler_and_rate_limited_warnings(caplog: pytest.LogCaptureFixture) -> None:
+    seen: list[tuple[str, bytes]] = []
+    dec = StreamDecoder(on_error=lambda e, b: seen.append((e.reason, b)), log_interval_s=3600)
+    caplog.set_level(logging.DEBUG, logger="drivers.decoder")
+    out = dec.feed(encode_frame(_status(0)) + b"".join(_bad_crc(k) for k in range(1, 51))
+                   + encode_frame(_status(51)))
+    assert len(out) == 2 and out[1].lost_before == 50
+    assert len(seen) == 50 and all(r == "crc_error" and b for r, b in seen)
+    warnings = [r for r in caplog.records if r.levelno == logging.WARNING]
+    debugs = [r for r in caplog.records if r.levelno == logging.DEBUG]
+    assert len(warnings) == 1 and len(debugs) == 50
+
+
+def test_frame_error_is_a_driver_error_with_reason() -> None:
+    dec = StreamDecoder(strict=True)
+    with pytest.raises(FrameError) as info:
+        dec.feed(b"\x05AB\x00")
+    assert info.value.reason == "cobs_error"

@@ -1,0 +1,259 @@
+"""Range conversion: wraps, clock groups straddling a wrap, drift, delays, missing, time base."""
+
+from __future__ import annotations
+
+import itertools
+import math
+
+import numpy as np
+import pytest
+from drivers_helpers import HubModel, SimClock, paper_distances, random_distances
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from drivers.decoder import StreamDecoder
+from drivers.errors import RangeError
+from drivers.protocol import M_PER_TICK, TICK_S, WRAP40, AgentBlock, RangingRound, encode_frame
+from drivers.ranges import (
+    AgentClock,
+    ClockTrackerConfig,
+    RangeConfig,
+    RangeConverter,
+    RoundRanges,
+    wrap40_signed,
+)
+
+#: Timestamps are integer ticks: tx and rx rounding cost up to one tick of range.
+QUANT_M = 1.01 * M_PER_TICK
+
+
+def _offsets(rr: RoundRanges, d: np.ndarray) -> np.ndarray:
+    """Per-row mean of (range − true distance), m: the residual offset each row carries."""
+    return np.nanmean(rr.ranges_m - d, axis=1)
+
+
+def test_wrap40_signed() -> None:
+    assert wrap40_signed(5) == 5
+    assert wrap40_signed(WRAP40 - 3) == -3
+    assert wrap40_signed(-3) == -3
+    assert wrap40_signed(1 << 39) == -(1 << 39)
+    assert wrap40_signed((1 << 39) - 1) == (1 << 39) - 1
+
+
+def test_synchronised_agents_give_true_ranges_across_the_wrap_with_delays() -> None:
+    d = paper_distances()
+    hub = HubModel(d, [1, 2], [None, None], {}, rx_delay_ticks=[16400.5, 16410.0, 16395.0, 16420.0],
+                   tx_delay_ticks=[16450.0, 16440.0], tau0_ticks=WRAP40 - 2e6)
+    conv = RangeConverter(hub.config())
+    for _ in range(5):  # the wrap falls between the agents' blinks in round 0
+        rr = conv.convert(hub.round())
+        assert np.all(np.abs(rr.ranges_m - d) < QUANT_M)
+    assert rr.groups == (None, None) and rr.clocks == {}
+
+
+def test_delays_that_are_not_configured_show_up_as_an_error() -> None:
+    d = paper_distances()
+    hub = HubModel(d, [1, 2], [None, None], {}, tx_delay_ticks=[100.0, 0.0])
+    conv = RangeConverter(RangeConfig((0.0,) * 4, {1: AgentClock(), 2: AgentClock()}))
+    rr = conv.convert(hub.round())
+    np.testing.assert_allclose(rr.ranges_m[0] - d[0], 100 * M_PER_TICK, atol=QUANT_M)
+    assert np.all(np.abs(rr.ranges_m[1] - d[1]) < QUANT_M)
+
+
+def _straddling_hub(rate: float = 15e-6, spacing_s: float = 0.002, seed: int = 0) -> HubModel:
+    """Two agents of one group whose rx − tx fall on both sides of the 40-bit wrap."""
+    d = np.array([[0.30, 0.45, 0.60, 0.75], [0.55, 0.35, 0.80, 0.40], [0.5, 0.5, 0.5, 0.5]])
+    tau0 = 3.0e11
+    # choose the offset so that the first member's rx − tx is +1000 ticks in round 0;
+    # the drift over the 2 ms to the next blink moves the second one below 0
+    offset = -rate * tau0 - 1000.0 + d[0, 0] / M_PER_TICK
+    return HubModel(d, [10, 11, 12], ["arm", "arm", None], {"arm": SimClock(offset, rate)},
+                    blink_spacing_s=spacing_s, tau0_ticks=tau0, seed=seed)
+
+
+def test_group_straddling_a_wrap_shares_one_offset_once_the_rate_is_tracked() -> None:
+    hub = _straddling_hub()
+    conv = RangeConverter(hub.config())
+    first = hub.round()
+    d10 = [(b.rx_times[0] - b.tx_time) % WRAP40 for b in first.agents[:2]]
+    assert d10[0] < 5000 and d10[1] > WRAP40 - 5000  # really straddling
+    rr = conv.convert(first)
+    b = _offsets(rr, hub.distances_m)
+    # unlocked: 15 ppm × 2 ms of drift separates the members by ~9 m
+    assert abs((b[1] - b[0]) - (-15e-6 * 0.002 * 299_792_458)) < 0.05
+    assert not rr.clocks["arm"].locked
+    diffs = []
+    for _ in range(60):
+        rr = conv.convert(hub.round())
+        b = _offsets(rr, hub.distances_m)
+        diffs.append(b[1] - b[0])
+        assert abs(b[0]) < 2.0  # residual offset: metres, not 10^9 m
+        assert abs(b[2]) < QUANT_M  # the synchronised agent is unaffected
+    assert rr.clocks["arm"].locked
+    assert abs(rr.clocks["arm"].rate_ppm - 15.0) < 0.01
+    assert max(abs(x) for x in diffs[3:]) < 2 * QUANT_M  # per round: quantisation only
+    assert abs(float(np.mean(diffs[3:]))) < 0.001  # shared to the millimetre
+
+
+def test_lone_agent_in_its_own_group_absorbs_its_drift() -> None:
+    d = paper_distances()
+    hub = HubModel(d, [1, 2], ["elbow", "wrist"], {"elbow": SimClock(5e11, 12e-6),
+                                                   "wrist": SimClock(9e11, -18e-6)})
+    conv = RangeConverter(hub.config())
+    for _ in range(10):
+        rr = conv.convert(hub.round())
+        res = rr.ranges_m - d
+        for row in res:  # within a row the offset is common: differences are true
+            assert np.ptp(row) < 2 * QUANT_M
+        assert np.all(np.abs(res) < 1.0)
+    assert abs(conv.clock("elbow").rate_ppm - 12.0) < 0.01
+    assert abs(conv.clock("wrist").rate_ppm + 18.0) < 0.01
+
+
+@given(
+    rate=st.floats(-20e-6, 20e-6),
+    offset=st.floats(0, WRAP40 - 1),
+    tau0=st.floats(0, WRAP40 - 1),
+    spacing=st.floats(0.0005, 0.003),
+    seed=st.integers(0, 1000),
+)
+@settings(max_examples=40, deadline=None)
+def test_any_clock_gives_a_shared_bounded_offset(
+    rate: float, offset: float, tau0: float, spacing: float, seed: int
+) -> None:
+    d = random_distances(4, 6, seed)
+    hub = HubModel(d, [3, 4, 5, 6], ["g", "g", "g", None], {"g": SimClock(offset, rate)},
+                   blink_spacing_s=spacing, tau0_ticks=tau0, period_s=0.0125, seed=seed)
+    conv = RangeConverter(hub.config())
+    for _ in range(6):
+        rr = conv.convert(hub.round())
+    b = _offsets(rr, d)
+    assert np.all(np.abs(b[:3] - b[0]) < 2 * QUANT_M)
+    assert abs(b[0]) < 2.0
+    assert abs(b[3]) < QUANT_M
+    assert abs(rr.clocks["g"].rate_ppm - rate * 1e6) < 0.02
+
+
+def test_missing_and_invalid_tx_stay_missing() -> None:
+    d = random_distances(3, 4, 1)
+    hub = HubModel(d, [1, 2, 3], ["g", "g", None], {"g": SimClock(1e10, 5e-6)})
+    conv = RangeConverter(hub.config())
+    conv.convert(hub.round())
+    # the group's first member is tx-invalid: the reference comes from the next one
+    rr = conv.convert(hub.round(missing=[(1, 2), (2, 0)], tx_invalid=[0]))
+    assert np.all(np.isnan(rr.ranges_m[0]))
+    assert math.isnan(rr.ranges_m[1, 2]) and math.isnan(rr.ranges_m[2, 0])
+    assert int(rr.valid.sum()) == 12 - 4 - 2
+    assert rr.quality[1, 2] == 0 and rr.quality[0, 0] == 200  # quality as received
+    good = ~np.isnan(rr.ranges_m[2])
+    assert np.all(np.abs(rr.ranges_m[2][good] - d[2][good]) < QUANT_M)
+    c = conv.counters()
+    assert c["tx_invalid"] == 1 and c["missing"] == 2
+    with pytest.raises(ValueError):
+        rr.ranges_m[0, 0] = 1.0  # values are read-only
+
+
+def test_agent_whose_clock_jumps_costs_only_its_own_ranges() -> None:
+    d = random_distances(3, 4, 2)
+    hub = HubModel(d, [1, 2, 3], ["g", "g", "g"], {"g": SimClock(4e11, 8e-6)})
+    conv = RangeConverter(hub.config())
+    for _ in range(5):
+        conv.convert(hub.round())
+    r = hub.round()
+    a = r.agents[2]
+    broken = AgentBlock(a.agent_id, a.flags, (a.tx_time + 10**9) % WRAP40, a.rx_times,
+                        a.qualities)
+    rr = conv.convert(RangingRound(r.seq, r.hub_time, r.n_anchors, (*r.agents[:2], broken)))
+    assert np.all(np.isnan(rr.ranges_m[2]))
+    b = np.mean(rr.ranges_m[:2] - d[:2], axis=1)
+    assert abs(b[1] - b[0]) < 2 * QUANT_M
+    assert conv.counters()["implausible"] == 4
+    assert abs(conv.clock("g").rate_ppm - 8.0) < 0.01  # the tracker ignored the jump
+
+
+def test_tracker_relocks_when_the_rate_really_changes() -> None:
+    hub = _straddling_hub(rate=10e-6)
+    conv = RangeConverter(hub.config(), tracker=ClockTrackerConfig(relock_after=4))
+    for _ in range(10):
+        conv.convert(hub.round())
+    assert abs(conv.clock("arm").rate_ppm - 10.0) < 0.01
+    hub.clocks["arm"].rate = 16e-6  # a big temperature step, say
+    hub.clocks["arm"].offset_ticks -= 6e-6 * hub.tau(hub.n_round)  # clock is continuous
+    for _ in range(20):
+        conv.convert(hub.round())
+    assert abs(conv.clock("arm").rate_ppm - 16.0) < 0.05
+    assert conv.counters()["clock_relocks"] == 1
+
+
+def test_hub_time_is_continuous_across_the_wrap() -> None:
+    hub = HubModel(paper_distances(), [1, 2], [None, None], {}, tau0_ticks=WRAP40 - 0.05 / TICK_S,
+                   period_s=0.01)
+    conv = RangeConverter(hub.config())
+    times = [conv.convert(hub.round()).hub_time_s for _ in range(12)]
+    steps = np.diff(times)
+    np.testing.assert_allclose(steps, 0.01, atol=2 * TICK_S)
+    assert times[0] > 17.0  # the first frame's own hub time, then onwards past 17.2 s
+
+
+def test_hub_time_never_goes_backwards_across_a_reboot() -> None:
+    hub = HubModel(paper_distances(), [1, 2], ["elbow", "wrist"],
+                   {"elbow": SimClock(1e9, 3e-6), "wrist": SimClock(2e9, -3e-6)},
+                   tau0_ticks=5e11)
+    stream = encode_frame(hub.hello(0)) + b"".join(encode_frame(hub.round()) for _ in range(5))
+    hub.tau0_ticks = 1e6 - hub.n_round * hub.period_s / TICK_S  # hub restarted, clock ~0
+    stream += encode_frame(hub.hello(0)) + b"".join(encode_frame(hub.round()) for _ in range(5))
+    conv = RangeConverter(hub.config())
+    out = [(df, conv.feed(df)) for df in StreamDecoder().feed(stream)]
+    assert [df.reboot for df, _ in out].count(True) == 1
+    times = [rr.hub_time_s for _, rr in out if rr is not None]
+    assert len(times) == 10 and all(b > a for a, b in itertools.pairwise(times))
+    np.testing.assert_allclose(np.diff(times[5:]), 0.01, atol=2 * TICK_S)
+    assert conv.counters()["reboots"] == 1
+    # after the reboot the ranges are right again from the first round on: rate kept
+    rr = out[-5][1]
+    assert rr is not None
+    assert np.all(np.ptp(rr.ranges_m - hub.distances_m, axis=1) < 2 * QUANT_M)
+
+
+def test_unknown_agents_are_reported_not_fatal() -> None:
+    d = random_distances(3, 4, 3)
+    hub = HubModel(d, [1, 2, 99], [None, None, None], {})
+    cfg = RangeConfig((0.0,) * 4, {1: AgentClock(), 2: AgentClock()})
+    conv = RangeConverter(cfg)
+    rr = conv.convert(hub.round())
+    assert rr.agent_ids == (1, 2) and rr.unknown_agents == (99,)
+    assert rr.ranges_m.shape == (2, 4)
+    assert conv.counters()["unknown_agents"] == 1
+    np.testing.assert_array_equal(rr.row(2), rr.ranges_m[1])
+    with pytest.raises(KeyError):
+        rr.row(99)
+
+
+def test_anchor_count_mismatch_is_a_clear_error() -> None:
+    hub = HubModel(random_distances(1, 3), [1], [None], {})
+    conv = RangeConverter(RangeConfig((0.0,) * 4, {1: AgentClock()}))
+    with pytest.raises(RangeError, match="3 anchors, the configuration has 4"):
+        conv.convert(hub.round())
+
+
+def test_config_from_builtin_bodies() -> None:
+    from solver.body import builtin_body
+
+    paper = RangeConfig.from_body(builtin_body("paper_arm"))
+    assert paper.n_anchors == 4
+    assert paper.agents[1] == AgentClock("elbow") and paper.agents[2] == AgentClock("wrist")
+    sync = RangeConfig.from_body(builtin_body("paper_arm").with_clock_case("synchronous"))
+    assert all(c.group is None for c in sync.agents.values())
+    full = RangeConfig.from_body(builtin_body("full_body"))
+    assert full.n_anchors == 8 and len(full.agents) == 16 and len(full.groups) == 4
+
+
+def test_config_rejects_bad_values() -> None:
+    with pytest.raises(ValueError, match="anchors"):
+        RangeConfig((), {})
+    with pytest.raises(ValueError, match="radio id"):
+        RangeConfig((0.0,), {300: AgentClock()})
+    with pytest.raises(ValueError, match="not finite"):
+        RangeConfig((math.nan,), {})
+    with pytest.raises(ValueError, match="not a body"):
+        RangeConfig.from_body(object())
