@@ -46,6 +46,19 @@ FRAME_FAULTS = ("flip_bits", "drop_bytes", "insert_bytes", "truncate", "lose_fra
                 "duplicate", "late_burst")
 STREAM_FAULTS = ("garbage", "oversize", "unknown_type")
 ALL_FAULTS = FRAME_FAULTS + STREAM_FAULTS
+#: One line per fault for ``--help``.
+FAULT_HELP = {
+    "flip_bits": "flip one bit of a frame (decoder: crc_error or cobs_error)",
+    "drop_bytes": "lose one byte of a frame",
+    "insert_bytes": "insert one random byte into a frame",
+    "truncate": "cut a frame short",
+    "lose_frames": "lose a whole frame (decoder: seq_gaps)",
+    "duplicate": "send a frame twice",
+    "late_burst": "hold frames back and send several at once (--late-burst-frames)",
+    "garbage": "a burst of random bytes between frames",
+    "oversize": "a run of junk longer than any frame (decoder: oversize)",
+    "unknown_type": "a valid frame of an unknown type (decoder: unknown_type)",
+}
 
 
 @dataclass(frozen=True)
@@ -106,7 +119,8 @@ class FaultConfig:
 class FrameFaults:
     """What the injector decided for one frame (see :meth:`FaultInjector.decide`)."""
 
-    kinds: list[str]
+    kinds: list[str]  # per-frame faults applied to this frame
+    stream: list[str]  # stream faults inserted before it
     before: list[bytes]  # garbage / oversize bytes to send before the frame
     unknown_type: bool  # insert an unknown-type frame before this one
 
@@ -120,7 +134,6 @@ class FaultInjector:
         self._pending = sorted(((t, name) for name, t in config.at), key=lambda x: x[0])
         self._held: list[bytes] = []
         self._hold_left = 0
-        self.log: list[dict[str, object]] = []
 
     def _fires(self, name: str, due: set[str]) -> bool:
         if name in due:
@@ -142,7 +155,8 @@ class FaultInjector:
         if "oversize" in kinds:
             n = MAX_ENCODED + 1 + int(self.rng.integers(0, 512))
             before.append(self.rng.integers(1, 256, size=n, dtype=np.uint8).tobytes() + b"\x00")
-        return FrameFaults(kinds=[k for k in kinds if k in FRAME_FAULTS], before=before,
+        return FrameFaults(kinds=[k for k in kinds if k in FRAME_FAULTS],
+                           stream=[k for k in kinds if k in STREAM_FAULTS], before=before,
                            unknown_type="unknown_type" in kinds)
 
     def unknown_body(self) -> tuple[int, bytes]:

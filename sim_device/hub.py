@@ -58,6 +58,9 @@ from solver.kinematics import positions
 
 FloatArray = NDArray[np.float64]
 
+#: Per-frame faults after which the frame does not arrive intact.
+_DESTRUCTIVE = ("flip_bits", "drop_bytes", "insert_bytes", "truncate", "lose_frames")
+
 
 @dataclass(frozen=True)
 class SimConfig:
@@ -262,6 +265,8 @@ class SimulatedHub:
         self._gauss_sigma = config.radio.gaussian_sigma_m(body.sigma_matrix[:, 0])
         self._eff_sigma = config.radio.effective_sigma_m(body.sigma_matrix[:, 0])
         self.events: list[dict[str, Any]] = []
+        #: One entry per frame that a fault touched: seq, frame type, faults, and why lost.
+        self.fault_log: list[dict[str, Any]] = []
         self.frames_sent = 0
         self.rounds_made = 0
         self._started = False
@@ -415,9 +420,11 @@ class SimulatedHub:
         t_s = s * TICK_S
         ff = self.faults.decide(t_s)
         chunks = list(ff.before)
+        unknown_seq: int | None = None
         if ff.unknown_type:
             ftype, body = self.faults.unknown_body()
-            chunks.append(encode_frame(UnknownFrame(self._next_seq(), self.hub_clock.reading(s),
+            unknown_seq = self._next_seq()
+            chunks.append(encode_frame(UnknownFrame(unknown_seq, self.hub_clock.reading(s),
                                                     ftype, body)))
             self.frames_sent += 1
         seq = self._next_seq()
@@ -425,13 +432,15 @@ class SimulatedHub:
         chunks.extend(self.faults.damage(encode_frame(frame), ff.kinds))
         self.frames_sent += 1
         lost: str | None = None
-        if ff.kinds and any(k in ff.kinds for k in
-                            ("flip_bits", "drop_bytes", "insert_bytes", "truncate",
-                             "lose_frames")):
+        if any(k in _DESTRUCTIVE for k in ff.kinds):
             lost = "fault"
         if self._unplugged_until is not None:
             chunks = []
             lost = "unplugged"
+        if ff.kinds or ff.stream or lost is not None:
+            self.fault_log.append({"seq": seq, "t_s": t_s, "frame": type(frame).__name__,
+                                   "kinds": list(ff.kinds), "stream": list(ff.stream),
+                                   "unknown_seq": unknown_seq, "lost": lost})
         truth = None
         if truth_parts is not None:
             truth = RoundTruth(seq=seq, hub_time=frame.hub_time, faults=tuple(ff.kinds),
