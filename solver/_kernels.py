@@ -441,13 +441,15 @@ def lm_comp(c: int, U: np.ndarray, anchors: np.ndarray, lengths: np.ndarray, bas
             parent: np.ndarray, group: np.ndarray, comp_ptr: np.ndarray, comp_agents: np.ndarray,
             comp_gptr: np.ndarray, comp_groups: np.ndarray, loc: np.ndarray,
             anc_ptr: np.ndarray, anc_idx: np.ndarray, ranges: np.ndarray, w_base: np.ndarray,
-            ws: tuple, budget: int, tol: float, robust: int, huber_k: float,
+            ws: tuple, budget: int, tol: np.ndarray, robust: int, huber_k: float,
             lam_state: np.ndarray, trace: np.ndarray) -> tuple[int, bool]:
     """Up to ``budget`` LM iterations (linear solves) on component c, updating U in place.
 
     Marquardt damping (H + λ diag H) with Nielsen's λ update, so a poor start cannot
     diverge: a step is only taken when it lowers the cost. Converged when a proposed step
-    (accepted or rejected) rotates no limb by more than ``tol`` rad. ``lam_state[c, :]``
+    (accepted or rejected) rotates no limb by more than ``tol[0]`` rad, or when an accepted
+    step's predicted cost decrease (the Gauss-Newton decrement δᵀHδ, in χ² units: the step
+    measured in standard deviations, squared) is below ``tol[1]``. ``lam_state[c, :]``
     holds (λ, ν) between chunked calls (λ ≤ 0: start afresh). ``trace`` (if longer than
     the budget) receives the cost after each iteration, for tests.
     Returns (iterations used, converged).
@@ -556,7 +558,7 @@ def lm_comp(c: int, U: np.ndarray, anchors: np.ndarray, lengths: np.ndarray, bas
                 cost = cost_t
             if it - 1 < trace.shape[0]:
                 trace[it - 1] = cost
-            if step < tol:
+            if step < tol[0] or pred < tol[1]:
                 conv = True
                 break
             build_comp(c, U, A, anchors, lengths, group, comp_ptr, comp_agents, comp_gptr,
@@ -566,7 +568,7 @@ def lm_comp(c: int, U: np.ndarray, anchors: np.ndarray, lengths: np.ndarray, bas
             nu *= 2.0
             if it - 1 < trace.shape[0]:
                 trace[it - 1] = cost
-            if step < tol:
+            if step < tol[0]:
                 conv = True  # no step of this size lowers the cost: at the minimum
                 break
     lam_state[c, 0] = lam
@@ -619,7 +621,7 @@ def init_comp(c: int, U: np.ndarray, anchors: np.ndarray, lengths: np.ndarray,
               comp_agents: np.ndarray, comp_gptr: np.ndarray, comp_groups: np.ndarray,
               loc: np.ndarray, anc_ptr: np.ndarray, anc_idx: np.ndarray, ranges: np.ndarray,
               w_base: np.ndarray, ws: tuple, dirs: np.ndarray, beam: int,
-              n_seeds: int, nms_cos: float, refine_iter: int, tol: float, robust: int,
+              n_seeds: int, nms_cos: float, refine_iter: int, tol: np.ndarray, robust: int,
               huber_k: float, lam_state: np.ndarray) -> tuple[float, int]:
     """Global initialisation of component c; writes the best refined directions into U.
 
@@ -818,7 +820,7 @@ def finalize_comp(c: int, U: np.ndarray, anchors: np.ndarray, lengths: np.ndarra
                   comp_ptr: np.ndarray, comp_agents: np.ndarray, comp_gptr: np.ndarray,
                   comp_groups: np.ndarray, loc: np.ndarray, anc_ptr: np.ndarray,
                   anc_idx: np.ndarray, ranges: np.ndarray, w_base: np.ndarray,
-                  ws: tuple, robust: int, huber_k: float, rank_rtol: float,
+                  ws: tuple, robust: int, huber_k: float, rank_rtol: np.ndarray,
                   want_cov: bool, out_az: np.ndarray, out_po: np.ndarray, out_pos: np.ndarray,
                   out_cov: np.ndarray, out_valid: np.ndarray, out_off: np.ndarray,
                   cstats: np.ndarray) -> None:
@@ -1056,7 +1058,7 @@ def init_all(anchors: np.ndarray, lengths: np.ndarray, base: np.ndarray, parent:
              comp_gptr: np.ndarray, comp_groups: np.ndarray, loc: np.ndarray,
              anc_ptr: np.ndarray, anc_idx: np.ndarray, ranges: np.ndarray, ws: tuple,
              dirs: np.ndarray, beam: int, n_seeds: int, nms_cos: float, init_iter: int,
-             tol: float, robust: int, huber_k: float, U: np.ndarray, lam_state: np.ndarray,
+             tol: np.ndarray, robust: int, huber_k: float, U: np.ndarray, lam_state: np.ndarray,
              cstats: np.ndarray) -> None:
     """Cold start: global initialiser for every component (statistics reset)."""
     w_base = ws[19]
@@ -1074,7 +1076,7 @@ def iterate_all(anchors: np.ndarray, lengths: np.ndarray, base: np.ndarray, pare
                 group: np.ndarray, comp_ptr: np.ndarray, comp_agents: np.ndarray,
                 comp_gptr: np.ndarray, comp_groups: np.ndarray, loc: np.ndarray,
                 anc_ptr: np.ndarray, anc_idx: np.ndarray, ranges: np.ndarray, ws: tuple,
-                budget: int, tol: float, robust: int, huber_k: float, U: np.ndarray,
+                budget: int, tol: np.ndarray, robust: int, huber_k: float, U: np.ndarray,
                 lam_state: np.ndarray, active: np.ndarray, cstats: np.ndarray) -> bool:
     """Up to ``budget`` LM iterations for every still-active component; True when all done."""
     w_base = ws[19]
@@ -1104,7 +1106,7 @@ def reinit_all(anchors: np.ndarray, lengths: np.ndarray, base: np.ndarray, paren
                comp_gptr: np.ndarray, comp_groups: np.ndarray, loc: np.ndarray,
                anc_ptr: np.ndarray, anc_idx: np.ndarray, ranges: np.ndarray, ws: tuple,
                dirs: np.ndarray, chi2_thr: np.ndarray, beam: int, n_seeds: int,
-               nms_cos: float, init_iter: int, max_iter: int, tol: float, robust: int,
+               nms_cos: float, init_iter: int, max_iter: int, tol: np.ndarray, robust: int,
                huber_k: float, U: np.ndarray, lam_state: np.ndarray,
                cstats: np.ndarray) -> None:
     """Lost-track test per component; a failing one is searched globally, the better kept.
@@ -1162,7 +1164,7 @@ def finalize_all(anchors: np.ndarray, lengths: np.ndarray, base: np.ndarray, par
                  group: np.ndarray, comp_ptr: np.ndarray, comp_agents: np.ndarray,
                  comp_gptr: np.ndarray, comp_groups: np.ndarray, loc: np.ndarray,
                  anc_ptr: np.ndarray, anc_idx: np.ndarray, ranges: np.ndarray, ws: tuple,
-                 robust: int, huber_k: float, rank_rtol: float, want_cov: bool, U: np.ndarray,
+                 robust: int, huber_k: float, rank_rtol: np.ndarray, want_cov: bool, U: np.ndarray,
                  out_az: np.ndarray, out_po: np.ndarray, out_pos: np.ndarray,
                  out_cov: np.ndarray, out_valid: np.ndarray, out_off: np.ndarray,
                  cstats: np.ndarray, summary: np.ndarray) -> None:
@@ -1223,8 +1225,8 @@ def solve_frame_ws(anchors: np.ndarray, lengths: np.ndarray, base: np.ndarray, p
                 anc_ptr: np.ndarray, anc_idx: np.ndarray, dirs: np.ndarray,
                 chi2_thr: np.ndarray, ranges: np.ndarray, sigma: np.ndarray,
                 quality: np.ndarray, use_quality: bool, quality_power: float,
-                U: np.ndarray, cold: bool, max_iter: int, tol: float, robust: int,
-                huber_k: float, rank_rtol: float, beam: int, n_seeds: int, nms_cos: float,
+                U: np.ndarray, cold: bool, max_iter: int, tol: np.ndarray, robust: int,
+                huber_k: float, rank_rtol: np.ndarray, beam: int, n_seeds: int, nms_cos: float,
                 init_iter: int, reinit: bool, want_cov: bool, ws: tuple,
                 out_az: np.ndarray, out_po: np.ndarray, out_pos: np.ndarray,
                 out_cov: np.ndarray, out_valid: np.ndarray, out_off: np.ndarray,
@@ -1284,8 +1286,8 @@ def solve_frame(anchors: np.ndarray, lengths: np.ndarray, base: np.ndarray, pare
                 anc_ptr: np.ndarray, anc_idx: np.ndarray, dirs: np.ndarray,
                 chi2_thr: np.ndarray, ranges: np.ndarray, sigma: np.ndarray,
                 quality: np.ndarray, use_quality: bool, quality_power: float,
-                U: np.ndarray, cold: bool, max_iter: int, tol: float, robust: int,
-                huber_k: float, rank_rtol: float, beam: int, n_seeds: int, nms_cos: float,
+                U: np.ndarray, cold: bool, max_iter: int, tol: np.ndarray, robust: int,
+                huber_k: float, rank_rtol: np.ndarray, beam: int, n_seeds: int, nms_cos: float,
                 init_iter: int, reinit: bool, want_cov: bool,
                 out_az: np.ndarray, out_po: np.ndarray, out_pos: np.ndarray,
                 out_cov: np.ndarray, out_valid: np.ndarray, out_off: np.ndarray,

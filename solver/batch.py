@@ -74,7 +74,7 @@ def _kernel() -> Any:
                 comp_agents: Any, comp_gptr: Any, comp_groups: Any, loc: Any, anc_ptr: Any,
                 anc_idx: Any, dirs: Any, chi2_thr: Any, ranges: Any, sigma: Any,
                 quality: Any, use_quality: bool, quality_power: float, U0: Any,
-                cold: Any, tracking: bool, max_iter: int, tol: float, robust: int,
+                cold: Any, tracking: bool, max_iter: int, tol: Any, robust: int,
                 huber_k: float, rank_rtol: float, beam: int, n_seeds: int, nms_cos: float,
                 init_iter: int, reinit: bool, az: Any, po: Any, pos: Any, off: Any,
                 valid: Any, summ: Any) -> None:
@@ -185,7 +185,7 @@ def solve_batch(
     out_valid = np.empty((nf, na), dtype=np.bool_)
     summ = np.zeros((nf, 7))
     _kernel()(*solver._args, solver._dirs, solver._chi2, r, sig, q, use_q, qpow, U0, cold,
-              tracking, max_iterations, solver.step_tol_rad, solver._robust_code,
+              tracking, max_iterations, solver._tol, solver._robust_code,
               solver.huber_k, solver.rank_rtol, solver.init_beam, solver.init_seeds,
               solver._nms_cos, solver.init_iterations, solver.reinitialise, out_az, out_po,
               out_pos, out_off, out_valid, summ)

@@ -164,6 +164,10 @@ class ProductionSolver:
         body: the body model (anchors, chain, clock groups, σ).
         max_iterations: LM iteration cap per component and solve (default 20).
         step_tol_rad: converged when no proposed step rotates a limb by more (rad).
+        decrement_tol: also converged when an accepted step's Gauss-Newton decrement
+            δᵀHδ (the step in standard deviations, squared; χ² units) is below this:
+            1e-6 means the estimate moved by 0.001 σ. Stops the slow linear tail of GN on
+            large-residual, weakly observable frames without any statistical loss.
         robust: None (Gaussian ML), ``"huber"`` (Huber IRLS on standardised projected
             residuals) or ``"quality"`` (σ inflated by (255/q)^quality_power).
         huber_k: Huber threshold in standard deviations (1.345: 95 % efficiency).
@@ -191,6 +195,7 @@ class ProductionSolver:
         *,
         max_iterations: int = 20,
         step_tol_rad: float = 1e-6,
+        decrement_tol: float = 1e-6,
         robust: str | None = None,
         huber_k: float = 1.345,
         quality_power: float = 1.0,
@@ -206,6 +211,7 @@ class ProductionSolver:
     ) -> None:
         _check_int("max_iterations", max_iterations, 1)
         _check_pos("step_tol_rad", step_tol_rad)
+        _check_pos("decrement_tol", decrement_tol)
         if robust not in ROBUST_MODES:
             raise ValueError(f"robust: {robust!r} is not one of {ROBUST_MODES}")
         _check_pos("huber_k", huber_k)
@@ -223,6 +229,8 @@ class ProductionSolver:
         self.body = body
         self.max_iterations = max_iterations
         self.step_tol_rad = float(step_tol_rad)
+        self.decrement_tol = float(decrement_tol)
+        self._tol = np.array([self.step_tol_rad, self.decrement_tol])
         self.robust = robust
         self.huber_k = float(huber_k)
         self.quality_power = float(quality_power)
@@ -327,7 +335,7 @@ class ProductionSolver:
         summary = np.empty(7)
         if deadline is None:
             k.solve_frame(*self._args, self._dirs, self._chi2, ranges, sigma, quality,
-                          use_quality, qpow, U, cold, mi, self.step_tol_rad, self._robust_code,
+                          use_quality, qpow, U, cold, mi, self._tol, self._robust_code,
                           self.huber_k, self.rank_rtol, self.init_beam, self.init_seeds,
                           self._nms_cos, self.init_iterations, self.reinitialise,
                           self.covariance, out_az, out_po, out_pos, out_cov, out_valid,
@@ -350,7 +358,7 @@ class ProductionSolver:
         k.compute_weights(ranges, sigma, quality, use_quality, qpow, ws[19])
         lam = np.zeros((self._nc, 2))
         active = np.ones(self._nc, dtype=np.bool_)
-        tol = self.step_tol_rad
+        tol = self._tol
         rc = self._robust_code
         if cold:
             k.init_all(*args, ranges, ws, self._dirs, self.init_beam, self.init_seeds,
