@@ -70,6 +70,9 @@ class MlSolver:
         beam_width: candidates kept per agent in the beam search.
         n_refine: best tree candidates refined per tree.
         tol: xtol/ftol/gtol of ``least_squares``.
+        global_search: False makes a warm-started solve refine from ``initial`` only (the
+            local ML estimate in that basin, e.g. started at the truth to measure
+            efficiency); cold starts always search globally.
 
     Raises:
         SolverError: an option is out of range.
@@ -87,6 +90,7 @@ class MlSolver:
         beam_width: int = 8,
         n_refine: int = 3,
         tol: float = 1e-12,
+        global_search: bool = True,
     ) -> None:
         for key, val, low in (("n_starts", n_starts, 0), ("grid_points", grid_points, 12),
                               ("beam_width", beam_width, 1), ("n_refine", n_refine, 1)):
@@ -99,6 +103,7 @@ class MlSolver:
         self.beam_width = beam_width
         self.n_refine = min(n_refine, beam_width)
         self.tol = float(tol)
+        self.global_search = bool(global_search)
         self._rng = np.random.default_rng(seed)
         self._grid = fibonacci_sphere(grid_points)
         self._spacing_rad = float(np.sqrt(4.0 * np.pi / grid_points))
@@ -186,6 +191,17 @@ class MlSolver:
             az, po = np.full(n, FIXED_GUESS_RAD[0]), np.full(n, FIXED_GUESS_RAD[1])
             return summarize_fit(body, ranges, weights, az, po, iterations=0,
                                  converged=False, status="unobservable")
+        if not self.global_search and initial is not None:
+            az, po = check_initial(body, initial)
+            if np.all(np.isfinite(az)) and np.all(np.isfinite(po)):
+                x0 = np.empty(2 * body.n_agents)
+                x0[0::2], x0[1::2] = az, po
+                x, cost, nfev, ok = _refine(body, ranges, weights, x0, self.tol, max_iterations)
+                return summarize_fit(
+                    body, ranges, weights, x[0::2], x[1::2], iterations=nfev,
+                    converged=ok and np.isfinite(cost),
+                    status="ok" if ok and np.isfinite(cost) else "max_iterations",
+                )
         # Tree-local refinement of every beam candidate (offsets shared between trees
         # are relaxed to one per tree here), so each tree's basins are all explored.
         per_tree: list[list[FloatArray]] = []

@@ -52,8 +52,12 @@ BoolArray = NDArray[np.bool_]
 
 #: Names accepted by :func:`make_predictor`.
 PREDICTORS = ("previous", "constant_velocity", "alpha_beta")
-#: Result statuses whose valid agents are used for tracking.
-ACCEPTED_STATUSES = frozenset({"ok", "max_iterations", "deadline", "unobservable"})
+#: Result statuses whose valid agents are used for tracking ("reinitialised" is the
+#: production solver's fresh global solve after a failed warm start; "lost", "no_data",
+#: "diverged", "failed" and anything unknown are ignored).
+ACCEPTED_STATUSES = frozenset(
+    {"ok", "max_iterations", "deadline", "unobservable", "reinitialised"}
+)
 _UNCONVERGED = frozenset({"max_iterations", "deadline"})
 
 

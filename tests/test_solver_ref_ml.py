@@ -85,6 +85,28 @@ def test_empirical_covariance_matches_the_crlb(case: str) -> None:
     np.testing.assert_allclose(mse, bound.rmse_bound_m**2, rtol=0.3)
 
 
+def test_global_ml_can_prefer_a_mirror_basin_that_local_ml_from_truth_avoids() -> None:
+    # The asynchronous wrist is ambiguous at some poses: a solution ~0.4 m away fits the
+    # noisy ranges better than the truth. Global ML must find it (it is the ML estimate);
+    # global_search=False refines from the given start only and stays in the true basin.
+    body = arm("asynchronous")
+    rng = np.random.default_rng(41)
+    glob, local = MlSolver(body), MlSolver(body, global_search=False)
+    for _ in range(150):  # ~4 % of uniformly drawn poses are ambiguous
+        pose = random_pose(rng, 2)
+        meas = frame(body, pose, rng, true_offsets(body, rng))
+        g = glob.solve(meas)
+        if np.linalg.norm(g.positions_m[1] - truth_positions(body, pose)[1]) > 0.2:
+            break
+    else:
+        pytest.fail("no ambiguous frame found; the test's premise does not hold")
+    loc = local.solve(meas, pose)
+    ranges, weights = measurement_weights(body, meas)
+    cost = lambda a: ml_cost(body, ranges, weights, a.azimuth, a.polar)  # noqa: E731
+    assert cost(g.angles) <= cost(loc.angles) <= cost(pose)
+    assert np.linalg.norm(loc.positions_m[1] - truth_positions(body, pose)[1]) < 0.1
+
+
 def test_missing_measurements_are_flagged_not_raised() -> None:
     body = arm("asynchronous")
     rng = np.random.default_rng(5)

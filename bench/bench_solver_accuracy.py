@@ -1,0 +1,233 @@
+#!/usr/bin/env python3
+"""Accuracy and convergence of the warm-started production solver vs the CRLB, ML and the paper.
+
+Scenario: the paper's arm (Section V) following a smooth random motion sampled at
+100 Hz (each angle a sum of three sinusoids, 0.15-0.9 Hz, polar kept in 0.35..π−0.35),
+ranges with N(0, σ²) noise (σ = 0.3162 cm) and one constant random clock offset per
+group (N(0, 0.3 m)). For each clock case:
+
+* ``production`` (solver.registry.make_solver("production")), warm-started from the
+  predictor (default ``previous``: last estimate, the paper's Fig. 4c), first frame cold;
+* ``paper`` (solver.paper.PaperSolver, max 100 iterations, step 1e-6 rad), warm-started
+  the same way from its own estimates;
+* ``ml``: solver.ml.MlSolver refined from the true pose (``global_search=False``), i.e.
+  the ML estimate in the true basin — the efficiency baseline the production solver
+  is compared with (target ≤ 2 % above);
+* ``ml glob``: MlSolver with its global search every frame (cold). In the
+  asynchronous case the wrist is ambiguous at some poses (a mirror solution fits the
+  noisy ranges better than the truth), so the single-frame global ML is sometimes in
+  the wrong basin where a tracker is not; the count of such frames is printed;
+* the CRLB (solver.crlb) at the true pose of each frame.
+
+Printed per case and agent: mean squared position error (cm²) of each solver, the mean
+CRLB trace, production/CRLB (target ≤ 1.10) and production/ML (target ≤ 1.02); and the
+warm-started iteration counts to a 1e-6 rad step (target median ≤ 3, p99 ≤ 6), with the
+paper method's beside them.
+
+Clock cases: synchronous, group and asynchronous on the arm. "partial" (several groups)
+needs more agents than the arm's two — on the arm any grouping of two agents is one of
+group/asynchronous — so partial is run on ``full_body`` (four limb groups, the head on
+the anchors' clock) with fewer frames; its table lists the per-agent mean over all 16
+agents and the worst agent.
+
+Usage: ``python bench/bench_solver_accuracy.py [--frames 500] [--full-body-frames 100]
+[--seed 1] [--predictor previous]``. Seeded; a few minutes on a shared 2-core machine.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from solver import kinematics
+from solver.api import Angles, Measurements, Solver, SolveResult
+from solver.body import Body, builtin_body
+from solver.crlb import crlb
+from solver.ml import MlSolver
+from solver.paper import PaperSolver
+from solver.predict import make_predictor
+from solver.registry import make_solver
+
+RATE_HZ = 100.0
+
+
+def smooth_motion(body: Body, n_frames: int, rng: np.random.Generator) -> list[Angles]:
+    """A smooth random motion: each angle a sum of three sinusoids (0.15-0.9 Hz)."""
+    t = np.arange(n_frames) / RATE_HZ
+    n = body.n_agents
+    out_az = np.zeros((n_frames, n))
+    out_po = np.zeros((n_frames, n))
+    for j in range(n):
+        for series, centre, amp in ((out_az, rng.uniform(-np.pi, np.pi), 0.9),
+                                    (out_po, rng.uniform(1.0, 2.1), 0.45)):
+            f = rng.uniform(0.15, 0.9, 3)
+            ph = rng.uniform(0, 2 * np.pi, 3)
+            a = rng.uniform(0.3, 1.0, 3)
+            a *= amp / a.sum()
+            series[:, j] = centre + np.sum(a * np.sin(2 * np.pi * f * t[:, None] + ph), axis=1)
+    out_po = np.clip(out_po, 0.35, np.pi - 0.35)
+    return [Angles(np.angle(np.exp(1j * out_az[k])), out_po[k]) for k in range(n_frames)]
+
+
+def frames_for(body: Body, poses: list[Angles], rng: np.random.Generator) -> list[Measurements]:
+    """Noisy pseudo-ranges with one constant offset per clock group."""
+    offs = rng.normal(0.0, 0.3, body.n_groups)
+    per_agent = np.where(body.group_index >= 0, np.append(offs, 0.0)[body.group_index], 0.0)
+    out = []
+    for p in poses:
+        d = kinematics.distances(body, kinematics.positions(body, p.azimuth, p.polar))
+        d = d + per_agent[:, None] + rng.normal(0.0, 1.0, d.shape) * body.sigma_matrix
+        out.append(Measurements(ranges_m=d))
+    return out
+
+
+@dataclass
+class Run:
+    sq_err: np.ndarray  # (n_frames, n_agents) m²
+    iterations: np.ndarray  # (n_frames,)
+    converged: np.ndarray  # (n_frames,)
+    statuses: dict[str, int]
+
+
+def run_tracked(solver: Solver, body: Body, poses: list[Angles], frames: list[Measurements],
+                predictor: str, label: str) -> Run:
+    """Solve every frame, warm-started from the predictor (cold on the first frame)."""
+    pred = make_predictor(predictor, body)
+    sq, its, conv = [], [], []
+    statuses: dict[str, int] = {}
+    for k, (p, m) in enumerate(zip(poses, frames, strict=True)):
+        t = k / RATE_HZ
+        res: SolveResult = solver.solve(m, pred.predict(t))
+        pred.update(t, res)
+        truth = kinematics.positions(body, p.azimuth, p.polar)
+        sq.append(np.sum((res.positions_m - truth) ** 2, axis=1))
+        its.append(res.iterations)
+        conv.append(res.converged)
+        statuses[res.status] = statuses.get(res.status, 0) + 1
+        progress(label, k + 1, len(frames))
+    return Run(np.array(sq), np.array(its), np.array(conv), statuses)
+
+
+def run_ml(solver: MlSolver, body: Body, poses: list[Angles], frames: list[Measurements],
+           label: str, from_truth: bool) -> np.ndarray:
+    sq = []
+    for k, (p, m) in enumerate(zip(poses, frames, strict=True)):
+        res = solver.solve(m, p if from_truth else None)
+        truth = kinematics.positions(body, p.azimuth, p.polar)
+        sq.append(np.sum((res.positions_m - truth) ** 2, axis=1))
+        progress(label, k + 1, len(frames))
+    return np.array(sq)
+
+
+_last_progress = [0.0]
+
+
+def progress(label: str, done: int, total: int) -> None:
+    now = time.monotonic()
+    if done == total or now - _last_progress[0] > 0.5:
+        _last_progress[0] = now
+        end = "\n" if done == total else ""
+        print(f"\r  {label:<40s} {done:5d}/{total}", end=end, file=sys.stderr, flush=True)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--frames", type=int, default=500, help="frames per arm case (100 Hz)")
+    ap.add_argument("--full-body-frames", type=int, default=100,
+                    help="frames of the full-body partial case (0 to skip)")
+    ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--predictor", default="previous",
+                    choices=("previous", "constant_velocity", "alpha_beta"))
+    args = ap.parse_args(argv)
+
+    arm = builtin_body("paper_arm")
+    cases: list[tuple[str, Body, int]] = [
+        (c, arm.with_clock_case(c), args.frames) for c in ("synchronous", "group", "asynchronous")
+    ]
+    if args.full_body_frames > 0:
+        cases.append(("partial (full_body)", builtin_body("full_body"), args.full_body_frames))
+
+    acc_rows, conv_rows = [], []
+    ambiguous: list[tuple[str, int, int]] = []
+    t_start = time.perf_counter()
+    for ci, (case, body, n) in enumerate(cases):
+        rng = np.random.default_rng([args.seed, ci])
+        poses = smooth_motion(body, n, rng)
+        frames = frames_for(body, poses, rng)
+        print(f"{case}: {n} frames, {body.n_agents} agents", file=sys.stderr)
+        prod = make_solver("production", body)
+        prod.solve(frames[0])  # compile / load the kernels outside the figures
+        r_prod = run_tracked(prod, body, poses, frames, args.predictor, "production (warm)")
+        r_paper = run_tracked(PaperSolver(body, max_iterations=100, step_tol_rad=1e-6), body,
+                              poses, frames, args.predictor, "paper (warm, cap 100)")
+        sq_ml = run_ml(MlSolver(body, global_search=False), body, poses, frames,
+                       "ml (refined from truth)", True)
+        sq_mlg = run_ml(MlSolver(body, seed=args.seed), body, poses, frames,
+                        "ml (global search)", False)
+        far = int(np.sum(np.any(sq_mlg > 0.1**2, axis=1)))
+        ambiguous.append((case, far, n))
+        bound = np.array([crlb(body, p).rmse_bound_m ** 2 for p in poses])
+
+        names = list(body.agent_names)
+        sel: list[tuple[str, np.ndarray]]
+        if body.n_agents <= 2:
+            sel = [(nm, np.array([j])) for j, nm in enumerate(names)]
+        else:
+            sel = [("mean of all agents", np.arange(body.n_agents))]
+        for label, idx in sel:
+            b = bound[:, idx].mean()
+            p, m = r_prod.sq_err[:, idx].mean(), sq_ml[:, idx].mean()
+            q = r_paper.sq_err[:, idx].mean()
+            g = sq_mlg[:, idx].mean()
+            acc_rows.append((case, label, b, p, m, g, q, p / b, p / m))
+        if body.n_agents > 2:
+            ratio = r_prod.sq_err.mean(axis=0) / bound.mean(axis=0)
+            j = int(np.argmax(ratio))
+            acc_rows.append((case, f"worst: {names[j]}", bound[:, j].mean(),
+                             r_prod.sq_err[:, j].mean(), sq_ml[:, j].mean(),
+                             sq_mlg[:, j].mean(), r_paper.sq_err[:, j].mean(), ratio[j],
+                             r_prod.sq_err[:, j].mean() / sq_ml[:, j].mean()))
+        warm = slice(1, None)  # the first frame is a cold start
+        conv_rows.append((case, r_prod.iterations[warm], r_prod.converged[warm],
+                          r_paper.iterations[warm], r_paper.converged[warm],
+                          r_prod.statuses, r_paper.statuses))
+
+    print()
+    print(f"Accuracy: mean squared position error, cm² (predictor {args.predictor!r}, "
+          f"seed {args.seed}); baselines CRLB and ML measured in this run")
+    hdr = (f"{'case':<22s} {'agent':<20s} {'CRLB':>8s} {'prod':>8s} {'ml':>8s} {'ml glob':>9s}"
+           f" {'paper':>9s} {'prod/CRLB':>10s} {'prod/ml':>8s}")
+    print(hdr)
+    print("-" * len(hdr))
+    for case, label, b, p, m, g, q, rb, rm in acc_rows:
+        print(f"{case:<22s} {label:<20s} {b * 1e4:8.3f} {p * 1e4:8.3f} {m * 1e4:8.3f} "
+              f"{g * 1e4:9.3f} {q * 1e4:9.3f} {rb:10.3f} {rm:8.3f}")
+    print("targets: prod/CRLB <= 1.10, prod/ml <= 1.02")
+    for case, far, n in ambiguous:
+        print(f"  global ML > 10 cm from the truth (another basin) in {far}/{n} frames: {case}")
+    print()
+    print("Convergence, warm-started frames (iterations to a 1e-6 rad step)")
+    hdr = (f"{'case':<22s} {'prod med':>8s} {'p99':>5s} {'max':>5s} {'conv%':>6s}   "
+           f"{'paper med':>9s} {'p99':>5s} {'max':>5s} {'conv%':>6s}")
+    print(hdr)
+    print("-" * len(hdr))
+    for case, pi, pc, qi, qc, _ps, _qs in conv_rows:
+        print(f"{case:<22s} {np.median(pi):8.1f} {np.percentile(pi, 99):5.1f} {pi.max():5d} "
+              f"{100 * pc.mean():6.1f}   {np.median(qi):9.1f} {np.percentile(qi, 99):5.1f} "
+              f"{qi.max():5d} {100 * qc.mean():6.1f}")
+    print("targets: production median <= 3, p99 <= 6")
+    for case, *_, ps, qs in conv_rows:
+        print(f"  statuses {case}: production {ps}; paper {qs}")
+    print(f"\ntotal {time.perf_counter() - t_start:.0f} s")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
