@@ -359,6 +359,10 @@ class Daemon:
         cfg = self.cfg
         # Shorter GIL slices: the reader must get the interpreter quickly when bytes arrive.
         sys.setswitchinterval(0.0005)
+        # Compile / load the solver before anything is announced, so the first rounds
+        # are not skipped behind the JIT.
+        warm_s = self.pipeline.warm_up()
+        _log.info("solver %s ready in %.2f s", cfg.solver.name, warm_s)
         self.zenoh = GatewayZenoh(cfg, info=self.info_text)
         try:
             if cfg.record.dir is not None:

@@ -130,6 +130,23 @@ class Pipeline:
         self._invalid_run = 0
         self.resets: dict[str, int] = {"reboot": 0, "gap": 0, "lost_track": 0}
 
+    def warm_up(self) -> float:
+        """Solve a synthetic frame cold and warm so JIT compilation (or cache loading) is
+        done before the first real round; the predictor is not touched. Returns seconds."""
+        from solver.kinematics import distances, positions
+
+        t0 = time.perf_counter()
+        n = self.body.n_agents
+        az = np.full(n, 0.3)
+        po = np.full(n, 1.2)
+        d = distances(self.body, positions(self.body, az, po))
+        meas = Measurements(ranges_m=np.asarray(d, dtype=np.float64),
+                            quality=np.full(d.shape, 255, dtype=np.uint8))
+        self.solver.solve(meas, None, max_iterations=self.cfg.solver.max_iterations)
+        self.solver.solve(meas, Angles(az + 0.01, po - 0.01),
+                          max_iterations=self.cfg.solver.max_iterations)
+        return time.perf_counter() - t0
+
     def measurements(self, rr: RoundRanges) -> Measurements:
         """The round's rows in body order; agents absent from the frame are all-NaN."""
         n, m = self.body.n_agents, self.body.n_anchors
