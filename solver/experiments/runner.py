@@ -88,6 +88,34 @@ def _options(method: str, settings: Settings, cap: int) -> dict[str, Any]:
     return {}
 
 
+#: Solvers holding a random generator (ML's extra random starts); rebuilt per frame with
+#: a seed derived from the frame's key, so a frame's result does not depend on which
+#: frames were solved before it.
+_SEEDED = frozenset({"ml"})
+
+
+class _Solvers:
+    """The solvers of one experiment, one per (clock case, method)."""
+
+    def __init__(self, bodies: dict[str, Body], runs: Sequence[Run], settings: Settings,
+                 cap: int) -> None:
+        self._bodies = bodies
+        self._settings = settings
+        self._cap = cap
+        self._fixed = {
+            (case, run.method): make(run.method, b, **_options(run.method, settings, cap))
+            for case, b in bodies.items() for run in runs if run.method not in _SEEDED
+        }
+
+    def get(self, case: str, method: str, frame_key: int) -> Solver:
+        if method in _SEEDED:
+            seed = int(np.random.SeedSequence([self._settings.seed, frame_key])
+                       .generate_state(1)[0])
+            return make(method, self._bodies[case], seed=seed,
+                        **_options(method, self._settings, self._cap))
+        return self._fixed[(case, method)]
+
+
 def _solve(
     solver: Solver, run: Run, ranges: np.ndarray, initial: Angles | None, cap: int,
     where: str,
@@ -145,10 +173,7 @@ def run_monte_carlo(
             )
     cap = settings.paper_max_iterations
     bodies = {case: body.with_clock_case(case) for case in cases}
-    solvers = {
-        (case, run.method): make(run.method, bodies[case], **_options(run.method, settings, cap))
-        for case in cases for run in runs
-    }
+    solvers = _Solvers(bodies, runs, settings, cap)
     rows: list[Row] = []
     for trial in range(trials):
         draw = draw_trial(body, trial_rng(settings.seed, experiment, trial),
@@ -160,8 +185,8 @@ def run_monte_carlo(
             bound = crlb_rmse(b, draw.truth)
             for run in runs:
                 initial = {"own": None, "random": draw.initial, "true": draw.truth}[run.start]
-                result = _solve(solvers[(case, run.method)], run, ranges, initial, cap,
-                                f"{experiment} {case} trial {trial}")
+                result = _solve(solvers.get(case, run.method, trial), run, ranges, initial,
+                                cap, f"{experiment} {case} trial {trial}")
                 rows.extend(_rows(experiment, b, case, trial, 0, 0.0, run, result,
                                   truth_m, bound))
             if progress is not None:
@@ -188,10 +213,7 @@ def run_trajectory(
     traj = WaveTrajectory() if trajectory is None else trajectory
     WaveTrajectory.check_body(body)
     bodies = {case: body.with_clock_case(case) for case in cases}
-    solvers = {
-        (case, run.method): make(run.method, bodies[case], **_options(run.method, settings, cap))
-        for case in cases for run in runs
-    }
+    solvers = _Solvers(bodies, runs, settings, cap)
     predictors = {run.label: KnownPathPredictor(body, traj, settings.rate_hz)
                   for run in runs if run.start == "predicted"}
     rows: list[Row] = []
@@ -227,7 +249,8 @@ def run_trajectory(
                     else:
                         initial = predictors[run.label].predict(
                             np.asarray(prev.positions_m, dtype=np.float64))
-                    result = _solve(solvers[(case, run.method)], run, ranges, initial, cap,
+                    result = _solve(solvers.get(case, run.method, index * steps + step), run,
+                                    ranges, initial, cap,
                                     f"{experiment} {case} run {index} step {step}")
                     if np.all(np.isfinite(result.positions_m)) and np.all(
                             np.isfinite(result.angles.azimuth)) and np.all(
