@@ -144,7 +144,7 @@ def main(argv: list[str] | None = None) -> int:
                     help="frames of the full-body partial case (0 to skip)")
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--predictor", default="previous",
-                    choices=("previous", "constant_velocity", "alpha_beta"))
+                    choices=("previous", "constant_velocity", "alpha_beta", "kalman"))
     args = ap.parse_args(argv)
 
     arm = builtin_body("paper_arm")

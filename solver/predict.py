@@ -18,6 +18,9 @@ predictors the gateway and the benchmarks use:
   measured direction; u moves by α of it and w by β/Δt of it. ``smoothed()`` is the
   filtered direction (a published smoothed estimate). Zero steady-state error on
   constant-rate great-circle motion.
+* ``"kalman"``: the same state on the sphere with Kalman gains from a constant
+  angular-velocity model (white angular acceleration), so the gains adapt to the
+  update interval and are large while a track is young.
 
 Common behaviour:
 
@@ -51,7 +54,7 @@ FloatArray = NDArray[np.float64]
 BoolArray = NDArray[np.bool_]
 
 #: Names accepted by :func:`make_predictor`.
-PREDICTORS = ("previous", "constant_velocity", "alpha_beta")
+PREDICTORS = ("previous", "constant_velocity", "alpha_beta", "kalman")
 #: Result statuses whose valid agents are used for tracking ("reinitialised" is the
 #: production solver's fresh global solve after a failed warm start; "lost", "no_data",
 #: "diverged", "failed" and anything unknown are ignored).
@@ -298,17 +301,27 @@ class AlphaBetaPredictor(_Base):
         self._u[first] = meas[first]
         self._w[first] = 0.0
         self._t[first] = t_s
+        self._start(first)
         rest = use & ~first
         if np.any(rest):
             h = (t_s - self._t[rest])[:, None]
             u_pred = _rotate(self._u[rest], self._w[rest] * h)
             innov = _rotation_between(u_pred, meas[rest])
-            u_new = _rotate(u_pred, self.alpha * innov)
-            w = self._w[rest] + np.where(h > 0, self.beta * innov / np.where(h > 0, h, 1.0), 0.0)
+            g_pos, g_rate = self._gains(rest, h[:, 0])
+            u_new = _rotate(u_pred, g_pos[:, None] * innov)
+            w = self._w[rest] + g_rate[:, None] * innov
             w -= np.sum(w * u_new, axis=1, keepdims=True) * u_new  # spin about u does nothing
             self._u[rest] = u_new / np.linalg.norm(u_new, axis=1, keepdims=True)
             self._w[rest] = w
             self._t[rest] = t_s
+
+    def _start(self, first: BoolArray) -> None:
+        """Hook: agents starting a track at this update."""
+
+    def _gains(self, rows: BoolArray, h: FloatArray) -> tuple[FloatArray, FloatArray]:
+        """Direction gain (1) and rate gain (1/s) for the agents in ``rows``, Δt ``h`` (s)."""
+        g_rate = np.where(h > 0, self.beta / np.where(h > 0, h, 1.0), 0.0)
+        return np.full(h.shape, self.alpha), g_rate
 
     def predict(self, t_s: float) -> Angles | None:
         """The filtered direction rotated forward to ``t_s``, or None (no state / gap)."""
@@ -319,11 +332,63 @@ class AlphaBetaPredictor(_Base):
         return self._to_angles(_rotate(self._u, self._w * h), live)
 
 
+class KalmanPredictor(AlphaBetaPredictor):
+    """Constant-angular-velocity Kalman filter per limb on the unit sphere.
+
+    Same state and innovation as :class:`AlphaBetaPredictor`, with time-varying gains:
+    per limb a 2×2 covariance of (direction error, rate error) shared by the two tangent
+    axes (the model is isotropic), white angular-acceleration process noise of spectral
+    density ``accel_sigma_rad_s2``² and direction measurement noise ``meas_sigma_rad``².
+    A new track starts with the measured direction, zero rate and rate standard
+    deviation ``init_rate_sigma_rad_s``. Gaps and gating as for every predictor.
+    """
+
+    name = "kalman"
+
+    def __init__(self, body: Body, *, max_gap_s: float = 0.25, accept_unconverged: bool = True,
+                 accel_sigma_rad_s2: float = 5.0, meas_sigma_rad: float = 0.02,
+                 init_rate_sigma_rad_s: float = 5.0) -> None:
+        for key, val in (("accel_sigma_rad_s2", accel_sigma_rad_s2),
+                         ("meas_sigma_rad", meas_sigma_rad),
+                         ("init_rate_sigma_rad_s", init_rate_sigma_rad_s)):
+            if not (np.isfinite(val) and val > 0):
+                raise SolverError(f"{key}: {val!r} must be a positive number")
+        self.q = float(accel_sigma_rad_s2) ** 2
+        self.r = float(meas_sigma_rad) ** 2
+        self.p_rate0 = float(init_rate_sigma_rad_s) ** 2
+        super().__init__(body, max_gap_s=max_gap_s, accept_unconverged=accept_unconverged)
+
+    def _reset_model(self) -> None:
+        super()._reset_model()
+        self._p = np.zeros((self.body.n_agents, 2, 2))
+
+    def _start(self, first: BoolArray) -> None:
+        self._p[first] = np.diag([self.r, self.p_rate0])
+
+    def _gains(self, rows: BoolArray, h: FloatArray) -> tuple[FloatArray, FloatArray]:
+        p = self._p[rows]
+        f = np.zeros((len(h), 2, 2))
+        f[:, 0, 0] = f[:, 1, 1] = 1.0
+        f[:, 0, 1] = h
+        q = self.q * np.stack([np.stack([h**3 / 3, h**2 / 2], -1),
+                               np.stack([h**2 / 2, h], -1)], -2)
+        p = f @ p @ np.transpose(f, (0, 2, 1)) + q
+        s = p[:, 0, 0] + self.r
+        k = p[:, :, 0] / s[:, None]  # (m, 2)
+        ikh = np.zeros_like(p)
+        ikh[:, 0, 0] = 1.0 - k[:, 0]
+        ikh[:, 1, 0] = -k[:, 1]
+        ikh[:, 1, 1] = 1.0
+        self._p[rows] = ikh @ p
+        return k[:, 0], k[:, 1]
+
+
 def make_predictor(name: str, body: Body, **options: float | bool) -> Predictor:
     """A predictor by name (one of :data:`PREDICTORS`) for ``body``.
 
     Options: ``max_gap_s`` (s, default 0.25), ``accept_unconverged`` (default True);
-    ``pole_margin_rad`` for ``constant_velocity``; ``alpha``, ``beta`` for ``alpha_beta``.
+    ``pole_margin_rad`` for ``constant_velocity``; ``alpha``, ``beta`` for ``alpha_beta``;
+    ``accel_sigma_rad_s2``, ``meas_sigma_rad``, ``init_rate_sigma_rad_s`` for ``kalman``.
 
     Raises:
         UnknownSolverError: unknown name.
@@ -332,7 +397,7 @@ def make_predictor(name: str, body: Body, **options: float | bool) -> Predictor:
     """
     classes: dict[str, type[PreviousPredictor | ConstantVelocityPredictor | AlphaBetaPredictor]]
     classes = {"previous": PreviousPredictor, "constant_velocity": ConstantVelocityPredictor,
-               "alpha_beta": AlphaBetaPredictor}
+               "alpha_beta": AlphaBetaPredictor, "kalman": KalmanPredictor}
     if name not in classes:
         raise UnknownSolverError(
             f"no predictor named {name!r}; choose one of {', '.join(PREDICTORS)}"

@@ -120,8 +120,9 @@ def test_failed_results_are_ignored_and_unconverged_optional(name: str) -> None:
     assert s is not None and s.azimuth[0] == pytest.approx(0.1)
 
 
-def test_alpha_beta_locks_onto_constant_rate_great_circle_motion() -> None:
-    p = make_predictor("alpha_beta", BODY)
+@pytest.mark.parametrize("name", ["alpha_beta", "kalman"])
+def test_filters_lock_onto_constant_rate_great_circle_motion(name: str) -> None:
+    p = make_predictor(name, BODY)
     axis = np.array([0.3, -0.5, 0.8]) / np.linalg.norm([0.3, -0.5, 0.8])
     u0 = np.cross(axis, [1.0, 0.0, 0.0])
     u0 /= np.linalg.norm(u0)
@@ -137,9 +138,10 @@ def test_alpha_beta_locks_onto_constant_rate_great_circle_motion() -> None:
     np.testing.assert_allclose(directions(pred), u(3.0), atol=1e-9)
 
 
-def test_alpha_beta_smooths_a_noisy_static_limb() -> None:
+@pytest.mark.parametrize("name", ["alpha_beta", "kalman"])
+def test_filters_smooth_a_noisy_static_limb(name: str) -> None:
     rng = np.random.default_rng(0)
-    p = make_predictor("alpha_beta", BODY)
+    p = make_predictor(name, BODY)
     truth = np.array([[0.0, 1.0, 0.0], [0.0, 1.0, 0.0]])
     raw, smooth = [], []
     for k in range(400):
@@ -155,8 +157,10 @@ def test_alpha_beta_smooths_a_noisy_static_limb() -> None:
 
 
 def test_make_predictor_rejects_unknown_names_and_bad_options() -> None:
-    with pytest.raises(UnknownSolverError, match="kalman"):
-        make_predictor("kalman", BODY)
+    with pytest.raises(UnknownSolverError, match="particle"):
+        make_predictor("particle", BODY)
+    with pytest.raises(SolverError, match="meas_sigma_rad"):
+        make_predictor("kalman", BODY, meas_sigma_rad=-1.0)
     with pytest.raises(SolverError, match="max_gap_s"):
         make_predictor("previous", BODY, max_gap_s=0.0)
     with pytest.raises(SolverError, match="alpha"):
