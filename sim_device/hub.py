@@ -29,6 +29,7 @@ from __future__ import annotations
 import math
 from collections.abc import Iterator, Mapping
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -52,7 +53,7 @@ from sim_device.errors import ConfigError, SimError
 from sim_device.faults import FaultConfig, FaultInjector
 from sim_device.motion import FileMotion, Motion, make_motion
 from sim_device.radio import Radio, RadioConfig
-from solver.body import ANCHOR_CLOCK, CLOCK_CASES, Body, resolve_body
+from solver.body import ANCHOR_CLOCK, BUILTIN_BODIES, CLOCK_CASES, Body, resolve_body
 from solver.errors import BodyError
 from solver.kinematics import positions
 
@@ -214,6 +215,11 @@ class Emission:
 
 
 def _resolve_body(spec: Body | str, clock_case: str | None) -> Body:
+    if isinstance(spec, str) and spec.replace("-", "_") not in BUILTIN_BODIES \
+            and not Path(spec).exists():
+        raise ConfigError(
+            f"body: no built-in body {spec!r} ({', '.join(BUILTIN_BODIES)}) and no such file"
+        )
     try:
         body = spec if isinstance(spec, Body) else resolve_body(spec)
     except BodyError as exc:
