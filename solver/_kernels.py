@@ -807,7 +807,107 @@ def init_comp(c: int, U: np.ndarray, anchors: np.ndarray, lengths: np.ndarray,
         a = comp_agents[p0 + q]
         for x in range(3):
             U[a, x] = Ubest[a, x]
+    if na_c > 1:
+        best, it_s = sweep_comp(c, U, anchors, lengths, base, parent, group, comp_ptr,
+                                comp_agents, comp_gptr, comp_groups, loc, anc_ptr, anc_idx,
+                                ranges, w_base, ws, dirs, nms_cos, refine_iter, tol, robust,
+                                huber_k, lam_state, best)
+        total_it += it_s
     lam_state[c, 0] = 0.0
+    return best, total_it
+
+
+@njit(cache=True, nogil=True, fastmath=False, error_model="numpy")
+def sweep_comp(c: int, U: np.ndarray, anchors: np.ndarray, lengths: np.ndarray,
+               base: np.ndarray, parent: np.ndarray, group: np.ndarray, comp_ptr: np.ndarray,
+               comp_agents: np.ndarray, comp_gptr: np.ndarray, comp_groups: np.ndarray,
+               loc: np.ndarray, anc_ptr: np.ndarray, anc_idx: np.ndarray, ranges: np.ndarray,
+               w_base: np.ndarray, ws: tuple, dirs: np.ndarray, nms_cos: float,
+               refine_iter: int, tol: np.ndarray, robust: int, huber_k: float,
+               lam_state: np.ndarray, best: float) -> tuple[float, int]:
+    """Escape single-limb wrong basins of a refined solution (e.g. a short leaf limb fitted
+    around a slightly wrong parent): for each agent, the 3 best grid directions away from its
+    current one (all other limbs fixed, descendants carried along) are LM-refined and kept
+    when they lower the objective. Up to two passes over the component."""
+    p0 = comp_ptr[c]
+    p1 = comp_ptr[c + 1]
+    nd = dirs.shape[0]
+    dummy = np.empty(0)
+    save = np.empty((p1 - p0, 3))
+    top_o = np.empty(3)
+    top_d = np.empty(3, dtype=np.int64)
+    total_it = 0
+    for _pass in range(2):
+        improved = False
+        for q in range(p0, p1):
+            a = comp_agents[q]
+            for qq in range(p0, p1):
+                for x in range(3):
+                    save[qq - p0, x] = U[comp_agents[qq], x]
+            cur0 = save[q - p0, 0]
+            cur1 = save[q - p0, 1]
+            cur2 = save[q - p0, 2]
+            nt = 0
+            for d in range(nd):
+                if dirs[d, 0] * cur0 + dirs[d, 1] * cur1 + dirs[d, 2] * cur2 >= nms_cos:
+                    continue  # the current basin
+                U[a, 0] = dirs[d, 0]
+                U[a, 1] = dirs[d, 1]
+                U[a, 2] = dirs[d, 2]
+                o = objective_comp(c, U, anchors, lengths, base, parent, group, comp_ptr,
+                                   comp_agents, ranges, w_base, ws, robust, huber_k)
+                # keep the 3 best, mutually distinct
+                clash = -1
+                for t in range(nt):
+                    dt = top_d[t]
+                    if (dirs[dt, 0] * dirs[d, 0] + dirs[dt, 1] * dirs[d, 1]
+                            + dirs[dt, 2] * dirs[d, 2]) >= nms_cos:
+                        clash = t
+                        break
+                if clash >= 0:
+                    if o < top_o[clash]:
+                        top_o[clash] = o
+                        top_d[clash] = d
+                    continue
+                if nt < 3:
+                    top_o[nt] = o
+                    top_d[nt] = d
+                    nt += 1
+                else:
+                    worst = 0
+                    for t in range(1, 3):
+                        if top_o[t] > top_o[worst]:
+                            worst = t
+                    if o < top_o[worst]:
+                        top_o[worst] = o
+                        top_d[worst] = d
+            for t in range(nt):
+                for qq in range(p0, p1):
+                    for x in range(3):
+                        U[comp_agents[qq], x] = save[qq - p0, x]
+                d = top_d[t]
+                U[a, 0] = dirs[d, 0]
+                U[a, 1] = dirs[d, 1]
+                U[a, 2] = dirs[d, 2]
+                lam_state[c, 0] = 0.0
+                it, _conv = lm_comp(c, U, anchors, lengths, base, parent, group, comp_ptr,
+                                    comp_agents, comp_gptr, comp_groups, loc, anc_ptr, anc_idx,
+                                    ranges, w_base, ws, refine_iter, tol, robust, huber_k,
+                                    lam_state, dummy)
+                total_it += it
+                o = objective_comp(c, U, anchors, lengths, base, parent, group, comp_ptr,
+                                   comp_agents, ranges, w_base, ws, robust, huber_k)
+                if o < best * (1.0 - 1e-9) - 1e-12:
+                    best = o
+                    improved = True
+                    for qq in range(p0, p1):
+                        for x in range(3):
+                            save[qq - p0, x] = U[comp_agents[qq], x]
+            for qq in range(p0, p1):
+                for x in range(3):
+                    U[comp_agents[qq], x] = save[qq - p0, x]
+        if not improved:
+            break
     return best, total_it
 
 
@@ -820,7 +920,7 @@ def finalize_comp(c: int, U: np.ndarray, anchors: np.ndarray, lengths: np.ndarra
                   comp_ptr: np.ndarray, comp_agents: np.ndarray, comp_gptr: np.ndarray,
                   comp_groups: np.ndarray, loc: np.ndarray, anc_ptr: np.ndarray,
                   anc_idx: np.ndarray, ranges: np.ndarray, w_base: np.ndarray,
-                  ws: tuple, robust: int, huber_k: float, rank_rtol: np.ndarray,
+                  ws: tuple, robust: int, huber_k: float, rank_rtol: float,
                   want_cov: bool, out_az: np.ndarray, out_po: np.ndarray, out_pos: np.ndarray,
                   out_cov: np.ndarray, out_valid: np.ndarray, out_off: np.ndarray,
                   cstats: np.ndarray) -> None:
@@ -1053,21 +1153,58 @@ def lost_test(c: int, obj: float, comp_ptr: np.ndarray, comp_agents: np.ndarray,
 
 
 @njit(cache=True, nogil=True, fastmath=False, error_model="numpy")
+def init_escalate(c: int, U: np.ndarray, anchors: np.ndarray, lengths: np.ndarray,
+                  base: np.ndarray, parent: np.ndarray, group: np.ndarray,
+                  comp_ptr: np.ndarray, comp_agents: np.ndarray, comp_gptr: np.ndarray,
+                  comp_groups: np.ndarray, loc: np.ndarray, anc_ptr: np.ndarray,
+                  anc_idx: np.ndarray, ranges: np.ndarray, w_base: np.ndarray, ws: tuple,
+                  dirs: np.ndarray, chi2_thr: np.ndarray, beam: int, n_seeds: int,
+                  nms_cos: float, init_iter: int, tol: np.ndarray, robust: int,
+                  huber_k: float, lam_state: np.ndarray) -> tuple[float, int]:
+    """:func:`init_comp`, repeated with twice the beam and seeds if its best candidate
+    still fails the residual test (rare: hard asynchronous chains); the better is kept."""
+    obj, it = init_comp(c, U, anchors, lengths, base, parent, group, comp_ptr, comp_agents,
+                        comp_gptr, comp_groups, loc, anc_ptr, anc_idx, ranges, w_base, ws, dirs,
+                        beam, n_seeds, nms_cos, init_iter, tol, robust, huber_k, lam_state)
+    if not lost_test(c, obj, comp_ptr, comp_agents, comp_gptr, comp_groups, group, w_base,
+                     chi2_thr, anchors.shape[0]):
+        return obj, it
+    p0 = comp_ptr[c]
+    p1 = comp_ptr[c + 1]
+    keep = np.empty((p1 - p0, 3))
+    for q in range(p0, p1):
+        a = comp_agents[q]
+        for x in range(3):
+            keep[q - p0, x] = U[a, x]
+    obj2, it2 = init_comp(c, U, anchors, lengths, base, parent, group, comp_ptr, comp_agents,
+                          comp_gptr, comp_groups, loc, anc_ptr, anc_idx, ranges, w_base, ws,
+                          dirs, 2 * beam, 2 * n_seeds, nms_cos, init_iter, tol, robust, huber_k,
+                          lam_state)
+    if obj2 < obj:
+        return obj2, it + it2
+    for q in range(p0, p1):
+        a = comp_agents[q]
+        for x in range(3):
+            U[a, x] = keep[q - p0, x]
+    return obj, it + it2
+
+
+@njit(cache=True, nogil=True, fastmath=False, error_model="numpy")
 def init_all(anchors: np.ndarray, lengths: np.ndarray, base: np.ndarray, parent: np.ndarray,
              group: np.ndarray, comp_ptr: np.ndarray, comp_agents: np.ndarray,
              comp_gptr: np.ndarray, comp_groups: np.ndarray, loc: np.ndarray,
              anc_ptr: np.ndarray, anc_idx: np.ndarray, ranges: np.ndarray, ws: tuple,
-             dirs: np.ndarray, beam: int, n_seeds: int, nms_cos: float, init_iter: int,
-             tol: np.ndarray, robust: int, huber_k: float, U: np.ndarray, lam_state: np.ndarray,
-             cstats: np.ndarray) -> None:
-    """Cold start: global initialiser for every component (statistics reset)."""
+             dirs: np.ndarray, chi2_thr: np.ndarray, beam: int, n_seeds: int,
+             nms_cos: float, init_iter: int, tol: np.ndarray, robust: int, huber_k: float,
+             U: np.ndarray, lam_state: np.ndarray, cstats: np.ndarray) -> None:
+    """Cold start: global initialiser for every component."""
     w_base = ws[19]
     nc = comp_ptr.shape[0] - 1
     for c in range(nc):
-        _b, it0 = init_comp(c, U, anchors, lengths, base, parent, group, comp_ptr, comp_agents,
-                            comp_gptr, comp_groups, loc, anc_ptr, anc_idx, ranges, w_base, ws,
-                            dirs, beam, n_seeds, nms_cos, init_iter, tol, robust, huber_k,
-                            lam_state)
+        _b, it0 = init_escalate(c, U, anchors, lengths, base, parent, group, comp_ptr,
+                                comp_agents, comp_gptr, comp_groups, loc, anc_ptr, anc_idx,
+                                ranges, w_base, ws, dirs, chi2_thr, beam, n_seeds, nms_cos,
+                                init_iter, tol, robust, huber_k, lam_state)
         cstats[c, CS_ITERS] += it0
 
 
@@ -1131,10 +1268,10 @@ def reinit_all(anchors: np.ndarray, lengths: np.ndarray, base: np.ndarray, paren
             a = comp_agents[q]
             for x in range(3):
                 keep[q - p0, x] = U[a, x]
-        _b, it0 = init_comp(c, U, anchors, lengths, base, parent, group, comp_ptr, comp_agents,
-                            comp_gptr, comp_groups, loc, anc_ptr, anc_idx, ranges, w_base, ws,
-                            dirs, beam, n_seeds, nms_cos, init_iter, tol, robust, huber_k,
-                            lam_state)
+        _b, it0 = init_escalate(c, U, anchors, lengths, base, parent, group, comp_ptr,
+                                comp_agents, comp_gptr, comp_groups, loc, anc_ptr, anc_idx,
+                                ranges, w_base, ws, dirs, chi2_thr, beam, n_seeds, nms_cos,
+                                init_iter, tol, robust, huber_k, lam_state)
         it2, conv2 = lm_comp(c, U, anchors, lengths, base, parent, group, comp_ptr,
                              comp_agents, comp_gptr, comp_groups, loc, anc_ptr, anc_idx, ranges,
                              w_base, ws, max_iter, tol, robust, huber_k, lam_state, dummy)
@@ -1164,7 +1301,7 @@ def finalize_all(anchors: np.ndarray, lengths: np.ndarray, base: np.ndarray, par
                  group: np.ndarray, comp_ptr: np.ndarray, comp_agents: np.ndarray,
                  comp_gptr: np.ndarray, comp_groups: np.ndarray, loc: np.ndarray,
                  anc_ptr: np.ndarray, anc_idx: np.ndarray, ranges: np.ndarray, ws: tuple,
-                 robust: int, huber_k: float, rank_rtol: np.ndarray, want_cov: bool, U: np.ndarray,
+                 robust: int, huber_k: float, rank_rtol: float, want_cov: bool, U: np.ndarray,
                  out_az: np.ndarray, out_po: np.ndarray, out_pos: np.ndarray,
                  out_cov: np.ndarray, out_valid: np.ndarray, out_off: np.ndarray,
                  cstats: np.ndarray, summary: np.ndarray) -> None:
@@ -1226,7 +1363,7 @@ def solve_frame_ws(anchors: np.ndarray, lengths: np.ndarray, base: np.ndarray, p
                 chi2_thr: np.ndarray, ranges: np.ndarray, sigma: np.ndarray,
                 quality: np.ndarray, use_quality: bool, quality_power: float,
                 U: np.ndarray, cold: bool, max_iter: int, tol: np.ndarray, robust: int,
-                huber_k: float, rank_rtol: np.ndarray, beam: int, n_seeds: int, nms_cos: float,
+                huber_k: float, rank_rtol: float, beam: int, n_seeds: int, nms_cos: float,
                 init_iter: int, reinit: bool, want_cov: bool, ws: tuple,
                 out_az: np.ndarray, out_po: np.ndarray, out_pos: np.ndarray,
                 out_cov: np.ndarray, out_valid: np.ndarray, out_off: np.ndarray,
@@ -1243,8 +1380,8 @@ def solve_frame_ws(anchors: np.ndarray, lengths: np.ndarray, base: np.ndarray, p
     cstats[:, :] = 0.0
     if cold:
         init_all(anchors, lengths, base, parent, group, comp_ptr, comp_agents, comp_gptr,
-                 comp_groups, loc, anc_ptr, anc_idx, ranges, ws, dirs, beam, n_seeds, nms_cos,
-                 init_iter, tol, robust, huber_k, U, lam_state, cstats)
+                 comp_groups, loc, anc_ptr, anc_idx, ranges, ws, dirs, chi2_thr, beam, n_seeds,
+                 nms_cos, init_iter, tol, robust, huber_k, U, lam_state, cstats)
     iterate_all(anchors, lengths, base, parent, group, comp_ptr, comp_agents, comp_gptr,
                 comp_groups, loc, anc_ptr, anc_idx, ranges, ws, max_iter, tol, robust, huber_k,
                 U, lam_state, active, cstats)
@@ -1287,7 +1424,7 @@ def solve_frame(anchors: np.ndarray, lengths: np.ndarray, base: np.ndarray, pare
                 chi2_thr: np.ndarray, ranges: np.ndarray, sigma: np.ndarray,
                 quality: np.ndarray, use_quality: bool, quality_power: float,
                 U: np.ndarray, cold: bool, max_iter: int, tol: np.ndarray, robust: int,
-                huber_k: float, rank_rtol: np.ndarray, beam: int, n_seeds: int, nms_cos: float,
+                huber_k: float, rank_rtol: float, beam: int, n_seeds: int, nms_cos: float,
                 init_iter: int, reinit: bool, want_cov: bool,
                 out_az: np.ndarray, out_po: np.ndarray, out_pos: np.ndarray,
                 out_cov: np.ndarray, out_valid: np.ndarray, out_off: np.ndarray,
@@ -1299,3 +1436,46 @@ def solve_frame(anchors: np.ndarray, lengths: np.ndarray, base: np.ndarray, pare
                    use_quality, quality_power, U, cold, max_iter, tol, robust, huber_k,
                    rank_rtol, beam, n_seeds, nms_cos, init_iter, reinit, want_cov, ws, out_az,
                    out_po, out_pos, out_cov, out_valid, out_off, cstats, summary)
+
+
+# --------------------------------------------------------------------------------------
+# Entry points for tests and diagnostics (same code paths as the solver)
+# --------------------------------------------------------------------------------------
+@njit(cache=True, nogil=True, fastmath=False, error_model="numpy")
+def normal_equations(anchors: np.ndarray, lengths: np.ndarray, base: np.ndarray,
+                     parent: np.ndarray, group: np.ndarray, comp_ptr: np.ndarray,
+                     comp_agents: np.ndarray, comp_gptr: np.ndarray, comp_groups: np.ndarray,
+                     loc: np.ndarray, anc_ptr: np.ndarray, anc_idx: np.ndarray,
+                     ranges: np.ndarray, w: np.ndarray, U: np.ndarray,
+                     c: int) -> tuple[np.ndarray, np.ndarray, float, np.ndarray]:
+    """(H, g, cost, E) of component c at U with weights w, exactly as the LM loop builds them."""
+    ws = workspace_for(anchors, lengths, group, comp_ptr, anc_ptr)
+    A = ws[0]
+    r = ws[1]
+    Sw = ws[3]
+    Swr = ws[4]
+    E = ws[5]
+    forward_comp(c, U, lengths, base, parent, comp_ptr, comp_agents, A)
+    resid_comp(c, A, anchors, ranges, w, group, comp_ptr, comp_agents, r, Sw, Swr)
+    cost = cost_comp(c, r, w, group, comp_ptr, comp_agents, Sw, Swr)
+    m = build_comp(c, U, A, anchors, lengths, group, comp_ptr, comp_agents, comp_gptr,
+                   comp_groups, loc, anc_ptr, anc_idx, r, w, Sw, Swr, E, ws[6], ws[7], ws[8],
+                   ws[16], ws[17])
+    return ws[6][:m, :m].copy(), ws[7][:m].copy(), cost, E.copy()
+
+
+@njit(cache=True, nogil=True, fastmath=False, error_model="numpy")
+def lm_trace(anchors: np.ndarray, lengths: np.ndarray, base: np.ndarray, parent: np.ndarray,
+             group: np.ndarray, comp_ptr: np.ndarray, comp_agents: np.ndarray,
+             comp_gptr: np.ndarray, comp_groups: np.ndarray, loc: np.ndarray,
+             anc_ptr: np.ndarray, anc_idx: np.ndarray, ranges: np.ndarray, w: np.ndarray,
+             U: np.ndarray, c: int, budget: int, tol: np.ndarray) -> tuple[np.ndarray, int, bool]:
+    """Run LM on component c from U (updated) and return the cost after every iteration."""
+    ws = workspace_for(anchors, lengths, group, comp_ptr, anc_ptr)
+    nc = comp_ptr.shape[0] - 1
+    lam = np.zeros((nc, 2))
+    trace = np.full(budget, np.nan)
+    it, conv = lm_comp(c, U, anchors, lengths, base, parent, group, comp_ptr, comp_agents,
+                       comp_gptr, comp_groups, loc, anc_ptr, anc_idx, ranges, w, ws, budget,
+                       tol, ROBUST_NONE, 1.0, lam, trace)
+    return trace, it, conv

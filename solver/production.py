@@ -205,7 +205,7 @@ class ProductionSolver:
         covariance: bool = True,
         init_directions: int = 128,
         init_beam: int = 16,
-        init_seeds: int = 4,
+        init_seeds: int = 8,
         init_iterations: int = 30,
         deadline_chunk: int = 4,
     ) -> None:
@@ -361,7 +361,7 @@ class ProductionSolver:
         tol = self._tol
         rc = self._robust_code
         if cold:
-            k.init_all(*args, ranges, ws, self._dirs, self.init_beam, self.init_seeds,
+            k.init_all(*args, ranges, ws, self._dirs, self._chi2, self.init_beam, self.init_seeds,
                        self._nms_cos, self.init_iterations, tol, rc, self.huber_k, U, lam, cstats)
         used = 0
         hit = False
