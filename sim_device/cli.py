@@ -130,6 +130,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="agent clock rate errors uniform in +-PPM (default 20)")
     g.add_argument("--jitter-s", type=float, default=0.0, metavar="S",
                    help="std of the agents' transmit-instant jitter, s (default 0)")
+    g.add_argument("--dead-anchor", type=int, action="append", default=[], metavar="I",
+                   help="anchor index I hears nothing and is reported unhealthy (repeatable)")
     g.add_argument("--clock-start", choices=("near_wrap", "random"), default="near_wrap",
                    help="counters start within seconds of the 40-bit wrap (default) or "
                    "anywhere")
@@ -181,6 +183,7 @@ def config_from_args(args: argparse.Namespace) -> SimConfig:
             nlos_bias_m=tuple(args.nlos_bias),
             miss_prob=args.miss_prob,
             jitter_s=args.jitter_s,
+            dead_anchors=tuple(args.dead_anchor),
         ),
         faults=FaultConfig(
             rates=rates,

@@ -268,6 +268,16 @@ class SimulatedHub:
         self.radio = Radio(config.radio, np.array([a.rx_delay_ticks for a in body.anchors]),
                            np.random.default_rng(seeds[1]))
         self.faults = FaultInjector(config.faults, np.random.default_rng(seeds[2]))
+        for i in config.radio.dead_anchors:
+            if i >= body.n_anchors:
+                raise ConfigError(
+                    f"dead_anchors: anchor {i} does not exist (body {body.name} has "
+                    f"{body.n_anchors} anchors, 0..{body.n_anchors - 1})"
+                )
+        self._anchor_ok = (1 << body.n_anchors) - 1
+        for i in config.radio.dead_anchors:
+            self._anchor_ok &= ~(1 << i)
+        self._tx_delay = np.array([a.tx_delay_ticks for a in body.agents])
         self._gauss_sigma = config.radio.gaussian_sigma_m(body.sigma_matrix[:, 0])
         self._eff_sigma = config.radio.effective_sigma_m(body.sigma_matrix[:, 0])
         self.events: list[dict[str, Any]] = []
@@ -412,7 +422,7 @@ class SimulatedHub:
         t = s * TICK_S
         temp = self.config.temperature_c + 0.4 * math.sin(2.0 * math.pi * t / 300.0)
         return HubStatus(seq, self.hub_clock.reading(s), self.body.n_anchors,
-                         (1 << self.body.n_anchors) - 1, self._blinks_lost & 0xFFFF_FFFF,
+                         self._anchor_ok, self._blinks_lost & 0xFFFF_FFFF,
                          round(temp * 100.0))
 
     def _next_seq(self) -> int:
@@ -468,32 +478,26 @@ class SimulatedHub:
                 tx_times.append(tx)
         blink_t = (np.array(s_nom, dtype=np.float64) + deltas) * TICK_S
         az_all, po_all = self.motion.evaluate(blink_t)  # row k = pose at agent k's blink
-        anchors = body.anchor_positions
         pos = np.empty((n, 3))
-        dist = np.empty((n, body.n_anchors))
-        rx_rows: list[tuple[int, ...]] = []
-        q_rows = np.empty((n, body.n_anchors), dtype=np.uint8)
-        nlos = np.zeros((n, body.n_anchors), dtype=bool)
-        missed = np.zeros((n, body.n_anchors), dtype=bool)
+        for j in range(n):
+            pos[j] = positions(body, az_all[j], po_all[j])[j]
+        dist = np.linalg.norm(pos[:, None, :] - body.anchor_positions[None, :, :], axis=-1)
+        rec = self.radio.receive(dist, self._tx_delay, self._gauss_sigma)
+        steps = np.rint(deltas[:, None] + rec.rx_excess_ticks).astype(np.int64).tolist()
+        missed = rec.missed
+        miss_rows = missed.tolist()
+        q_lists = rec.quality.tolist()
+        self._blinks_lost += int(missed.sum())
         offsets = np.zeros(n)
         blocks = []
         for j, agent in enumerate(body.agents):
-            pos[j] = positions(body, az_all[j], po_all[j])[j]
-            dist[j] = np.linalg.norm(anchors - pos[j], axis=1)
-            rec = self.radio.receive(dist[j], agent.tx_delay_ticks, self._gauss_sigma[j:j + 1])
             base = hub.unwrapped(s_nom[j])
-            steps = np.rint(deltas[j] + rec.rx_excess_ticks).astype(np.int64)
-            rx = tuple(0 if m else int((base + int(k)) % WRAP40)
-                       for k, m in zip(steps, rec.missed, strict=True))
-            rx_rows.append(rx)
-            q_rows[j] = rec.quality
-            nlos[j] = rec.nlos
-            missed[j] = rec.missed
-            self._blinks_lost += int(rec.missed.sum())
+            rx = tuple(0 if m else (base + k) % WRAP40
+                       for k, m in zip(steps[j], miss_rows[j], strict=True))
             if self._agent_clock[j] is not None:
                 offsets[j] = M_PER_TICK * wrap_signed(base - tx_times[j] + deltas[j])
             blocks.append(AgentBlock(agent.radio_id, FLAG_TX_VALID, tx_times[j], rx,
-                                     tuple(int(v) for v in rec.quality)))
+                                     tuple(q_lists[j])))
         clocks = {
             name: {"offset_s": gc.offset_from(hub, s_frame) * TICK_S, "rate_ppm": gc.rate_ppm}
             for name, gc in self.group_clocks.items()
@@ -515,8 +519,8 @@ class SimulatedHub:
             "tx_time": tuple(tx_times),
             "range_offset_m": offsets,
             "clocks": clocks,
-            "quality": q_rows,
-            "nlos": nlos,
+            "quality": rec.quality,
+            "nlos": rec.nlos,
             "missed": missed,
             "sigma_m": self._eff_sigma,
         }

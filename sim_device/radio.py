@@ -22,7 +22,8 @@ agent's ranges in one round.
 
 Multipath/NLOS: with probability ``nlos_prob`` per reception a positive bias
 uniform in ``nlos_bias_m`` is added and the quality byte is low (``nlos_quality``).
-Missed receptions (probability ``miss_prob``): quality 0 and rx_time 0.
+Missed receptions (probability ``miss_prob``): quality 0 and rx_time 0. Anchors in
+``dead_anchors`` (indices) hear nothing and are reported unhealthy in HUB_STATUS.
 Line-of-sight receptions have quality in ``los_quality``.
 """
 
@@ -74,6 +75,7 @@ class RadioConfig:
     los_quality: tuple[int, int] = (200, 255)
     miss_prob: float = 0.0
     jitter_s: float = 0.0
+    dead_anchors: tuple[int, ...] = ()
 
     def __post_init__(self) -> None:
         if self.sigma_m is not None and not (math.isfinite(self.sigma_m) and self.sigma_m >= 0):
@@ -87,6 +89,9 @@ class RadioConfig:
         _check_qrange("los_quality", self.los_quality, 1)
         if not (math.isfinite(self.jitter_s) and self.jitter_s >= 0):
             raise ConfigError(f"jitter_s: {self.jitter_s} must be a non-negative time (s)")
+        for i in self.dead_anchors:
+            if not 0 <= i < 16:
+                raise ConfigError(f"dead_anchors: anchor index {i} outside 0..15")
 
     def total_sigma_m(self, body_sigma_m: FloatArray) -> FloatArray:
         """The requested total σ per measurement (m): the override or the body's."""
@@ -116,7 +121,8 @@ class Reception:
     """One blink as heard by every anchor.
 
     ``rx_excess_ticks``: arrival minus transmit instant in the hub clock (ticks,
-    continuous, incl. delays, bias and noise), shape (n_anchors,); ``quality``: uint8;
+    continuous, incl. delays, bias and noise), shape (n_agents, n_anchors); ``quality``:
+    uint8;
     ``nlos`` / ``missed``: boolean masks.
     """
 
@@ -135,28 +141,43 @@ class Radio:
         self.rx_delay_ticks = np.asarray(rx_delay_ticks, dtype=np.float64)
         self.rng = rng
 
-    def receive(self, distances_m: FloatArray, tx_delay_ticks: float,
+    def receive(self, distances_m: FloatArray, tx_delay_ticks: FloatArray,
                 gaussian_sigma_m: FloatArray) -> Reception:
-        """Receptions of one blink at distances ``distances_m`` (n_anchors,), m."""
+        """Receptions of one round's blinks.
+
+        Args:
+            distances_m: true distances, shape (n_agents, n_anchors), m.
+            tx_delay_ticks: transmit antenna delay per agent, (n_agents,), ticks.
+            gaussian_sigma_m: σ of the Gaussian part per agent, (n_agents,), m.
+
+        Returns:
+            A :class:`Reception` whose arrays are shaped (n_agents, n_anchors).
+        """
         cfg = self.config
         rng = self.rng
-        n = distances_m.shape[0]
-        excess = (distances_m / M_PER_TICK + self.rx_delay_ticks + tx_delay_ticks
-                  + rng.standard_normal(n) * (gaussian_sigma_m / M_PER_TICK))
+        shape = distances_m.shape
+        excess = (distances_m / M_PER_TICK + self.rx_delay_ticks[None, :]
+                  + np.asarray(tx_delay_ticks, dtype=np.float64)[:, None]
+                  + rng.standard_normal(shape)
+                  * (np.asarray(gaussian_sigma_m, dtype=np.float64)[:, None] / M_PER_TICK))
         if cfg.jitter_s > 0.0:
-            # Jitter moves the transmit instant: one draw shared by every anchor.
-            excess = excess - rng.standard_normal() * cfg.jitter_s * TICKS_PER_S
-        nlos: NDArray[np.bool_] = np.zeros(n, dtype=bool)
-        missed: NDArray[np.bool_] = np.zeros(n, dtype=bool)
+            # Jitter moves the transmit instant: one draw per blink, shared by every anchor.
+            jit = np.asarray(rng.standard_normal(shape[0])) * (cfg.jitter_s * TICKS_PER_S)
+            excess = excess + jit[:, None]
+        nlos: NDArray[np.bool_] = np.zeros(shape, dtype=bool)
+        missed: NDArray[np.bool_] = np.zeros(shape, dtype=bool)
         if cfg.nlos_prob > 0:
-            nlos = np.asarray(rng.random(n) < cfg.nlos_prob)
+            nlos = np.asarray(rng.random(shape) < cfg.nlos_prob)
         if cfg.miss_prob > 0:
-            missed = np.asarray(rng.random(n) < cfg.miss_prob)
-        q = np.asarray(rng.integers(cfg.los_quality[0], cfg.los_quality[1] + 1, size=n))
+            missed = np.asarray(rng.random(shape) < cfg.miss_prob)
+        if cfg.dead_anchors:
+            missed = missed.copy()
+            missed[:, list(cfg.dead_anchors)] = True
+        q = np.asarray(rng.integers(cfg.los_quality[0], cfg.los_quality[1] + 1, size=shape))
         if nlos.any():
-            bias = rng.uniform(cfg.nlos_bias_m[0], cfg.nlos_bias_m[1], size=n)
+            bias = rng.uniform(cfg.nlos_bias_m[0], cfg.nlos_bias_m[1], size=shape)
             excess = excess + np.where(nlos, bias / M_PER_TICK, 0.0)
-            low = rng.integers(cfg.nlos_quality[0], cfg.nlos_quality[1] + 1, size=n)
+            low = rng.integers(cfg.nlos_quality[0], cfg.nlos_quality[1] + 1, size=shape)
             q = np.where(nlos, low, q)
         quality = np.where(missed, 0, q).astype(np.uint8)
         return Reception(rx_excess_ticks=excess, quality=quality, nlos=nlos & ~missed,

@@ -264,3 +264,25 @@ def test_radio_config_rejects_bad_values() -> None:
 
 def test_tick_constants_agree() -> None:
     assert abs(TICK_S * TICKS_PER_S - 1.0) < 1e-15
+
+
+def test_tx_jitter_adds_an_error_common_to_an_agents_ranges() -> None:
+    jitter_s = 20e-12  # 20 ps ≈ 6 mm of range
+    d = run_decoded(800, seed=33, clock_case="synchronous", radio=RadioConfig(jitter_s=jitter_s))
+    err = np.array([r.ranges_m - t.distances_m for r, t in zip(d.ranges, d.truths, strict=True)])
+    common = err.mean(axis=2)  # per round and agent: mean over the 4 anchors
+    expect = math.sqrt((C_M_PER_S * jitter_s) ** 2 + PAPER_SIGMA_M**2 / 4)
+    assert abs(common.std() - expect) < _std_tolerance(common.size, expect)
+    within = (err - common[..., None]).std() * math.sqrt(4 / 3)
+    assert abs(within - PAPER_SIGMA_M) < _std_tolerance(err.size, PAPER_SIGMA_M)
+
+
+def test_dead_anchors_hear_nothing_and_are_reported_unhealthy() -> None:
+    d = run_decoded(250, seed=34, radio=RadioConfig(dead_anchors=(2,)))
+    ranges = np.array([r.ranges_m for r in d.ranges])
+    assert np.isnan(ranges[:, :, 2]).all() and np.isfinite(ranges[:, :, [0, 1, 3]]).all()
+    statuses = [f.frame for f in d.frames if isinstance(f.frame, HubStatus)]
+    assert statuses and all(s.anchor_ok == 0b1011 for s in statuses)
+    assert statuses[0].blinks_lost == 2 * 100  # the 100 rounds before 1 s × 2 agents
+    with pytest.raises(ConfigError, match="anchor 7 does not exist"):
+        SimulatedHub(SimConfig(radio=RadioConfig(dead_anchors=(7,))))
