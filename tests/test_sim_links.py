@@ -238,20 +238,22 @@ def test_cli_capture_equals_the_python_api_and_writes_truth(tmp_path: Path) -> N
         if isinstance(f.frame, RangingRound):
             r = by_seq[(boot, f.frame.seq)]
             assert r["hub_time"] == f.frame.hub_time
-            assert [a["radio_id"] for a in r["agents"]] == [1, 2]
-            assert [a["quality"] for a in r["agents"]] == [list(b.qualities)
-                                                            for b in f.frame.agents]
+            assert r["radio_ids"] == [1, 2] and r["agents"] == ["elbow", "wrist"]
+            assert r["quality"] == [list(b.qualities) for b in f.frame.agents]
+            assert r["tx_time"] == [b.tx_time for b in f.frame.agents]
     r = rounds[10]
     assert set(r) >= {"seq", "hub_time", "hub_time_s", "t_s", "azimuth", "polar", "agents",
-                      "clocks", "faults", "delivered"}
-    assert set(r["clocks"]) == {"elbow", "wrist"}
+                      "radio_ids", "groups", "positions_m", "distances_m", "range_offset_m",
+                      "clocks", "faults", "delivered", "lost", "nlos", "missed", "sigma_m"}
+    assert set(r["clocks"]) == {"elbow", "wrist"} and r["groups"] == ["elbow", "wrist"]
     assert set(r["clocks"]["elbow"]) == {"offset_s", "rate_ppm"}
-    wrist = r["agents"][1]
-    # the wrist position is the chain at the wrist's blink instant
-    p = positions(body, np.array([r["agents"][0]["azimuth"], wrist["azimuth"]]),
-                  np.array([r["agents"][0]["polar"], wrist["polar"]]))
-    assert np.linalg.norm(p[0] - np.array(r["agents"][0]["position_m"])) < 1e-12
-    assert np.linalg.norm(p[1] - np.array(wrist["position_m"])) < 0.01  # elbow moved 1 ms
+    # the wrist position is the chain at the wrist's blink instant; the elbow's row is
+    # the chain at the elbow's (1 ms earlier), so mixing them is off by ≤ 1 ms of motion
+    p = positions(body, np.array(r["azimuth"]), np.array(r["polar"]))
+    assert np.linalg.norm(p[0] - np.array(r["positions_m"][0])) < 1e-7
+    assert np.linalg.norm(p[1] - np.array(r["positions_m"][1])) < 0.01
+    d = np.linalg.norm(np.array(r["positions_m"])[:, None] - body.anchor_positions[None], axis=-1)
+    np.testing.assert_allclose(d, r["distances_m"], atol=1e-7)
     # a truth file replays as a motion file
     replay = subprocess.run(
         sim_command("--link", f"file:{tmp_path / 'replay.bin'}", "--rounds", "20",

@@ -85,6 +85,8 @@ def test_hub_time_wraps_within_seconds_and_the_driver_unwraps_it() -> None:
     t_true = np.array([t.t_s for t in d.truths])
     # the converter's continuous time runs exactly with the hub clock
     np.testing.assert_allclose(t_conv - t_conv[0], t_true - t_true[0], atol=1e-9)
+    # before any reboot the truth's hub_time_s is the converter's time base itself
+    np.testing.assert_allclose(t_conv, [t.hub_time_s for t in d.truths], atol=1e-9)
     np.testing.assert_allclose(np.array([t.hub_time_s for t in d.truths]) - t_true,
                                d.truths[0].hub_time_s - t_true[0], atol=1e-9)
 
