@@ -15,6 +15,7 @@ missing, which is reported on stderr), 2 on bad options or a failed experiment.
 from __future__ import annotations
 
 import argparse
+import subprocess
 import sys
 import time
 from dataclasses import replace
@@ -65,6 +66,19 @@ def settings_from_args(args: argparse.Namespace) -> Settings:
     return replace(Settings(), seed=args.seed, sizes=sizes)
 
 
+def source_version() -> str:
+    """``git describe`` of the tree the solvers come from, or "unknown" outside git."""
+    here = Path(__file__).resolve().parent
+    try:
+        out = subprocess.run(
+            ["git", "describe", "--always", "--dirty"], cwd=here, capture_output=True,
+            text=True, timeout=10, check=True,
+        )
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+    return out.stdout.strip() or "unknown"
+
+
 def main(args: argparse.Namespace) -> int:
     """Run the chosen experiments; returns the exit status."""
     try:
@@ -104,7 +118,7 @@ def _main(args: argparse.Namespace) -> int:
             f"{settings.rate_hz:g} Hz; paper TS ≤{settings.paper_max_iterations} iterations "
             f"(iterations experiment ≤{settings.iterations_cap}), step threshold "
             f"{settings.paper_step_tol_rad:g} rad; {len(rows)} rows; "
-            f"{time.monotonic() - started:.0f} s."
+            f"{time.monotonic() - started:.0f} s; source `{source_version()}`."
         )
         print(f"wrote {csv_path} ({len(rows)} rows)")
     summary = out / SUMMARY_NAME

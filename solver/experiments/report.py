@@ -26,6 +26,8 @@ CLOSE_RATIO = 1.25
 CLEAR_RATIO = 1.5
 #: Finding 6: a start "cannot follow" when its median error is this many times larger.
 FOLLOW_RATIO = 3.0
+#: Finding 6, reported alongside: a frame is "off the path" beyond this wrist error, m.
+OFF_PATH_M = 0.05
 
 
 @dataclass(frozen=True)
@@ -100,6 +102,12 @@ _CLAIMS = {
 class _Stats:
     def __init__(self, rows: Iterable[Row]) -> None:
         self._groups = group_rows(rows)
+
+    def off_path(self, exp: str, case: str, label: str) -> float:
+        group = self._groups.get((exp, case, label, "wrist"), [])
+        if not group:
+            return math.nan
+        return sum(not r.error_m <= OFF_PATH_M for r in group) / len(group)
 
     def get(self, exp: str, case: str, label: str, agent: str, q: float) -> float | None:
         group = self._groups.get((exp, case, label, agent))
@@ -212,7 +220,12 @@ def findings(rows: Iterable[Row]) -> list[Finding]:
         oks.append(max(_ratio(p, v), _ratio(v, p)) <= CLOSE_RATIO)
         ev.append(f"wrist median: random {_cm(r)}, predicted {_cm(p)}, previous {_cm(v)} cm "
                   f"(random/predicted x{_ratio(r, p):.1f}, predicted/previous "
-                  f"x{_ratio(p, v):.2f})")
+                  f"x{_ratio(p, v):.2f}); frames off the path (wrist error > "
+                  f"{_cm(OFF_PATH_M)} cm): " + ", ".join(
+                      f"{start} {100 * s.off_path('trajectory', 'asynchronous', label):.1f}%"
+                      for start, label in (("random", "paper@random"),
+                                           ("predicted", "paper@predicted"),
+                                           ("previous", "paper@previous"))))
     out.append(Finding(6, _CLAIMS[6], _verdict(oks), "; ".join(ev)))
     return out
 
@@ -221,9 +234,69 @@ def _fmt_cm(x: float) -> str:
     return "∞" if math.isinf(x) else f"{100 * x:.3f}"
 
 
+def compact_error_table(rows: Sequence[Row], experiment: str,
+                        agents: Sequence[str]) -> list[str]:
+    """Markdown table: per clock case and method@start, median / p90 per agent (cm)."""
+    lines = summarise([r for r in rows if r.experiment == experiment and r.agent in agents])
+    if not lines:
+        return []
+    by = {(sl.clock_case, sl.label, sl.agent): sl for sl in lines}
+    keys = list(dict.fromkeys((sl.clock_case, sl.label) for sl in lines))
+    head = " | ".join(f"{a} median | {a} p90" for a in agents)
+    out = [f"| clock case | method@start | {head} | CRLB median ({', '.join(agents)}) |",
+           "|---|---|" + "---:|---:|" * len(agents) + "---:|"]
+    for case, label in keys:
+        cells = []
+        bounds = []
+        for a in agents:
+            sl = by.get((case, label, a))
+            cells += ([_fmt_cm(sl.median_m), _fmt_cm(sl.p90_m)] if sl else ["", ""])
+            bounds.append(_fmt_cm(sl.crlb_median_m) if sl else "")
+        out.append(f"| {case} | {label} | " + " | ".join(cells) + f" | {' / '.join(bounds)} |")
+    return out
+
+
+def iterations_table(rows: Sequence[Row], experiment: str = "iterations") -> list[str]:
+    """Markdown table: iterations per clock case and method@start (one row per frame).
+
+    Medians and 90th percentiles count frames that did not converge as infinite.
+    """
+    frames = [r for r in rows if r.experiment == experiment and r.agent == rows_first_agent(
+        rows, experiment)]
+    if not frames:
+        return []
+    out = ["| clock case | method@start | frames | converged | iterations median | "
+           "iterations p90 |", "|---|---|---:|---:|---:|---:|"]
+    for (_, case, label, _), group in group_rows(frames).items():
+        its = [float(r.iterations) if r.converged else math.nan for r in group]
+        med, p90 = percentile(its, 50), percentile(its, 90)
+        conv = sum(r.converged for r in group) / len(group)
+        out.append(f"| {case} | {label} | {len(group)} | {100 * conv:.1f}% | "
+                   f"{'∞' if math.isinf(med) else f'{med:.0f}'} | "
+                   f"{'∞' if math.isinf(p90) else f'{p90:.0f}'} |")
+    return out
+
+
+def rows_first_agent(rows: Sequence[Row], experiment: str) -> str:
+    """The first agent named in an experiment's rows (iterations are per frame)."""
+    return next((r.agent for r in rows if r.experiment == experiment), "")
+
+
 def render_markdown(rows: Sequence[Row], header: str = "") -> str:
     """``summary.md``: the per-group table (cm) and the findings with their evidence."""
     lines = [f"# Experiment summary\n\n{header}".rstrip() + "\n"]
+    for title, exp, agents in (
+        ("Paper arm, Monte Carlo (Figs. 2, 3)", "arm", ("elbow", "wrist")),
+        ("Full body, partial group synchronous", "full_body", ("left_elbow", "left_wrist")),
+        ("Trajectory (Fig. 4)", "trajectory", ("elbow", "wrist")),
+        ("Trajectory, iterations experiment", "iterations", ("elbow", "wrist")),
+    ):
+        table = compact_error_table(rows, exp, agents)
+        if table:
+            lines += [f"## {title}: position error (cm)\n", *table, ""]
+    table = iterations_table(rows)
+    if table:
+        lines += ["## Iterations to convergence (trajectory, per frame)\n", *table, ""]
     lines.append("## Position error per method and case (cm)\n")
     lines.append("| experiment | clock case | method@start | agent | n | median | p90 | "
                  "failed | CRLB median | iterations (median) | converged |")
