@@ -100,7 +100,10 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--link", required=True, metavar="SPEC",
                    help="pty:PATH (symlink to a new pty), serial:DEVICE, tcp:PORT "
                    "(127.0.0.1; 0 = any free port) or file:PATH")
-    g.add_argument("--baudrate", type=int, default=921_600, help="for serial: (default 921600)")
+    g.add_argument("--baudrate", type=int, default=921_600,
+                   help="line rate of the hub's UART (default 921600): serial: opens the port "
+                   "at it; pty: frames are paced to it in real time (10 bits per byte); "
+                   "0 = unlimited")
     g.add_argument("--truth", metavar="FILE", help="write the ground truth as JSON lines")
     g.add_argument("--duration", type=float, metavar="S",
                    help="stop after S seconds of simulation time")
@@ -225,6 +228,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         parser.error("--duration must be >= 0")
     if args.rounds is not None and args.rounds < 0:
         parser.error("--rounds must be >= 0")
+    if args.baudrate < 0:
+        parser.error("--baudrate must be >= 0")
     stop = {"flag": False}
 
     def on_signal(signum: int, frame: FrameType | None) -> None:
@@ -239,7 +244,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         try:
             hub = SimulatedHub(config_from_args(args))
-            link = open_link(args.link, args.baudrate)
+            link = open_link(args.link, args.baudrate or 921_600)
         except SimError as exc:
             print(f"uwb-sim: error: {exc}", file=sys.stderr)
             return 2
@@ -263,7 +268,10 @@ def main(argv: Sequence[str] | None = None) -> int:
             try:
                 stats = run(hub, link, realtime=realtime, duration_s=args.duration,
                             n_rounds=args.rounds, truth=truth, say=say,
-                            should_stop=lambda: stop["flag"])
+                            should_stop=lambda: stop["flag"],
+                            baudrate=args.baudrate if link.models_uart else None,
+                            warn=lambda msg: print(f"uwb-sim: warning: {msg}",
+                                                   file=sys.stderr))
             except SimError as exc:
                 print(f"uwb-sim: error: {exc}", file=sys.stderr)
                 return 2

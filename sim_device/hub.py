@@ -353,19 +353,22 @@ class SimulatedHub:
                 yield self._event({"event": "replug", "t_s": t_round})
                 if fcfg.unplug_reboots:
                     yield from self._reboot(t_round, s_round)
+            # Events take effect at the first round boundary at or after their time, and
+            # carry that time, so the timeline stays in order.
             if unplugs and t_round >= unplugs[0]:
-                t_u = unplugs.pop(0)
+                unplugs.pop(0)
                 if self._unplugged_until is None:
-                    self._unplugged_until = t_u + fcfg.unplug_for_s
-                    yield self._event({"event": "unplug", "t_s": t_u, "for_s": fcfg.unplug_for_s})
+                    self._unplugged_until = t_round + fcfg.unplug_for_s
+                    yield self._event({"event": "unplug", "t_s": t_round,
+                                       "for_s": fcfg.unplug_for_s})
                     if fcfg.unplug_reboots:
                         self._off = True
             if reboots and t_round >= reboots[0]:
-                t_b = reboots.pop(0)
-                yield self._event({"event": "reboot_start", "t_s": t_b,
+                reboots.pop(0)
+                yield self._event({"event": "reboot_start", "t_s": t_round,
                                    "gap_s": fcfg.reboot_gap_s})
                 self._off = True
-                self._reboot_at_s = t_b + fcfg.reboot_gap_s
+                self._reboot_at_s = t_round + fcfg.reboot_gap_s
             if self._off:
                 wake = self._reboot_at_s
                 if wake is not None and t_round >= wake:

@@ -50,6 +50,8 @@ class Link(ABC):
 
     #: Pace by the hub clock unless the user asks for ``--fast``.
     realtime_default = True
+    #: The runner should model the hub's UART rate on this link (a pty has none).
+    models_uart = False
 
     def __init__(self) -> None:
         self.bytes_written = 0
@@ -91,6 +93,8 @@ class PtyLink(Link):
         LinkError: the symlink's directory does not exist, or ``path`` exists and is
             not a symlink.
     """
+
+    models_uart = True
 
     def __init__(self, path: str | Path) -> None:
         super().__init__()
