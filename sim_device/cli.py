@@ -26,7 +26,7 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 from types import FrameType
-from typing import IO, Any
+from typing import IO
 
 from sim_device.clocks import ClockSettings
 from sim_device.errors import SimError
@@ -201,25 +201,6 @@ def config_from_args(args: argparse.Namespace) -> SimConfig:
     )
 
 
-def describe(hub: SimulatedHub, args: argparse.Namespace) -> dict[str, Any]:
-    """The first truth-file line: what is being simulated."""
-    body = hub.body
-    return {
-        "event": "start",
-        "t_s": 0.0,
-        "body": body.name,
-        "clock_case": body.clock_case,
-        "rate_hz": hub.config.rate_hz,
-        "seed": hub.config.seed,
-        "motion": args.motion_file or args.motion,
-        "agent_names": list(body.agent_names),
-        "radio_ids": list(body.radio_ids),
-        "groups": {name: {"rate_ppm": gc.rate_ppm} for name, gc in hub.group_clocks.items()},
-        "sigma_m": hub.effective_sigma_m.tolist(),
-        "blink_spacing_s": hub.spacing_ticks / (128 * 499.2e6),
-    }
-
-
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of ``uwb-sim``; returns the exit status."""
     parser = build_parser()
@@ -256,7 +237,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                     print(f"uwb-sim: error: --truth {args.truth}: {exc.strerror or exc}",
                           file=sys.stderr)
                     return 2
-                truth.write(json.dumps(describe(hub, args)) + "\n")
+                truth.write(json.dumps(hub.start_record(args.motion_file or args.motion)) + "\n")
             say(link.description)
             if args.truth:
                 say(f"truth: {args.truth}")

@@ -292,6 +292,27 @@ class SimulatedHub:
         """Std of each agent's total range error incl. tick rounding, m (see radio)."""
         return self._eff_sigma.copy()
 
+    def start_record(self, motion: str | None = None) -> dict[str, Any]:
+        """The first line of a truth file: what is being simulated (JSON-ready)."""
+        body = self.body
+        label = motion if motion is not None else (
+            self.config.motion_file or (self.config.motion if isinstance(self.config.motion, str)
+                                        else type(self.config.motion).__name__))
+        return {
+            "event": "start",
+            "t_s": 0.0,
+            "body": body.name,
+            "clock_case": body.clock_case,
+            "rate_hz": self.config.rate_hz,
+            "seed": self.config.seed,
+            "motion": label,
+            "agent_names": list(body.agent_names),
+            "radio_ids": list(body.radio_ids),
+            "groups": {name: {"rate_ppm": gc.rate_ppm} for name, gc in self.group_clocks.items()},
+            "sigma_m": self._eff_sigma.tolist(),
+            "blink_spacing_s": self.spacing_ticks * TICK_S,
+        }
+
     def emissions(self) -> Iterator[Emission]:
         """The hub's endless timeline of emissions in simulation-time order.
 

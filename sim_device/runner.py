@@ -92,6 +92,9 @@ def run(
         if truth is not None:
             truth.write(json.dumps(obj, separators=(",", ":")) + "\n")
 
+    if n_rounds is not None and n_rounds <= 0:
+        return RunStats(rounds=0, frames=0, bytes_written=link.bytes_written,
+                        bytes_dropped=link.bytes_dropped, sim_time_s=0.0, stopped=False)
     for em in hub.emissions():
         if should_stop():
             stopped = True

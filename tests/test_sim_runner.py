@@ -9,10 +9,14 @@ from pathlib import Path
 import pytest
 
 from drivers.decoder import decode_all
+from drivers.protocol import RangingRound
+from sim_device.errors import SimError
+from sim_device.faults import FaultConfig
 from sim_device.hub import SimConfig, SimulatedHub
 from sim_device.links import FileLink
 from sim_device.runner import run as run_hub
 from sim_device.runner import uart_schedule
+from sim_device.truth import load_truth
 
 
 def test_uart_schedule_queues_frames_behind_each_other() -> None:
@@ -62,3 +66,39 @@ def test_run_stops_when_asked(tmp_path: Path) -> None:
     with FileLink(tmp_path / "cap.bin") as link:
         stats = run_hub(hub, link, realtime=False, should_stop=stop)
     assert stats.stopped and 0 < stats.rounds < 50
+
+
+def test_zero_rounds_sends_nothing(tmp_path: Path) -> None:
+    with FileLink(tmp_path / "cap.bin") as link:
+        stats = run_hub(SimulatedHub(SimConfig()), link, realtime=False, n_rounds=0)
+    assert stats.rounds == 0 and (tmp_path / "cap.bin").read_bytes() == b""
+
+
+def test_truth_files_load_back_even_while_being_written(tmp_path: Path) -> None:
+    p = tmp_path / "truth.jsonl"
+    hub = SimulatedHub(SimConfig(seed=63, faults=FaultConfig(reboot_at=(0.3,))))
+    with FileLink(tmp_path / "cap.bin") as link, open(p, "w") as f:
+        f.write(json.dumps(hub.start_record()) + "\n")
+        run_hub(hub, link, realtime=False, n_rounds=60, truth=f)
+    t = load_truth(p)
+    assert t.start["motion"] == "walk" and t.start["agent_names"] == ["elbow", "wrist"]
+    assert len(t.rounds) == 60 and [e["event"] for e in t.events] == ["reboot_start", "reboot"]
+    keys = t.by_key()
+    assert len(keys) == 60 and {k[0] for k in keys} == {0, 1}
+    frames, _ = decode_all((tmp_path / "cap.bin").read_bytes())
+    boot = 0
+    for df in frames:
+        boot += df.reboot
+        if isinstance(df.frame, RangingRound):
+            assert keys[(boot, df.frame.seq)]["hub_time"] == df.frame.hub_time
+    # a partial last line (the simulator still writing) is ignored
+    with open(p, "a") as f:
+        f.write('{"round": 60, "bo')
+    assert len(load_truth(p).rounds) == 60
+    bad = tmp_path / "bad.jsonl"
+    bad.write_text('{"round": 1}\n')
+    with pytest.raises(SimError, match=r"bad\.jsonl:1: the first line must be the start"):
+        load_truth(bad)
+    bad.write_text('{"event": "start"}\nnot json\n')
+    with pytest.raises(SimError, match=r":2: not valid JSON"):
+        load_truth(bad)
