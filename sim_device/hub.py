@@ -162,14 +162,18 @@ class RoundTruth:
     lost: str | None = None
 
     def to_dict(self) -> dict[str, Any]:
-        """JSON-ready form (one truth-file line); per-agent lists are in body order.
+        """JSON-ready form (one truth-file line); see ``docs/sim.md`` for the keys.
 
-        Angles are rounded to 1e-10 rad and positions and distances to 1e-8 m (far
-        below the ranging noise) to keep the file small; times and offsets are exact.
+        Top level: the frame and the angles of all agents (lists in body order, the
+        motion-file format); ``agents``: one object per agent in body order. Angles are
+        rounded to 1e-10 rad and positions and distances to 1e-8 m (far below the
+        ranging noise) to keep the file small; times and offsets are exact.
         """
-        def r(a: NDArray[Any], nd: int) -> Any:
-            return np.round(a, nd).tolist()
-
+        az = np.round(self.azimuth, 10)
+        po = np.round(self.polar, 10)
+        pos = np.round(self.positions_m, 8).tolist()
+        dist = np.round(self.distances_m, 8).tolist()
+        quality = self.quality.tolist()
         return {
             "round": self.round,
             "boot": self.boot,
@@ -177,20 +181,29 @@ class RoundTruth:
             "hub_time": self.hub_time,
             "hub_time_s": self.hub_time_s,
             "t_s": self.t_s,
-            "agents": list(self.agent_names),
-            "radio_ids": list(self.radio_ids),
-            "groups": list(self.agent_groups),
-            "azimuth": r(self.azimuth, 10),
-            "polar": r(self.polar, 10),
-            "positions_m": r(self.positions_m, 8),
-            "blink_t_s": self.blink_t_s.tolist(),
-            "tx_time": list(self.tx_time),
-            "range_offset_m": self.range_offset_m.tolist(),
-            "distances_m": r(self.distances_m, 8),
-            "quality": self.quality.tolist(),
-            "nlos": np.argwhere(self.nlos).tolist(),
-            "missed": np.argwhere(self.missed).tolist(),
-            "sigma_m": self.sigma_m.tolist(),
+            "azimuth": az.tolist(),
+            "polar": po.tolist(),
+            "agents": [
+                {
+                    "name": name,
+                    "radio_id": rid,
+                    "group": grp,
+                    "azimuth": float(az[j]),
+                    "polar": float(po[j]),
+                    "position_m": pos[j],
+                    "blink_t_s": float(self.blink_t_s[j]),
+                    "tx_time": self.tx_time[j],
+                    "range_offset_m": float(self.range_offset_m[j]),
+                    "sigma_m": float(self.sigma_m[j]),
+                    "distances_m": dist[j],
+                    "quality": quality[j],
+                    "nlos": np.nonzero(self.nlos[j])[0].tolist(),
+                    "missed": np.nonzero(self.missed[j])[0].tolist(),
+                }
+                for j, (name, rid, grp) in enumerate(
+                    zip(self.agent_names, self.radio_ids, self.agent_groups, strict=True)
+                )
+            ],
             "clocks": {k: dict(v) for k, v in self.clocks.items()},
             "faults": list(self.faults),
             "delivered": self.delivered,

@@ -238,22 +238,29 @@ def test_cli_capture_equals_the_python_api_and_writes_truth(tmp_path: Path) -> N
         if isinstance(f.frame, RangingRound):
             r = by_seq[(boot, f.frame.seq)]
             assert r["hub_time"] == f.frame.hub_time
-            assert r["radio_ids"] == [1, 2] and r["agents"] == ["elbow", "wrist"]
-            assert r["quality"] == [list(b.qualities) for b in f.frame.agents]
-            assert r["tx_time"] == [b.tx_time for b in f.frame.agents]
+            assert [a["radio_id"] for a in r["agents"]] == [1, 2]
+            assert [a["name"] for a in r["agents"]] == ["elbow", "wrist"]
+            assert [a["quality"] for a in r["agents"]] == [list(b.qualities)
+                                                            for b in f.frame.agents]
+            assert [a["tx_time"] for a in r["agents"]] == [b.tx_time for b in f.frame.agents]
     r = rounds[10]
-    assert set(r) >= {"seq", "hub_time", "hub_time_s", "t_s", "azimuth", "polar", "agents",
-                      "radio_ids", "groups", "positions_m", "distances_m", "range_offset_m",
-                      "clocks", "faults", "delivered", "lost", "nlos", "missed", "sigma_m"}
-    assert set(r["clocks"]) == {"elbow", "wrist"} and r["groups"] == ["elbow", "wrist"]
+    assert set(r) == {"round", "boot", "seq", "hub_time", "hub_time_s", "t_s", "azimuth",
+                      "polar", "agents", "clocks", "faults", "delivered", "lost"}
+    assert set(r["agents"][0]) == {"name", "radio_id", "group", "azimuth", "polar",
+                                   "position_m", "blink_t_s", "tx_time", "range_offset_m",
+                                   "sigma_m", "distances_m", "quality", "nlos", "missed"}
+    assert set(r["clocks"]) == {"elbow", "wrist"}
+    assert [a["group"] for a in r["agents"]] == ["elbow", "wrist"]
     assert set(r["clocks"]["elbow"]) == {"offset_s", "rate_ppm"}
+    assert r["azimuth"] == [a["azimuth"] for a in r["agents"]]
     # the wrist position is the chain at the wrist's blink instant; the elbow's row is
     # the chain at the elbow's (1 ms earlier), so mixing them is off by ≤ 1 ms of motion
+    pos = np.array([a["position_m"] for a in r["agents"]])
     p = positions(body, np.array(r["azimuth"]), np.array(r["polar"]))
-    assert np.linalg.norm(p[0] - np.array(r["positions_m"][0])) < 1e-7
-    assert np.linalg.norm(p[1] - np.array(r["positions_m"][1])) < 0.01
-    d = np.linalg.norm(np.array(r["positions_m"])[:, None] - body.anchor_positions[None], axis=-1)
-    np.testing.assert_allclose(d, r["distances_m"], atol=1e-7)
+    assert np.linalg.norm(p[0] - pos[0]) < 1e-7
+    assert np.linalg.norm(p[1] - pos[1]) < 0.01
+    d = np.linalg.norm(pos[:, None] - body.anchor_positions[None], axis=-1)
+    np.testing.assert_allclose(d, [a["distances_m"] for a in r["agents"]], atol=1e-7)
     # a truth file replays as a motion file
     replay = subprocess.run(
         sim_command("--link", f"file:{tmp_path / 'replay.bin'}", "--rounds", "20",
