@@ -320,7 +320,7 @@ def test_sizes_and_settings_validate() -> None:
     with pytest.raises(ExperimentError, match="--trials"):
         config.DEFAULT_SIZES.with_trials(0)
     s = config.DEFAULT_SIZES.with_trials(300)
-    assert s.arm_trials == 300 and s.full_body_trials == 30
+    assert s.arm_trials == 300 and s.full_body_trials == 36
     with pytest.raises(ExperimentError, match="rate_hz"):
         config.Settings(rate_hz=0.0)
     assert plan_sizes(["fig3"], config.Settings(sizes=config.QUICK_SIZES)) == {

@@ -69,8 +69,8 @@ class Sizes:
 
 #: Default sizes: the published figures; a few minutes on a 2-core machine.
 DEFAULT_SIZES = Sizes(
-    arm_trials=1000,
-    full_body_trials=100,
+    arm_trials=500,
+    full_body_trials=60,
     trajectory_steps=200,
     trajectory_runs=3,
     iteration_steps=200,

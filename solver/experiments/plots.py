@@ -179,7 +179,8 @@ def plot_fig3(rows: Sequence[Row], out: Path) -> list[Path]:
 
 
 def plot_fig4(rows: Sequence[Row], out: Path) -> list[Path]:
-    """Fig. 4: the wrist path (x–y, every 4th frame) with estimates, and error over time."""
+    """Fig. 4: the wrist path (x–y, truth every 4th frame as in the paper) with every
+    frame's estimate per start, and the wrist error over time (run 0)."""
     wrist = [r for r in rows if r.experiment == "trajectory" and r.agent == "wrist"
              and r.trial == 0]
     if not wrist:
@@ -193,16 +194,17 @@ def plot_fig4(rows: Sequence[Row], out: Path) -> list[Path]:
         ax.plot(tx, ty, color="0.6", linewidth=1.0)
         ax.plot(tx[::4], ty[::4], "s", mfc="none", color="black", markersize=6,
                 label="true wrist (every 4th frame)")
-        for start, marker in (("random", "x"), ("predicted", "o"), ("previous", "+")):
+        for start, marker in (("predicted", "o"), ("previous", "+"), ("random", "x")):
             est = sorted((r.step, r.est_x_m, r.est_y_m) for r in wrist
                          if r.method == method and r.start == start)
             if not est:
                 continue
-            ex = np.array([e[1] for e in est])[::4] * 100
-            ey = np.array([e[2] for e in est])[::4] * 100
+            # every frame, so the off-path frames of a random start are all visible
+            ex = np.array([e[1] for e in est]) * 100
+            ey = np.array([e[2] for e in est]) * 100
             style = STYLES[f"{method}@{start}"]
-            ax.plot(ex, ey, marker, color=style["color"], markersize=5, linestyle="none",
-                    label=style["label"])
+            ax.plot(ex, ey, marker, color=style["color"], markersize=4, linestyle="none",
+                    label=f"{style['label']} (every frame)")
         ax.set_xlim(tx.min() - 15, tx.max() + 15)
         ax.set_ylim(ty.max() + 15, ty.min() - 15)  # y points down the torso
         ax.set_aspect("equal")
@@ -244,7 +246,7 @@ def plot_iterations(rows: Sequence[Row], out: Path) -> list[Path]:
         return []
     plt = _pyplot()
     g = group_rows(it)
-    cap = max(r.iterations for r in it)
+    most = max(r.iterations for r in it)
     fig, axes = plt.subplots(1, 3, figsize=(16, 4.6), sharey=True)
     for ax, case in zip(axes, config.ARM_CASES, strict=True):
         for label, style in STYLES.items():
@@ -257,11 +259,10 @@ def plot_iterations(rows: Sequence[Row], out: Path) -> list[Path]:
                 ax.step(x, y, where="post", **style)
             else:
                 ax.plot([], [], **style)
-        ax.axvline(cap, color="grey", linewidth=0.8)
         ax.set_xscale("log")
-        ax.set_xlim(0.8, cap * 1.2)
+        ax.set_xlim(0.8, most * 1.5)
         ax.set_ylim(0, 1.02)
-        ax.set_xlabel(f"iterations to convergence (cap {cap})")
+        ax.set_xlabel("iterations to convergence (curve below 1: rest not converged)")
         ax.set_title(f"trajectory, {case}", fontsize=10)
         ax.grid(True, which="both", alpha=0.3)
     axes[0].set_ylabel("CDF (frames converged)")
