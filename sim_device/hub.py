@@ -26,8 +26,9 @@ plus reboot/unplug/replug events. Events are also collected in ``hub.events``.
 
 from __future__ import annotations
 
+import functools
 import math
-from collections.abc import Iterator, Mapping
+from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -452,7 +453,7 @@ class SimulatedHub:
                 yield from self._boot_frames(s)
             else:
                 self._next_status += round(self.config.status_every_s * TICKS_PER_S)
-                yield from self._send(lambda seq, s=s: self._status(seq, s), s)
+                yield from self._send(functools.partial(self._status, s=s), s)
 
     def _status(self, seq: int, s: int) -> HubStatus:
         t = s * TICK_S
@@ -466,8 +467,8 @@ class SimulatedHub:
         self._seq = (seq + 1) & 0xFFFF
         return seq
 
-    def _send(self, make: Any, s: int, truth_parts: dict[str, Any] | None = None
-              ) -> Iterator[Emission]:
+    def _send(self, make: Callable[[int], Frame], s: int,
+              truth_parts: dict[str, Any] | None = None) -> Iterator[Emission]:
         """Number, encode, fault and emit one frame made at simulation tick ``s``."""
         t_s = s * TICK_S
         ff = self.faults.decide(t_s)

@@ -6,6 +6,8 @@ import itertools
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from sim_helpers import decode_stream, residuals
 
 from drivers.protocol import Hello
@@ -183,3 +185,22 @@ def test_fault_config_rejects_bad_values() -> None:
         FaultConfig(rates={"flip_bits": 2.0})
     with pytest.raises(ConfigError, match="reboot_at"):
         FaultConfig(reboot_at=(-1.0,))
+
+
+@settings(max_examples=15, deadline=None)
+@given(st.integers(0, 2**32 - 1),
+       st.dictionaries(st.sampled_from(["flip_bits", "drop_bytes", "insert_bytes", "truncate",
+                                        "lose_frames", "garbage", "oversize", "unknown_type",
+                                        "late_burst"]),
+                       st.floats(0.0, 0.2), max_size=5))
+def test_any_fault_mix_costs_exactly_the_damaged_frames(seed: int,
+                                                        rates: dict[str, float]) -> None:
+    hub = SimulatedHub(SimConfig(seed=seed, body="paper_arm",
+                                 faults=FaultConfig(rates=rates, late_burst_frames=3)))
+    data, truths = hub.stream(120)
+    d = decode_stream(data, hub, truths)
+    # every frame that left intact is decoded, in order, and nothing else
+    assert [r.seq for r in d.ranges] == [t.seq for t in truths if t.delivered]
+    assert d.counters["unknown_type"] == sum("unknown_type" in e["stream"] for e in hub.fault_log)
+    assert d.counters["oversize"] == sum("oversize" in e["stream"] for e in hub.fault_log)
+    assert d.counters["hub_reboots"] == 0
