@@ -20,7 +20,9 @@ Exit status: 0 at the end of the run or on SIGINT/SIGTERM (the symlink is remove
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
+import os
 import signal
 import sys
 from collections.abc import Sequence
@@ -216,9 +218,19 @@ def main(argv: Sequence[str] | None = None) -> int:
     def on_signal(signum: int, frame: FrameType | None) -> None:
         stop["flag"] = True
 
+    quiet = {"stdout_gone": False}
+
     def say(line: str) -> None:
-        sys.stdout.write(line + "\n")
-        sys.stdout.flush()
+        # A parent that stopped reading must not kill the hub (or leave its symlink).
+        if quiet["stdout_gone"]:
+            return
+        try:
+            sys.stdout.write(line + "\n")
+            sys.stdout.flush()
+        except (BrokenPipeError, ValueError, OSError):
+            quiet["stdout_gone"] = True
+            with contextlib.suppress(OSError):
+                os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
 
     old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
     truth: IO[str] | None = None

@@ -348,3 +348,24 @@ def test_cli_help_explains_the_options() -> None:
     for word in ("--link", "pty:PATH", "--truth", "--clock-case", "--flip-bits", "--reboot-at",
                  "--unplug-at", "examples:"):
         assert word in out.stdout
+
+
+def test_cli_survives_a_parent_that_stops_reading_stdout(tmp_path: Path) -> None:
+    path = tmp_path / "hub0"
+    proc = subprocess.Popen(sim_command("--link", f"pty:{path}", "--unplug-at", "0.5",
+                                        "--unplug-for", "0.5"),
+                            env=sim_env(), cwd=REPO, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    try:
+        assert proc.stdout is not None
+        assert proc.stdout.readline() == f"pty: {path}\n"
+        proc.stdout.close()  # the event lines that follow hit a broken pipe
+        # the unplug and the replug happen; their stdout lines go nowhere
+        assert wait_for(lambda: not path.is_symlink(), timeout_s=20, step_s=0.005)
+        assert wait_for(lambda: path.is_symlink() or proc.poll() is not None, timeout_s=20)
+        assert proc.poll() is None, proc.stderr.read() if proc.stderr else ""
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(timeout=20) == 0
+        assert not path.is_symlink()
+    finally:
+        stop_process(proc)
