@@ -284,7 +284,7 @@ class Fig4Motion(_RotationMotion):
 
     The upper arm is held forward (≈ 30°) and oscillates gently; the forearm's forward
     angle and its twist about the body's long axis run a quarter cycle apart, so the
-    wrist traces an ellipse-like loop of about 20 cm by 15 cm once per ``period_s``.
+    wrist traces an ellipse-like loop about 20 cm across once per ``period_s``.
     """
 
     def __init__(self, body: Body, period_s: float = 4.0) -> None:
