@@ -42,13 +42,13 @@ def test_outputs_are_written(quick_run: tuple[Path, list[Row]]) -> None:
         assert (out / name).stat().st_size > 1000, name
     s = QUICK_SIZES
     arm = [r for r in rows if r.experiment == "arm"]
-    # 3 cases x 6 runs x 2 agents per trial
-    assert len(arm) == s.arm_trials * 3 * 6 * 2
+    # 3 cases x 7 runs x 2 agents per trial
+    assert len(arm) == s.arm_trials * 3 * 7 * 2
     full = [r for r in rows if r.experiment == "full_body"]
     assert len(full) == s.full_body_trials * 4 * 16
     assert {r.clock_case for r in full} == {"partial"}
     traj = [r for r in rows if r.experiment == "trajectory"]
-    assert len(traj) == s.trajectory_steps * s.trajectory_runs * 6 * 2
+    assert len(traj) == s.trajectory_steps * s.trajectory_runs * 7 * 2
     summary = (out / "summary.md").read_text()
     assert "## The paper's findings" in summary and "| arm | asynchronous | ml@own |" in summary
 
@@ -121,5 +121,5 @@ def test_same_seed_same_csv(quick_run: tuple[Path, list[Row]], tmp_path: Path) -
     first = {(r.trial, r.label, r.agent): r.error_m for r in rows
              if r.experiment == "arm" and r.clock_case == "asynchronous" and r.trial < 20}
     shared = set(again) & set(first)
-    assert len(shared) == 20 * 5 * 2
+    assert len(shared) == 20 * 6 * 2
     assert all(again[k] == first[k] for k in shared)

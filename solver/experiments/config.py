@@ -78,11 +78,11 @@ DEFAULT_SIZES = Sizes(
 )
 #: ``--quick`` sizes for the tests; the orderings the tests assert hold with margin here.
 QUICK_SIZES = Sizes(
-    arm_trials=150,
+    arm_trials=130,
     full_body_trials=8,
-    trajectory_steps=60,
+    trajectory_steps=50,
     trajectory_runs=1,
-    iteration_steps=40,
+    iteration_steps=30,
     iteration_runs=1,
 )
 

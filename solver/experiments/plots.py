@@ -32,6 +32,8 @@ STYLES: dict[str, dict[str, Any]] = {
                        "label": "paper TS, previous estimate"},
     "production@random": {"color": "tab:red", "linestyle": "-.",
                           "label": "production, random start"},
+    "production_local@random": {"color": "tab:gray", "linestyle": "--",
+                                "label": "production without re-init., random start"},
     "production@own": {"color": "tab:purple", "linestyle": ":",
                        "label": "production, own cold start"},
     "production@true": {"color": "tab:cyan", "linestyle": "-.",
@@ -136,7 +138,8 @@ def plot_fig2(rows: Sequence[Row], out: Path) -> list[Path]:
         written.append(_save(fig, out / "fig2_paper_style.png"))
         plt.close(fig)
 
-        labels = ("ml@own", "paper@random", "production@random", "production@own")
+        labels: tuple[str, ...] = ("ml@own", "paper@random", "production@random",
+                                   "production_local@random", "production@own")
         fig, axes = plt.subplots(2, 3, figsize=(14, 8), sharey=True)
         for i, agent in enumerate(("elbow", "wrist")):
             for k, case in enumerate(config.ARM_CASES):
@@ -169,7 +172,7 @@ def plot_fig3(rows: Sequence[Row], out: Path) -> list[Path]:
     fig, ax = plt.subplots(figsize=(7, 4.6))
     _error_panel(ax, g, "arm", "asynchronous", "wrist",
                  ("paper@true", "paper@random", "production@true", "production@random",
-                  "ml@own"),
+                  "production_local@random", "ml@own"),
                  "Fig. 3: asynchronous wrist, ≤100 iterations, true vs random start")
     ax.legend(fontsize=8, loc="upper left")
     fig.tight_layout()

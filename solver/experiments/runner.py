@@ -68,16 +68,30 @@ def parse_run(text: str) -> Run:
 
 #: Runs of each figure (the union is run when several are chosen).
 ARM_RUNS = {
-    "fig2": ("ml@own", "paper@random", "production@random", "production@own"),
-    "fig3": ("ml@own", "paper@random", "paper@true", "production@random", "production@true"),
+    "fig2": ("ml@own", "paper@random", "production@random", "production@own",
+             "production_local@random"),
+    "fig3": ("ml@own", "paper@random", "paper@true", "production@random", "production@true",
+             "production_local@random"),
 }
 FULL_BODY_RUNS = ("ml@own", "paper@random", "production@random", "production@own")
 TRAJECTORY_RUNS = (
     "paper@random", "paper@predicted", "paper@previous",
     "production@random", "production@predicted", "production@previous",
+    "production_local@random",
 )
 
 ProgressFactory = Callable[[str, int], Progress]
+
+
+#: Method names of the rows → (registered solver name, options). ``production_local``
+#: is the production solver without its global re-initialisation (``reinitialise=False``):
+#: from a bad start it shows the local algorithm alone, not the rescue.
+METHODS: dict[str, tuple[str, dict[str, Any]]] = {
+    "ml": ("ml", {}),
+    "paper": ("paper", {}),
+    "production": ("production", {}),
+    "production_local": ("production", {"reinitialise": False}),
+}
 
 
 def _options(method: str, settings: Settings, cap: int) -> dict[str, Any]:
@@ -85,7 +99,11 @@ def _options(method: str, settings: Settings, cap: int) -> dict[str, Any]:
     # solver runs with the defaults it ships with, ML with its own global search.
     if method == "paper":
         return {"max_iterations": cap, "step_tol_rad": settings.paper_step_tol_rad}
-    return {}
+    return dict(METHODS[method][1]) if method in METHODS else {}
+
+
+def _make(method: str, body: Body, **options: Any) -> Solver:
+    return make(METHODS[method][0] if method in METHODS else method, body, **options)
 
 
 #: Solvers holding a random generator (ML's extra random starts); rebuilt per frame with
@@ -103,7 +121,7 @@ class _Solvers:
         self._settings = settings
         self._cap = cap
         self._fixed = {
-            (case, run.method): make(run.method, b, **_options(run.method, settings, cap))
+            (case, run.method): _make(run.method, b, **_options(run.method, settings, cap))
             for case, b in bodies.items() for run in runs if run.method not in _SEEDED
         }
 
@@ -111,7 +129,7 @@ class _Solvers:
         if method in _SEEDED:
             seed = int(np.random.SeedSequence([self._settings.seed, frame_key])
                        .generate_state(1)[0])
-            return make(method, self._bodies[case], seed=seed,
+            return _make(method, self._bodies[case], seed=seed,
                         **_options(method, self._settings, self._cap))
         return self._fixed[(case, method)]
 
