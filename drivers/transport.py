@@ -105,6 +105,8 @@ class Transport(ABC):
         self.last_error: TransportError | None = None
         #: Times the port was (re)opened successfully.
         self.connects = 0
+        #: Times opening was tried (successfully or not).
+        self.open_attempts = 0
         self._try_open(initial=True)
 
     # --- public ----------------------------------------------------------------------
@@ -206,6 +208,7 @@ class Transport(ABC):
 
     # --- state machine ---------------------------------------------------------------
     def _try_open(self, initial: bool = False) -> bool:
+        self.open_attempts += 1
         try:
             self._open()
         except _PermanentOpenError:

@@ -161,3 +161,98 @@ def paper_distances() -> np.ndarray:
 def random_distances(n_agents: int, n_anchors: int, seed: int = 0) -> np.ndarray:
     """Plausible body-scale distances, 0.1..1.5 m."""
     return np.random.default_rng(seed).uniform(0.1, 1.5, size=(n_agents, n_anchors))
+
+
+class PtyHub:
+    """A hub behind a real pseudo-terminal, reachable through a stable symlink.
+
+    Like gpsd's FakePTY: the test writes to the master side, the transport opens the
+    symlink (standing in for /dev/serial/by-id/...). :meth:`unplug` closes the master and
+    removes the link, like pulling the USB cable; :meth:`plug` makes a NEW pty behind the
+    same link.
+    """
+
+    def __init__(self, link: str, plugged: bool = True) -> None:
+        self.link = link
+        self.master: int | None = None
+        if plugged:
+            self.plug()
+
+    def plug(self) -> None:
+        import os
+        import pty
+
+        master, slave = pty.openpty()
+        name = os.ttyname(slave)
+        os.close(slave)  # the node stays while the master is open
+        self.master = master
+        tmp = self.link + ".new"
+        os.symlink(name, tmp)
+        os.replace(tmp, self.link)
+
+    def write(self, data: bytes) -> None:
+        import os
+
+        assert self.master is not None
+        view = memoryview(data)
+        while view:
+            n = os.write(self.master, view)
+            view = view[n:]
+
+    def unplug(self) -> None:
+        import os
+
+        if self.master is not None:
+            os.close(self.master)
+            self.master = None
+        if os.path.lexists(self.link):
+            os.unlink(self.link)
+
+    def close(self) -> None:
+        self.unplug()
+
+
+class SocketHub:
+    """A hub behind a TCP socket on 127.0.0.1, reached as ``socket://127.0.0.1:PORT``.
+
+    :meth:`unplug` closes the connection and the listener (connection refused until
+    :meth:`plug` listens again on the same port).
+    """
+
+    def __init__(self, plugged: bool = True) -> None:
+        import socket
+
+        probe = socket.socket()
+        probe.bind(("127.0.0.1", 0))
+        self.port_number = int(probe.getsockname()[1])
+        probe.close()
+        self.link = f"socket://127.0.0.1:{self.port_number}"
+        self._listener: socket.socket | None = None
+        self._conn: socket.socket | None = None
+        if plugged:
+            self.plug()
+
+    def plug(self) -> None:
+        import socket
+
+        s = socket.socket()
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        s.bind(("127.0.0.1", self.port_number))
+        s.listen(1)
+        self._listener = s
+
+    def write(self, data: bytes) -> None:
+        if self._conn is None:
+            assert self._listener is not None
+            self._listener.settimeout(5.0)
+            self._conn, _ = self._listener.accept()
+        self._conn.sendall(data)
+
+    def unplug(self) -> None:
+        for s in (self._conn, self._listener):
+            if s is not None:
+                s.close()
+        self._conn = self._listener = None
+
+    def close(self) -> None:
+        self.unplug()
