@@ -33,7 +33,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import njit
+from numba import njit, prange
 
 # Status codes per component (mapped to strings by solver.production).
 ST_OK = 0
@@ -43,6 +43,9 @@ ST_LOST = 3
 ST_UNOBSERVABLE = 4
 ST_NO_DATA = 5
 ST_DEADLINE = 6
+
+# LM iterations of plain Gauss-Newton before the exact Hessian is tried (newton=True).
+NEWTON_AFTER = 3
 
 # Robust modes.
 ROBUST_NONE = 0
@@ -374,6 +377,69 @@ def build_comp(c: int, U: np.ndarray, A: np.ndarray, anchors: np.ndarray, length
 
 
 @njit(cache=True, nogil=True, fastmath=False, error_model="numpy")
+def second_order_comp(c: int, U: np.ndarray, A: np.ndarray, anchors: np.ndarray,
+                      lengths: np.ndarray, group: np.ndarray, comp_ptr: np.ndarray,
+                      comp_agents: np.ndarray, loc: np.ndarray, anc_ptr: np.ndarray,
+                      anc_idx: np.ndarray, r: np.ndarray, w: np.ndarray, Sw: np.ndarray,
+                      Swr: np.ndarray, E: np.ndarray, Sn: np.ndarray, m: int,
+                      kv: np.ndarray, kc: np.ndarray, kn: np.ndarray) -> None:
+    """Sn = Σ w (P r) ∇²d in tangent coordinates, so that H − Sn is the exact Hessian (½∇²)
+    of the projected cost (P does not depend on the angles, so this is exact too).
+
+    ∇²d_ai = K_aᵀ (I − n nᵀ) K_a / d_ai + Σ_b (n·∂²A_a/∂δ_b²): with the exponential map,
+    ∂²u_b/∂δ_bk∂δ_bl = −u_b δ_kl, so the second sum is −l_b (n·u_b) on b's diagonal.
+    Uses E as left by :func:`build_comp` at the same U.
+    """
+    nr = anchors.shape[0]
+    for p in range(m):
+        for q in range(m):
+            Sn[p, q] = 0.0
+    for q0 in range(comp_ptr[c], comp_ptr[c + 1]):
+        a = comp_agents[q0]
+        rb = group_mean(group[a], Sw, Swr)
+        nn = 0
+        for t in range(anc_ptr[a], anc_ptr[a + 1]):
+            b = anc_idx[t]
+            lb = lengths[b]
+            for k in range(2):
+                for x in range(3):
+                    kv[nn, x] = lb * E[b, k, x]
+                kc[nn] = 2 * loc[b] + k
+                nn += 1
+        for i in range(nr):
+            wi = w[a, i]
+            if wi <= 0.0:
+                continue
+            wr = wi * (r[a, i] - rb)
+            if wr == 0.0:
+                continue
+            dx = A[a, 0] - anchors[i, 0]
+            dy = A[a, 1] - anchors[i, 1]
+            dz = A[a, 2] - anchors[i, 2]
+            dn = math.sqrt(dx * dx + dy * dy + dz * dz)
+            if not dn > 0.0:
+                continue
+            dx /= dn
+            dy /= dn
+            dz /= dn
+            for p in range(nn):
+                kn[p] = dx * kv[p, 0] + dy * kv[p, 1] + dz * kv[p, 2]
+            f = wr / dn
+            for p in range(nn):
+                cp = kc[p]
+                for q in range(nn):
+                    gpq = kv[p, 0] * kv[q, 0] + kv[p, 1] * kv[q, 1] + kv[p, 2] * kv[q, 2]
+                    Sn[cp, kc[q]] += f * (gpq - kn[p] * kn[q])
+            for t in range(anc_ptr[a], anc_ptr[a + 1]):
+                b = anc_idx[t]
+                nu = dx * U[b, 0] + dy * U[b, 1] + dz * U[b, 2]
+                v = -wr * lengths[b] * nu
+                cb = 2 * loc[b]
+                Sn[cb, cb] += v
+                Sn[cb + 1, cb + 1] += v
+
+
+@njit(cache=True, nogil=True, fastmath=False, error_model="numpy")
 def cholesky_solve(M: np.ndarray, m: int, b: np.ndarray, x: np.ndarray) -> bool:
     """Solve M x = b for SPD M (m×m, overwritten by its Cholesky factor); False if not PD."""
     for j in range(m):
@@ -406,7 +472,7 @@ def cholesky_solve(M: np.ndarray, m: int, b: np.ndarray, x: np.ndarray) -> bool:
 # Workspace
 # --------------------------------------------------------------------------------------
 @njit(cache=True, nogil=True, fastmath=False, error_model="numpy")
-def make_workspace(na: int, nr: int, ng: int, mmax: int, depth: int) -> tuple:
+def make_workspace(na: int, nr: int, ng: int, mmax: int, depth: int, nc: int) -> tuple:
     """All scratch arrays of one solve (allocated once per call or once per batch)."""
     ngs = max(ng, 1)
     return (
@@ -430,6 +496,16 @@ def make_workspace(na: int, nr: int, ng: int, mmax: int, depth: int) -> tuple:
         np.empty(2 * depth, dtype=np.int64),  # 17 jc
         np.empty((na, 3)),  # 18 Ubest (initialiser)
         np.empty((na, nr)),  # 19 w_base
+        np.zeros((mmax, mmax)),  # 20 Sn: second-order (residual curvature) term
+        np.zeros((mmax, mmax)),  # 21 C: angle covariance (finalize)
+        np.zeros(mmax),  # 22 null_diag (finalize)
+        np.zeros((mmax, mmax)),  # 23 Linv (finalize)
+        np.zeros((max(nc, 1), 2)),  # 24 LM state (λ, ν) per component
+        np.ones(max(nc, 1), dtype=np.bool_),  # 25 active components
+        np.empty(0),  # 26 no trace
+        np.empty((64, 3)),  # 27 chain tangent vectors (a chain has ≤ 32 agents)
+        np.empty(64, dtype=np.int64),  # 28 their columns
+        np.empty(64),  # 29 their projections
     )
 
 
@@ -486,6 +562,11 @@ def lm_comp(c: int, U: np.ndarray, anchors: np.ndarray, lengths: np.ndarray, bas
     cost = cost_comp(c, r, w, group, comp_ptr, comp_agents, Sw, Swr)
     m = build_comp(c, U, A, anchors, lengths, group, comp_ptr, comp_agents, comp_gptr,
                    comp_groups, loc, anc_ptr, anc_idx, r, w, Sw, Swr, E, H, g, S, jr, jc)
+    Sn = ws[20]
+    # Newton only once GN has had NEWTON_AFTER iterations: small-residual frames converge
+    # quadratically under GN anyway, and the curvature term costs as much as the build.
+    newton = tol[2] > 0.0
+    sn_valid = False
     lam = lam_state[c, 0]
     nu = lam_state[c, 1]
     if not (lam > 0.0):
@@ -502,12 +583,31 @@ def lm_comp(c: int, U: np.ndarray, anchors: np.ndarray, lengths: np.ndarray, bas
             conv = True  # no information at all: nothing can move
             break
         floor = dmax * 1e-9
-        for p in range(m):
-            for s in range(m):
-                Hd[p, s] = H[p, s]
-            dp = H[p, p] if H[p, p] > floor else floor
-            Hd[p, p] += lam * dp
-        ok = cholesky_solve(Hd, m, g, dlt)
+        # Newton (exact Hessian H − Sn) when its damped form is positive definite, else
+        # Gauss-Newton: quadratic convergence also on large-residual, weakly observable
+        # frames, where plain GN crawls linearly.
+        use_n = newton and it >= NEWTON_AFTER
+        if use_n and not sn_valid:
+            second_order_comp(c, U, A, anchors, lengths, group, comp_ptr, comp_agents, loc,
+                              anc_ptr, anc_idx, r, w, Sw, Swr, E, Sn, m, ws[27], ws[28], ws[29])
+            sn_valid = True
+        used_newton = use_n
+        ok = False
+        if use_n:
+            for p in range(m):
+                for s in range(m):
+                    Hd[p, s] = H[p, s] - Sn[p, s]
+                dp = H[p, p] if H[p, p] > floor else floor
+                Hd[p, p] += lam * dp
+            ok = cholesky_solve(Hd, m, g, dlt)
+        if not ok:
+            used_newton = False
+            for p in range(m):
+                for s in range(m):
+                    Hd[p, s] = H[p, s]
+                dp = H[p, p] if H[p, p] > floor else floor
+                Hd[p, p] += lam * dp
+            ok = cholesky_solve(Hd, m, g, dlt)
         it += 1
         if not ok:
             lam *= nu
@@ -531,7 +631,7 @@ def lm_comp(c: int, U: np.ndarray, anchors: np.ndarray, lengths: np.ndarray, bas
         for p in range(m):
             hp = 0.0
             for s in range(m):
-                hp += H[p, s] * dlt[s]
+                hp += (H[p, s] - Sn[p, s]) * dlt[s] if used_newton else H[p, s] * dlt[s]
             pred += dlt[p] * (2.0 * g[p] - hp)
         if math.isfinite(cost_t) and cost_t < cost:
             rho = (cost - cost_t) / pred if pred > 0.0 else 1.0
@@ -563,6 +663,7 @@ def lm_comp(c: int, U: np.ndarray, anchors: np.ndarray, lengths: np.ndarray, bas
                 break
             build_comp(c, U, A, anchors, lengths, group, comp_ptr, comp_agents, comp_gptr,
                        comp_groups, loc, anc_ptr, anc_idx, r, w, Sw, Swr, E, H, g, S, jr, jc)
+            sn_valid = False
         else:
             lam *= nu
             nu *= 2.0
@@ -1011,13 +1112,20 @@ def finalize_comp(c: int, U: np.ndarray, anchors: np.ndarray, lengths: np.ndarra
                 for k in range(j):
                     s2 -= Hd[i, k] * Hd[j, k]
                 Hd[i, j] = s2 / dj
-    C = np.zeros((m, m))
+    C = ws[21]
+    null_diag = ws[22]
+    for p in range(m):
+        null_diag[p] = 0.0
+        for s in range(m):
+            C[p, s] = 0.0
     rank = m
-    null_diag = np.zeros(m)
     if full:
         if want_cov:
             # C = H⁻¹ = L⁻ᵀ L⁻¹ by solving for the columns of the identity.
-            Linv = np.zeros((m, m))
+            Linv = ws[23]
+            for p in range(m):
+                for s in range(m):
+                    Linv[p, s] = 0.0
             for j in range(m):
                 for i in range(j, m):
                     s0 = 1.0 if i == j else 0.0
@@ -1218,7 +1326,7 @@ def iterate_all(anchors: np.ndarray, lengths: np.ndarray, base: np.ndarray, pare
     """Up to ``budget`` LM iterations for every still-active component; True when all done."""
     w_base = ws[19]
     nc = comp_ptr.shape[0] - 1
-    dummy = np.empty(0)
+    dummy = ws[26]
     all_done = True
     for c in range(nc):
         if not active[c]:
@@ -1254,7 +1362,7 @@ def reinit_all(anchors: np.ndarray, lengths: np.ndarray, base: np.ndarray, paren
     w_base = ws[19]
     nr = anchors.shape[0]
     nc = comp_ptr.shape[0] - 1
-    dummy = np.empty(0)
+    dummy = ws[26]
     for c in range(nc):
         obj = objective_comp(c, U, anchors, lengths, base, parent, group, comp_ptr,
                              comp_agents, ranges, w_base, ws, robust, huber_k)
@@ -1375,8 +1483,12 @@ def solve_frame_ws(anchors: np.ndarray, lengths: np.ndarray, base: np.ndarray, p
     """
     nc = comp_ptr.shape[0] - 1
     compute_weights(ranges, sigma, quality, use_quality, quality_power, ws[19])
-    lam_state = np.zeros((nc, 2))
-    active = np.ones(nc, dtype=np.bool_)
+    lam_state = ws[24]
+    active = ws[25]
+    for c in range(nc):
+        lam_state[c, 0] = 0.0
+        lam_state[c, 1] = 0.0
+        active[c] = True
     cstats[:, :] = 0.0
     if cold:
         init_all(anchors, lengths, base, parent, group, comp_ptr, comp_agents, comp_gptr,
@@ -1413,7 +1525,7 @@ def workspace_for(anchors: np.ndarray, lengths: np.ndarray, group: np.ndarray,
     for a in range(na):
         if anc_ptr[a + 1] - anc_ptr[a] > depth:
             depth = anc_ptr[a + 1] - anc_ptr[a]
-    return make_workspace(na, anchors.shape[0], ng, mmax, depth)
+    return make_workspace(na, anchors.shape[0], ng, mmax, depth, comp_ptr.shape[0] - 1)
 
 
 @njit(cache=True, nogil=True, fastmath=False, error_model="numpy")
@@ -1436,6 +1548,90 @@ def solve_frame(anchors: np.ndarray, lengths: np.ndarray, base: np.ndarray, pare
                    use_quality, quality_power, U, cold, max_iter, tol, robust, huber_k,
                    rank_rtol, beam, n_seeds, nms_cos, init_iter, reinit, want_cov, ws, out_az,
                    out_po, out_pos, out_cov, out_valid, out_off, cstats, summary)
+
+
+@njit(cache=True, nogil=True, fastmath=False, error_model="numpy")
+def solve_batch_frames(anchors: np.ndarray, lengths: np.ndarray, base: np.ndarray,
+                       parent: np.ndarray, group: np.ndarray, comp_ptr: np.ndarray,
+                       comp_agents: np.ndarray, comp_gptr: np.ndarray, comp_groups: np.ndarray,
+                       loc: np.ndarray, anc_ptr: np.ndarray, anc_idx: np.ndarray,
+                       dirs: np.ndarray, chi2_thr: np.ndarray, ranges: np.ndarray,
+                       sigma: np.ndarray, quality: np.ndarray, use_quality: bool,
+                       quality_power: float, U0: np.ndarray, cold: np.ndarray, tracking: bool,
+                       max_iter: int, tol: np.ndarray, robust: int, huber_k: float,
+                       rank_rtol: float, beam: int, n_seeds: int, nms_cos: float,
+                       init_iter: int, reinit: bool, az: np.ndarray, po: np.ndarray,
+                       pos: np.ndarray, off: np.ndarray, valid: np.ndarray,
+                       summ: np.ndarray) -> None:
+    """Every frame of ``ranges`` (n_frames, n_agents, n_anchors) with one workspace.
+
+    Frame f starts from ``U0[f]`` (or a global search where ``cold[f]``); with
+    ``tracking`` every frame after the first starts from the previous estimate. No
+    covariance. Kept in this module so numba's cache is invalidated with the kernels.
+    """
+    nf = ranges.shape[0]
+    na = lengths.shape[0]
+    nc = comp_ptr.shape[0] - 1
+    ws = workspace_for(anchors, lengths, group, comp_ptr, anc_ptr)
+    U = np.empty((na, 3))
+    cov = np.zeros((na, 3, 3))
+    cstats = np.zeros((nc, N_CS))
+    for f in range(nf):
+        if not tracking or f == 0:
+            for a in range(na):
+                for x in range(3):
+                    U[a, x] = U0[f, a, x]
+            c0 = cold[f]
+        else:
+            c0 = False  # U holds the previous frame's estimate
+        qf = quality[f] if use_quality else quality[0]
+        sf = sigma[f] if sigma.shape[0] == nf else sigma[0]
+        solve_frame_ws(anchors, lengths, base, parent, group, comp_ptr, comp_agents, comp_gptr,
+                       comp_groups, loc, anc_ptr, anc_idx, dirs, chi2_thr, ranges[f], sf, qf,
+                       use_quality, quality_power, U, c0, max_iter, tol, robust, huber_k,
+                       rank_rtol, beam, n_seeds, nms_cos, init_iter, reinit, False, ws, az[f],
+                       po[f], pos[f], cov, valid[f], off[f], cstats, summ[f])
+
+
+@njit(cache=True, nogil=True, fastmath=False, error_model="numpy", parallel=True)
+def solve_batch_frames_parallel(anchors: np.ndarray, lengths: np.ndarray, base: np.ndarray,
+                                parent: np.ndarray, group: np.ndarray, comp_ptr: np.ndarray,
+                                comp_agents: np.ndarray, comp_gptr: np.ndarray,
+                                comp_groups: np.ndarray, loc: np.ndarray, anc_ptr: np.ndarray,
+                                anc_idx: np.ndarray, dirs: np.ndarray, chi2_thr: np.ndarray,
+                                ranges: np.ndarray, sigma: np.ndarray, quality: np.ndarray,
+                                use_quality: bool, quality_power: float, U0: np.ndarray,
+                                cold: np.ndarray, n_chunks: int, max_iter: int,
+                                tol: np.ndarray, robust: int, huber_k: float,
+                                rank_rtol: float, beam: int, n_seeds: int, nms_cos: float,
+                                init_iter: int, reinit: bool, az: np.ndarray, po: np.ndarray,
+                                pos: np.ndarray, off: np.ndarray, valid: np.ndarray,
+                                summ: np.ndarray) -> None:
+    """:func:`solve_batch_frames` (independent frames) split into ``n_chunks`` chunks run on
+    numba's worker threads, one workspace per chunk. Results are identical to the serial
+    loop: each frame's solve depends only on its own data and start."""
+    nf = ranges.shape[0]
+    na = lengths.shape[0]
+    nc = comp_ptr.shape[0] - 1
+    for ch in prange(n_chunks):
+        f0 = (nf * ch) // n_chunks
+        f1 = (nf * (ch + 1)) // n_chunks
+        ws = workspace_for(anchors, lengths, group, comp_ptr, anc_ptr)
+        U = np.empty((na, 3))
+        cov = np.zeros((na, 3, 3))
+        cstats = np.zeros((nc, N_CS))
+        for f in range(f0, f1):
+            for a in range(na):
+                for x in range(3):
+                    U[a, x] = U0[f, a, x]
+            qf = quality[f] if use_quality else quality[0]
+            sf = sigma[f] if sigma.shape[0] == nf else sigma[0]
+            solve_frame_ws(anchors, lengths, base, parent, group, comp_ptr, comp_agents,
+                           comp_gptr, comp_groups, loc, anc_ptr, anc_idx, dirs, chi2_thr,
+                           ranges[f], sf, qf, use_quality, quality_power, U, cold[f], max_iter,
+                           tol, robust, huber_k, rank_rtol, beam, n_seeds, nms_cos, init_iter,
+                           reinit, False, ws, az[f], po[f], pos[f], cov, valid[f], off[f],
+                           cstats, summ[f])
 
 
 # --------------------------------------------------------------------------------------

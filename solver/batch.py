@@ -59,53 +59,6 @@ class BatchResult:
         return STATUS_NAMES[int(self.status[frame])]
 
 
-_batch_kernel: Any = None
-
-
-def _kernel() -> Any:
-    global _batch_kernel
-    if _batch_kernel is None:
-        from numba import njit
-
-        from solver import _kernels as k
-
-        @njit(cache=True, nogil=True, fastmath=False, error_model="numpy")
-        def run(anchors: Any, lengths: Any, base: Any, parent: Any, group: Any, comp_ptr: Any,
-                comp_agents: Any, comp_gptr: Any, comp_groups: Any, loc: Any, anc_ptr: Any,
-                anc_idx: Any, dirs: Any, chi2_thr: Any, ranges: Any, sigma: Any,
-                quality: Any, use_quality: bool, quality_power: float, U0: Any,
-                cold: Any, tracking: bool, max_iter: int, tol: Any, robust: int,
-                huber_k: float, rank_rtol: float, beam: int, n_seeds: int, nms_cos: float,
-                init_iter: int, reinit: bool, az: Any, po: Any, pos: Any, off: Any,
-                valid: Any, summ: Any) -> None:
-            nf = ranges.shape[0]
-            na = lengths.shape[0]
-            nc = comp_ptr.shape[0] - 1
-            ws = k.workspace_for(anchors, lengths, group, comp_ptr, anc_ptr)
-            U = np.empty((na, 3))
-            cov = np.zeros((na, 3, 3))
-            cstats = np.zeros((nc, k.N_CS))
-            for f in range(nf):
-                if not tracking or f == 0:
-                    for a in range(na):
-                        for x in range(3):
-                            U[a, x] = U0[f, a, x]
-                    c0 = cold[f]
-                else:
-                    c0 = False  # U holds the previous frame's estimate
-                qf = quality[f] if use_quality else quality[0]
-                sf = sigma[f] if sigma.shape[0] == nf else sigma[0]
-                k.solve_frame_ws(anchors, lengths, base, parent, group, comp_ptr, comp_agents,
-                                 comp_gptr, comp_groups, loc, anc_ptr, anc_idx, dirs, chi2_thr,
-                                 ranges[f], sf, qf, use_quality, quality_power, U, c0,
-                                 max_iter, tol, robust, huber_k, rank_rtol, beam, n_seeds,
-                                 nms_cos, init_iter, reinit, False, ws, az[f], po[f], pos[f],
-                                 cov, valid[f], off[f], cstats, summ[f])
-
-        _batch_kernel = run
-    return _batch_kernel
-
-
 def solve_batch(
     body: Body,
     ranges: FloatArray,
@@ -115,6 +68,7 @@ def solve_batch(
     sigma_m: FloatArray | None = None,
     quality: NDArray[np.uint8] | None = None,
     max_iterations: int = 20,
+    threads: int = 1,
     **options: Any,
 ) -> BatchResult:
     """Solve every frame of ``ranges`` (n_frames, n_agents, n_anchors), metres, NaN missing.
@@ -129,6 +83,8 @@ def solve_batch(
         sigma_m: per-measurement σ, (n_agents, n_anchors) or per frame; default the body's.
         quality: quality bytes per frame (n_frames, n_agents, n_anchors); 0 = missing.
         max_iterations: LM iteration cap per frame.
+        threads: > 1 splits independent frames over numba worker threads (not with
+            ``tracking``, whose frames depend on each other); results are identical.
         **options: further :class:`~solver.production.ProductionSolver` options
             (``robust``, ``step_tol_rad``, ``chi2_lost``, ``init_directions``, …).
 
@@ -136,6 +92,10 @@ def solve_batch(
         ValueError: shapes that do not match the body, or bad options.
     """
     solver = ProductionSolver(body, max_iterations=max_iterations, **options)
+    if isinstance(threads, bool) or not isinstance(threads, int) or threads < 1:
+        raise ValueError(f"threads: {threads!r} must be an integer ≥ 1")
+    if threads > 1 and tracking:
+        raise ValueError("threads: tracking runs frames in sequence; use threads=1")
     k = solver._kernels()
     na, nr = body.n_agents, body.n_anchors
     r = np.ascontiguousarray(ranges, dtype=np.float64)
@@ -184,12 +144,22 @@ def solve_batch(
     out_off = np.full((nf, ng), np.nan)
     out_valid = np.empty((nf, na), dtype=np.bool_)
     summ = np.zeros((nf, 7))
-    _kernel()(*solver._args, solver._dirs, solver._chi2, r, sig, q, use_q, qpow, U0, cold,
-              tracking, max_iterations, solver._tol, solver._robust_code,
-              solver.huber_k, solver.rank_rtol, solver.init_beam, solver.init_seeds,
-              solver._nms_cos, solver.init_iterations, solver.reinitialise, out_az, out_po,
-              out_pos, out_off, out_valid, summ)
-    _ = k
+    common = (solver._args, solver._dirs, solver._chi2, r, sig, q, use_q, qpow, U0, cold)
+    tail = (max_iterations, solver._tol, solver._robust_code, solver.huber_k, solver.rank_rtol,
+            solver.init_beam, solver.init_seeds, solver._nms_cos, solver.init_iterations,
+            solver.reinitialise, out_az, out_po, out_pos, out_off, out_valid, summ)
+    if threads > 1:
+        import numba
+
+        n_threads = min(threads, int(numba.config.NUMBA_NUM_THREADS))  # type: ignore[attr-defined]
+        prev = numba.get_num_threads()
+        numba.set_num_threads(n_threads)
+        try:
+            k.solve_batch_frames_parallel(*common[0], *common[1:], 4 * n_threads, *tail)
+        finally:
+            numba.set_num_threads(prev)
+    else:
+        k.solve_batch_frames(*common[0], *common[1:], tracking, *tail)
     cost = summ[:, 2]
     dof = summ[:, 3]
     sumw = summ[:, 4]

@@ -168,6 +168,8 @@ class ProductionSolver:
             δᵀHδ (the step in standard deviations, squared; χ² units) is below this:
             1e-6 means the estimate moved by 0.001 σ. Stops the slow linear tail of GN on
             large-residual, weakly observable frames without any statistical loss.
+        newton: use the exact Hessian (Gauss-Newton matrix minus the residual-curvature
+            term) whenever its damped form is positive definite; Gauss-Newton otherwise.
         robust: None (Gaussian ML), ``"huber"`` (Huber IRLS on standardised projected
             residuals) or ``"quality"`` (σ inflated by (255/q)^quality_power).
         huber_k: Huber threshold in standard deviations (1.345: 95 % efficiency).
@@ -196,6 +198,7 @@ class ProductionSolver:
         max_iterations: int = 20,
         step_tol_rad: float = 1e-6,
         decrement_tol: float = 1e-6,
+        newton: bool = True,
         robust: str | None = None,
         huber_k: float = 1.345,
         quality_power: float = 1.0,
@@ -230,7 +233,9 @@ class ProductionSolver:
         self.max_iterations = max_iterations
         self.step_tol_rad = float(step_tol_rad)
         self.decrement_tol = float(decrement_tol)
-        self._tol = np.array([self.step_tol_rad, self.decrement_tol])
+        self.newton = bool(newton)
+        # [step tolerance (rad), decrement tolerance (χ²), Newton on/off]
+        self._tol = np.array([self.step_tol_rad, self.decrement_tol, 1.0 if newton else 0.0])
         self.robust = robust
         self.huber_k = float(huber_k)
         self.quality_power = float(quality_power)
@@ -271,8 +276,7 @@ class ProductionSolver:
     def _workspace(self) -> tuple[Any, ...]:
         pb = self._packed
         k = self._kernels()
-        return tuple(k.make_workspace(pb.n_agents, pb.n_anchors, pb.n_groups, self._mmax,
-                                      pb.max_depth))
+        return tuple(k.workspace_for(pb.anchors, pb.lengths, pb.group, pb.comp_ptr, pb.anc_ptr))
 
     def solve(
         self,
