@@ -1,0 +1,160 @@
+"""Registry, batch, lost-track threshold, laziness of imports."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+from solver_prod_helpers import frame, perturb, random_pose
+
+from solver.api import Angles, Measurements
+from solver.body import builtin_body
+from solver.errors import UnknownSolverError
+from solver.production import STATUS_NAMES, ProductionSolver
+
+
+def test_registry_names_and_errors(monkeypatch: pytest.MonkeyPatch) -> None:
+    from solver import registry
+
+    body = builtin_body("paper_arm")
+    assert set(registry.SOLVERS) >= {"production", "paper", "ml"}
+    s = registry.make_solver("production", body, max_iterations=7)
+    assert isinstance(s, ProductionSolver) and s.max_iterations == 7 and s.name == "production"
+    with pytest.raises(UnknownSolverError, match=r"choose one of .*production"):
+        registry.make_solver("newton", body)
+    with pytest.raises(ValueError, match="no option 'max_iter'"):
+        registry.make_solver("production", body, max_iter=3)
+    with pytest.raises(ValueError, match="robust"):
+        registry.make_solver("production", body, robust="cauchy")
+    monkeypatch.setitem(registry.SOLVERS, "ghost", "solver.ghost_solver_module:Ghost")
+    with pytest.raises(UnknownSolverError, match=r"solver\.ghost_solver_module"):
+        registry.make_solver("ghost", body)
+    monkeypatch.setitem(registry.SOLVERS, "noclass", "solver.production:NoSuchSolver")
+    with pytest.raises(UnknownSolverError, match="NoSuchSolver"):
+        registry.make_solver("noclass", body)
+
+
+@pytest.mark.parametrize("name", ["paper", "ml"])
+def test_registry_resolves_the_reference_solvers_lazily(name: str) -> None:
+    from solver import registry
+
+    try:
+        cls = registry.solver_class(name)
+    except UnknownSolverError as exc:  # the other helper's module has not landed
+        assert f"solver.{name}" in str(exc)
+        return
+    assert cls.__name__ in ("PaperSolver", "MlSolver")
+
+
+def test_importing_the_package_compiles_nothing() -> None:
+    code = ("import sys, solver.registry, solver.production, solver.batch, solver.init;"
+            "s = solver.production.ProductionSolver(solver.body.builtin_body('full_body'));"
+            "print('numba' in sys.modules)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         check=True, timeout=60)
+    assert out.stdout.strip() == "False"
+
+
+def test_chi2_quantile_matches_scipy() -> None:
+    from scipy.stats import chi2
+
+    from solver.init import chi2_quantile, lost_threshold_table
+
+    for p in (0.5, 0.9, 0.999, 0.999999):
+        for k in (1, 2, 3, 5, 10, 31, 100, 400):
+            assert chi2_quantile(p, k) == pytest.approx(chi2.ppf(p, k), rel=1e-9)
+    t = lost_threshold_table(0.999, 8)
+    assert np.isinf(t[0]) and t[2] == pytest.approx(chi2.ppf(0.999, 2) / 2, rel=1e-9)
+    with pytest.raises(ValueError, match="probability"):
+        chi2_quantile(1.0, 3)
+
+
+def test_fibonacci_sphere_is_unit_and_spread() -> None:
+    from solver.init import fibonacci_sphere, grid_spacing_rad
+
+    d = fibonacci_sphere(128)
+    assert d.shape == (128, 3)
+    np.testing.assert_allclose(np.linalg.norm(d, axis=1), 1.0)
+    cos = d @ d.T - 2 * np.eye(128)
+    nearest = np.arccos(np.clip(cos.max(axis=1), -1, 1))
+    assert nearest.max() < 1.2 * grid_spacing_rad(128)
+    assert nearest.min() > 0.5 * grid_spacing_rad(128)
+
+
+@pytest.mark.parametrize("name", ["paper_arm", "full_body"])
+def test_batch_equals_per_frame(name: str) -> None:
+    from solver.batch import solve_batch
+
+    body = builtin_body(name)
+    rng = np.random.default_rng(17)
+    frames, starts = [], []
+    for _ in range(12):
+        az, po = random_pose(body, rng)
+        frames.append(frame(body, az, po, rng)[0])
+        starts.append(perturb(az, po, rng, 0.05))
+    frames[3][1, :] = np.nan  # an agent missing in one frame
+    ranges = np.stack(frames)
+    init = Angles(np.stack([s.azimuth for s in starts]), np.stack([s.polar for s in starts]))
+    b = solve_batch(body, ranges, init)
+    s = ProductionSolver(body)
+    for f in range(len(frames)):
+        res = s.solve(Measurements(ranges[f]), starts[f])
+        np.testing.assert_array_equal(b.azimuth[f], res.angles.azimuth)
+        np.testing.assert_array_equal(b.polar[f], res.angles.polar)
+        np.testing.assert_array_equal(b.positions_m[f], res.positions_m)
+        np.testing.assert_array_equal(b.valid[f], res.valid)
+        assert b.iterations[f] == res.iterations
+        assert b.converged[f] == res.converged
+        assert b.status_name(f) == res.status
+        assert b.residual_rms_m[f] == pytest.approx(res.residual_rms_m, rel=1e-12, nan_ok=True)
+        for i, g in enumerate(body.groups):
+            assert b.offsets_m[f, i] == pytest.approx(res.offsets_m[g], rel=1e-12, nan_ok=True)
+    # threads split the frames; results are bit-identical
+    b2 = solve_batch(body, ranges, init, threads=2)
+    np.testing.assert_array_equal(b2.azimuth, b.azimuth)
+    np.testing.assert_array_equal(b2.iterations, b.iterations)
+    # cold starts in a batch are the solver's cold starts
+    bc = solve_batch(body, ranges[:2], None)
+    for f in range(2):
+        res = s.solve(Measurements(ranges[f]), None)
+        np.testing.assert_array_equal(bc.positions_m[f], res.positions_m)
+
+
+def test_batch_tracking_follows_a_trajectory() -> None:
+    from solver.batch import solve_batch
+
+    body = builtin_body("paper_arm")
+    rng = np.random.default_rng(2)
+    n = 200
+    t = np.arange(n) * 0.01
+    az = np.stack([0.5 + 0.8 * np.sin(t), -1.0 + 1.2 * np.sin(0.7 * t)], axis=1)
+    po = np.stack([1.2 + 0.3 * np.cos(t), 1.6 + 0.5 * np.cos(1.3 * t)], axis=1)
+    ranges = np.stack([frame(body, az[i], po[i], rng)[0] for i in range(n)])
+    b = solve_batch(body, ranges, None, tracking=True)
+    assert STATUS_NAMES[int(b.status[0])] in ("ok", "max_iterations")
+    from solver.kinematics import positions
+
+    truth = np.stack([positions(body, az[i], po[i]) for i in range(n)])
+    err = np.linalg.norm(b.positions_m - truth, axis=2)
+    assert np.median(err[:, 0]) < 0.02 and np.median(err[:, 1]) < 0.05
+    assert np.median(b.iterations[1:]) <= 4  # warm from the previous frame
+    # tracking equals solving each frame from the previous frame's solution (up to the
+    # round trip of the start through azimuth/polar, which tracking skips)
+    s = ProductionSolver(body)
+    prev = Angles(b.azimuth[0], b.polar[0])
+    for f in range(1, 20):
+        res = s.solve(Measurements(ranges[f]), prev)
+        np.testing.assert_allclose(res.angles.azimuth, b.azimuth[f], rtol=0, atol=1e-9)
+        prev = res.angles
+    with pytest.raises(ValueError, match="tracking"):
+        solve_batch(body, ranges, None, tracking=True, threads=2)
+    with pytest.raises(ValueError, match="ranges: shape"):
+        solve_batch(body, ranges[:, :, :3], None)
+
+
+def test_warmup_runs_every_entry_point() -> None:
+    from solver.production import warmup
+
+    assert warmup(builtin_body("paper_arm")) >= 0.0
