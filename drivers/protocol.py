@@ -213,23 +213,18 @@ def _parse_round(payload: bytes, seq: int, hub_time: int) -> RangingRound:
             f"RANGING_ROUND with {n_anchors} anchors and {n_agents} agents must be "
             f"{want} bytes, is {n}"
         )
-    st = _block_struct(n_anchors)
-    size = st.size
     agents = []
     seen: set[int] = set()
-    off = 11
-    for _ in range(n_agents):
-        v = st.unpack_from(payload, off)
-        off += size
+    # one precompiled struct per agent block; rx_time = low 32 bits | high 8 bits << 32
+    for v in _block_struct(n_anchors).iter_unpack(memoryview(payload)[11:]):
         agent_id = v[0]
         if agent_id == 255:
             raise FieldError("agent_id 255 is outside 0..254")
         if agent_id in seen:
             raise FieldError(f"agent_id {agent_id} appears twice in one round")
         seen.add(agent_id)
-        rx = tuple(v[k] | (v[k + 1] << 32) for k in range(4, 4 + 3 * n_anchors, 3))
-        q = v[6::3]
-        agents.append(AgentBlock(agent_id, v[1], v[2] | (v[3] << 32), rx, q))
+        rx = tuple([lo | (hi << 32) for lo, hi in zip(v[4::3], v[5::3], strict=False)])
+        agents.append(AgentBlock(agent_id, v[1], v[2] | (v[3] << 32), rx, v[6::3]))
     return RangingRound(seq, hub_time, n_anchors, tuple(agents))
 
 

@@ -52,6 +52,7 @@ from drivers.protocol import (
 _log = logging.getLogger(__name__)
 
 _HALF40 = WRAP40 >> 1
+_MASK40 = WRAP40 - 1
 #: Clock-group name a body uses for "synchronised with the anchors" (solver.body.ANCHOR_CLOCK).
 ANCHOR_CLOCK = "anchors"
 
@@ -60,7 +61,7 @@ FloatArray = NDArray[np.float64]
 
 def wrap40_signed(ticks: int) -> int:
     """``ticks`` modulo 2^40 as a signed value in [-2^39, 2^39)."""
-    return ((ticks + _HALF40) % WRAP40) - _HALF40
+    return ((ticks + _HALF40) & _MASK40) - _HALF40
 
 
 # --- configuration -----------------------------------------------------------------
@@ -209,7 +210,7 @@ class GroupClock:
     """Rate of one clock group against the anchors' clock, tracked across rounds.
 
     Observation: for every (agent, anchor) pair of the group heard in two rounds, the
-    slope ``Δ(rx - tx) / Δtau`` where ``tau`` is the pair's rx time on the continuous
+    slope ``Δ(rx - tx) / Δtau`` where ``tau`` is the blink's time on the continuous
     (unwrapped) anchor time base. Between rounds the body moves millimetres while
     ``rx - tx`` moves by rate × Δtau (metres at 10 ppm and 10 ms per round), so one
     pair slope is accurate to a few ppb; the median over the group's pairs ignores a
@@ -221,7 +222,8 @@ class GroupClock:
 
     def __init__(self, cfg: ClockTrackerConfig) -> None:
         self._cfg = cfg
-        self._prev: dict[tuple[int, int], tuple[int, int]] = {}  # pair -> (tau, D) ticks
+        # agent id -> (tau of its blink, rx - tx per anchor or None), ticks
+        self._prev: dict[int, tuple[int, list[int | None]]] = {}
         self.rate = 0.0  # dimensionless, d(rx - tx)/dtau
         self.n_obs = 0
         self.rejects = 0
@@ -237,26 +239,28 @@ class GroupClock:
         return ClockEstimate(-self.rate * 1e6, self.locked, self.n_obs)
 
     def forget_pairs(self) -> None:
-        """Drop the previous round's pairs (after a hub reboot); the rate is kept."""
+        """Drop the previous round's blinks (after a hub reboot); the rate is kept."""
         self._prev.clear()
 
-    def update(self, pairs: dict[tuple[int, int], tuple[int, int]]) -> None:
-        """Add one round: ``pairs`` maps (agent id, anchor) to (tau, D) in ticks."""
+    def update(self, blinks: dict[int, tuple[int, list[int | None]]]) -> None:
+        """Add one round: agent id -> (tau, [rx - tx per anchor, None if unheard]), ticks."""
         cfg = self._cfg
         lim = cfg.max_rate_ppm * 1e-6
         slopes = []
         prev = self._prev
-        for key, (tau, d) in pairs.items():
-            old = prev.get(key)
+        for aid, (tau, ds) in blinks.items():
+            old = prev.get(aid)
             if old is None:
                 continue
             dt = tau - old[0]
             if dt <= 0:
                 continue
-            s = wrap40_signed(d - old[1]) / dt
-            if -lim < s < lim:
-                slopes.append(s)
-        self._prev = pairs
+            for d, d0 in zip(ds, old[1], strict=False):
+                if d is not None and d0 is not None:
+                    s = (((d - d0 + _HALF40) & _MASK40) - _HALF40) / dt
+                    if -lim < s < lim:
+                        slopes.append(s)
+        self._prev = blinks
         if not slopes:
             return
         slopes.sort()
@@ -427,17 +431,20 @@ class RangeConverter:
         rx_delay = self._rx_delay
         agent_cfg = self._agent
         max_ticks = self._max_ticks
-        nan = math.nan
+        half, mask = _HALF40, _MASK40
+        nan_row = [math.nan] * m
+        anchors = range(m)
 
         ids: list[int] = []
         groups: list[str | None] = []
-        rows: list[list[float]] = []
-        quals: list[tuple[int, ...]] = []
+        flat: list[float] = []  # ranges, row-major, ticks until scaled at the end
+        quals = bytearray()
         unknown: list[int] = []
-        # clock group -> (reference C, reference rx) and its pairs for the tracker
+        missing = implausible = 0
+        # clock group -> (coarse reference C, reference blink's rx) and its blinks
         refs: dict[str, tuple[int, int]] = {}
-        pairs: dict[str, dict[tuple[int, int], tuple[int, int]]] = {}
-        pending: list[tuple[int, str, int, list[int | None]]] = []  # group members
+        blinks: dict[str, dict[int, tuple[int, list[int | None]]]] = {}
+        pending: list[tuple[int, str, int, float, list[int | None]]] = []
 
         for blk in round.agents:
             aid = blk.agent_id
@@ -447,75 +454,76 @@ class RangeConverter:
                 continue
             group, tx_delay = cfg
             q = blk.qualities
+            base = len(flat)
             ids.append(aid)
             groups.append(group)
-            quals.append(q)
-            row_idx = len(rows)
-            rows.append([nan] * m)
+            quals += bytes(q)
+            flat += nan_row
             if not blk.flags & FLAG_TX_VALID:
                 counts["tx_invalid"] += 1
                 continue
             tx = blk.tx_time
             rx_times = blk.rx_times
-            row = rows[row_idx]
             if group is None:
-                for i in range(m):
+                for i in anchors:
                     if q[i]:
-                        r = wrap40_signed(rx_times[i] - tx) - rx_delay[i] - tx_delay
+                        r = (((rx_times[i] - tx + half) & mask) - half) - rx_delay[i] - tx_delay
                         if -max_ticks < r < max_ticks:
-                            row[i] = r * M_PER_TICK
+                            flat[base + i] = r
                         else:
-                            counts["implausible"] += 1
+                            implausible += 1
                     else:
-                        counts["missing"] += 1
+                        missing += 1
                 continue
-            raw: list[int | None] = [None] * m
-            gp = pairs.setdefault(group, {})
-            first_rx: int | None = None
-            for i in range(m):
+            ds: list[int | None] = [None] * m
+            first_rx = -1
+            for i in anchors:
                 if q[i]:
                     rx = rx_times[i]
-                    d = (rx - tx) % WRAP40
-                    raw[i] = d
-                    gp[(aid, i)] = (hub_total + wrap40_signed(rx - hub_raw), d)
-                    if first_rx is None:
+                    ds[i] = (rx - tx) & mask
+                    if first_rx < 0:
                         first_rx = rx
                 else:
-                    counts["missing"] += 1
-            if first_rx is None:
+                    missing += 1
+            if first_rx < 0:
                 continue
+            tau = hub_total + (((first_rx - hub_raw + half) & mask) - half)
+            blinks.setdefault(group, {})[aid] = (tau, ds)
             if group not in refs:
-                # the group's one coarse reference: the median D of its reference blink
-                ds = [v for v in raw if v is not None]
-                piv = ds[0]
-                diffs = sorted(wrap40_signed(v - piv) for v in ds)
-                refs[group] = ((piv + diffs[(len(diffs) - 1) // 2]) % WRAP40, first_rx)
-            pending.append((row_idx, group, first_rx, raw))
+                # the group's one coarse reference: the median rx - tx of its reference
+                # blink, taken as signed differences so that a wrap among them is harmless
+                vals = [v for v in ds if v is not None]
+                piv = vals[0]
+                diffs = sorted(((v - piv + half) & mask) - half for v in vals)
+                refs[group] = ((piv + diffs[(len(diffs) - 1) // 2]) & mask, first_rx)
+            pending.append((base, group, first_rx, tx_delay, ds))
 
-        for group, gp in pairs.items():
-            clock = self._clocks[group]
-            before = (clock.rejects, clock.relocks)
-            clock.update(gp)
-            if clock.rejects > before[0]:
+        clocks = self._clocks
+        for group, gb in blinks.items():
+            clock = clocks[group]
+            rejects, relocks = clock.rejects, clock.relocks
+            clock.update(gb)
+            if clock.rejects > rejects:
                 counts["clock_rejects"] += 1
-            if clock.relocks > before[1]:
+            if clock.relocks > relocks:
                 counts["clock_relocks"] += 1
 
-        for row_idx, group, first_rx, raw in pending:
+        for base, group, first_rx, tx_delay, ds in pending:
             c_ref, rx_ref = refs[group]
-            tx_delay = agent_cfg[ids[row_idx]][1]
             # refer the blink to the reference blink's instant with the tracked rate
-            drift = self._clocks[group].rate * wrap40_signed(first_rx - rx_ref)
-            row = rows[row_idx]
-            for i in range(m):
-                dr = raw[i]
-                if dr is not None:
-                    r = wrap40_signed(dr - c_ref) - drift - rx_delay[i] - tx_delay
+            drift = clocks[group].rate * (((first_rx - rx_ref + half) & mask) - half)
+            for i in anchors:
+                d = ds[i]
+                if d is not None:
+                    r = (((d - c_ref + half) & mask) - half) - drift - rx_delay[i] - tx_delay
                     if -max_ticks < r < max_ticks:
-                        row[i] = r * M_PER_TICK
+                        flat[base + i] = r
                     else:
-                        counts["implausible"] += 1
+                        implausible += 1
+                        flat[base + i] = math.nan
 
+        counts["missing"] += missing
+        counts["implausible"] += implausible
         if unknown:
             counts["unknown_agents"] += len(unknown)
             for aid in unknown:
@@ -523,10 +531,11 @@ class RangeConverter:
                     self._warned_unknown.add(aid)
                     _log.warning("round seq %d: agent %d is not in the configuration; "
                                  "its blocks are dropped", round.seq, aid)
-        ranges = np.array(rows, dtype=np.float64).reshape(len(rows), m)
-        quality = np.array(quals, dtype=np.uint8).reshape(len(quals), m)
+        n = len(ids)
+        ranges = np.array(flat, dtype=np.float64).reshape(n, m)
+        ranges *= M_PER_TICK
+        quality = np.frombuffer(bytes(quals), dtype=np.uint8).reshape(n, m)
         ranges.flags.writeable = False
-        quality.flags.writeable = False
         return RoundRanges(
             seq=round.seq,
             hub_time_s=hub_s,
@@ -534,7 +543,7 @@ class RangeConverter:
             ranges_m=ranges,
             quality=quality,
             groups=tuple(groups),
-            clocks={g: c.estimate() for g, c in self._clocks.items()},
+            clocks={g: c.estimate() for g, c in clocks.items()},
             unknown_agents=tuple(unknown),
             reboot=reboot,
         )
