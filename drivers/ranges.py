@@ -53,6 +53,8 @@ _log = logging.getLogger(__name__)
 
 _HALF40 = WRAP40 >> 1
 _MASK40 = WRAP40 - 1
+#: Largest change of rx - tx between rounds that is motion, not a clock jump: ≈ 9.4 m.
+_FOLLOW_TOL_TICKS = 2000
 #: Clock-group name a body uses for "synchronised with the anchors" (solver.body.ANCHOR_CLOCK).
 ANCHOR_CLOCK = "anchors"
 
@@ -238,6 +240,28 @@ class GroupClock:
         """The current estimate as a value."""
         return ClockEstimate(-self.rate * 1e6, self.locked, self.n_obs)
 
+    def follows(self, aid: int, tau: int, ds: list[int | None]) -> bool | None:
+        """Whether a blink continues its agent's previous one at the tracked rate.
+
+        None when that cannot be told (not locked, no previous blink, no common anchor).
+        A blink that does not follow (a clock jump, a corrupted tx_time) must not be
+        the group's reference: it would cost the whole group, not just itself.
+        """
+        if not self.locked:
+            return None
+        old = self._prev.get(aid)
+        if old is None:
+            return None
+        dt = tau - old[0]
+        if dt <= 0:
+            return None
+        for d, d0 in zip(ds, old[1], strict=False):
+            if d is not None and d0 is not None:
+                err = (((d - d0 + _HALF40) & _MASK40) - _HALF40) - self.rate * dt
+                # motion (metres) plus the rate's uncertainty over the interval
+                return abs(err) < _FOLLOW_TOL_TICKS + self._cfg.gate_ppm * 1e-6 * dt
+        return None
+
     def forget_pairs(self) -> None:
         """Drop the previous round's blinks (after a hub reboot); the rate is kept."""
         self._prev.clear()
@@ -276,6 +300,18 @@ class GroupClock:
         self.n_obs += 1
         gain = max(1.0 / self.n_obs, cfg.gain_min)
         self.rate += gain * (obs - self.rate)
+
+
+def _coarse_reference(ds: list[int | None]) -> int:
+    """The median rx - tx of a reference blink (ticks, mod 2^40).
+
+    Taken as signed differences from the first value, so that a wrap among the anchors'
+    values is harmless.
+    """
+    vals = [v for v in ds if v is not None]
+    piv = vals[0]
+    diffs = sorted(((v - piv + _HALF40) & _MASK40) - _HALF40 for v in vals)
+    return (piv + diffs[(len(diffs) - 1) // 2]) & _MASK40
 
 
 # --- output ------------------------------------------------------------------------
@@ -489,14 +525,12 @@ class RangeConverter:
                 continue
             tau = hub_total + (((first_rx - hub_raw + half) & mask) - half)
             blinks.setdefault(group, {})[aid] = (tau, ds)
-            if group not in refs:
-                # the group's one coarse reference: the median rx - tx of its reference
-                # blink, taken as signed differences so that a wrap among them is harmless
-                vals = [v for v in ds if v is not None]
-                piv = vals[0]
-                diffs = sorted(((v - piv + half) & mask) - half for v in vals)
-                refs[group] = ((piv + diffs[(len(diffs) - 1) // 2]) & mask, first_rx)
+            if group not in refs and self._clocks[group].follows(aid, tau, ds) is not False:
+                refs[group] = (_coarse_reference(ds), first_rx)
             pending.append((base, group, first_rx, tx_delay, ds))
+        for _, group, first_rx, _, ds in pending:
+            if group not in refs:  # no member followed its previous blink: take the first
+                refs[group] = (_coarse_reference(ds), first_rx)
 
         clocks = self._clocks
         for group, gb in blinks.items():

@@ -171,6 +171,23 @@ def test_agent_whose_clock_jumps_costs_only_its_own_ranges() -> None:
     assert abs(conv.clock("g").rate_ppm - 8.0) < 0.01  # the tracker ignored the jump
 
 
+def test_reference_blink_whose_clock_jumped_does_not_cost_the_group() -> None:
+    d = random_distances(3, 4, 4)
+    hub = HubModel(d, [1, 2, 3], ["g", "g", "g"], {"g": SimClock(4e11, -11e-6)})
+    conv = RangeConverter(hub.config())
+    for _ in range(5):
+        conv.convert(hub.round())
+    r = hub.round()
+    a = r.agents[0]  # the member that would be the group's reference
+    broken = AgentBlock(a.agent_id, a.flags, (a.tx_time + 5 * 10**6) % WRAP40, a.rx_times,
+                        a.qualities)
+    rr = conv.convert(RangingRound(r.seq, r.hub_time, r.n_anchors, (broken, *r.agents[1:])))
+    assert np.all(np.isnan(rr.ranges_m[0])) and not np.any(np.isnan(rr.ranges_m[1:]))
+    b = np.mean(rr.ranges_m[1:] - d[1:], axis=1)
+    assert abs(b[1] - b[0]) < 2 * QUANT_M and abs(b[0]) < 2.0
+    assert conv.counters()["implausible"] == 4
+
+
 def test_tracker_relocks_when_the_rate_really_changes() -> None:
     hub = _straddling_hub(rate=10e-6)
     conv = RangeConverter(hub.config(), tracker=ClockTrackerConfig(relock_after=4))
