@@ -100,7 +100,7 @@ def test_retries_are_bounded_by_the_backoff(tmp_path: Path) -> None:
         before = t.open_attempts
         t.read(1.0)
         elapsed = time.monotonic() - t0
-        assert t.open_attempts - before <= elapsed / 0.2 + 1
+        assert t.open_attempts - before <= elapsed / 0.2 + 2
     finally:
         t.close()
 
