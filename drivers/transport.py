@@ -210,7 +210,12 @@ class Transport(ABC):
     def _try_open(self, initial: bool = False) -> bool:
         self.open_attempts += 1
         try:
-            self._open()
+            # under the lock: a close() from another thread either runs before (and the
+            # port is not opened) or after (and closes what was opened)
+            with self._io_lock:
+                if self._closed.is_set():
+                    return False
+                self._open()
         except _PermanentOpenError:
             self._closed.set()
             self._state = CLOSED
@@ -246,6 +251,8 @@ class Transport(ABC):
     def _set_state(self, state: str, reason: str) -> None:
         if state == self._state and state != ABSENT:
             return
+        if state != CLOSED and self._closed.is_set():
+            return  # a reader thread racing with close(): closed is final
         old, self._state = self._state, state
         if state == ABSENT:
             _log.warning("%s absent: %s; retrying every %.1f..%.1f s",
