@@ -274,3 +274,44 @@ def test_config_rejects_bad_values() -> None:
         RangeConfig((math.nan,), {})
     with pytest.raises(ValueError, match="not a body"):
         RangeConfig.from_body(object())
+
+
+@st.composite
+def garbage_rounds(draw: st.DrawFn) -> list[RangingRound]:
+    """Rounds of 3 anchors with arbitrary timestamps, flags, qualities and agent ids."""
+    out = []
+    for seq in range(draw(st.integers(1, 6))):
+        ids = draw(st.lists(st.integers(0, 9), min_size=1, max_size=5, unique=True))
+        agents = tuple(
+            AgentBlock(aid, draw(st.integers(0, 3)), draw(st.integers(0, WRAP40 - 1)),
+                       tuple(draw(st.lists(st.integers(0, WRAP40 - 1), min_size=3,
+                                           max_size=3))),
+                       tuple(draw(st.lists(st.integers(0, 255), min_size=3, max_size=3))))
+            for aid in ids
+        )
+        out.append(RangingRound(seq, draw(st.integers(0, WRAP40 - 1)), 3, agents))
+    return out
+
+
+@given(garbage_rounds())
+@settings(max_examples=100, deadline=None)
+def test_arbitrary_timestamps_never_break_the_converter(rounds: list[RangingRound]) -> None:
+    cfg = RangeConfig((1.0, 2.0, 3.0), {0: AgentClock(), 1: AgentClock("a"), 2: AgentClock("a"),
+                                        3: AgentClock("b"), 4: AgentClock(None, 5.0)})
+    conv = RangeConverter(cfg)
+    last_t = -math.inf
+    for r in rounds:
+        rr = conv.convert(r)
+        known = [b for b in r.agents if b.agent_id in cfg.agents]
+        assert rr.agent_ids == tuple(b.agent_id for b in known)
+        assert rr.unknown_agents == tuple(b.agent_id for b in r.agents
+                                          if b.agent_id not in cfg.agents)
+        assert rr.ranges_m.shape == rr.quality.shape == (len(known), 3)
+        for k, b in enumerate(known):
+            for i in range(3):
+                if b.qualities[i] == 0 or not b.flags & 1:
+                    assert math.isnan(rr.ranges_m[k, i])
+                elif not math.isnan(rr.ranges_m[k, i]):
+                    assert abs(rr.ranges_m[k, i]) < 100.0
+        assert rr.hub_time_s >= last_t
+        last_t = rr.hub_time_s
