@@ -344,7 +344,10 @@ class Daemon:
     def install_signal_handlers(self) -> None:
         """SIGTERM and SIGINT stop the daemon cleanly (main thread only)."""
         def handler(signum: int, frame: FrameType | None) -> None:
-            self.request_stop()
+            # Only the event: the handler runs in the main thread, possibly while that
+            # thread holds the hand-off's lock, so taking it here could deadlock. The loop
+            # sees the event within one hand-off wait (<= 0.1 s).
+            self.stop_event.set()
 
         signal.signal(signal.SIGTERM, handler)
         signal.signal(signal.SIGINT, handler)

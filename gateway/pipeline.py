@@ -145,6 +145,13 @@ class Pipeline:
         self.solver.solve(meas, None, max_iterations=self.cfg.solver.max_iterations)
         self.solver.solve(meas, Angles(az + 0.01, po - 0.01),
                           max_iterations=self.cfg.solver.max_iterations)
+        # Missing ranges and low-quality ones take other paths (masking, re-weighting).
+        holes = np.array(meas.ranges_m, copy=True)
+        holes[0, 0] = np.nan
+        q = np.full(d.shape, 40, dtype=np.uint8)
+        q[0, 0] = 0
+        self.solver.solve(Measurements(ranges_m=holes, quality=q), Angles(az, po),
+                          max_iterations=self.cfg.solver.max_iterations)
         return time.perf_counter() - t0
 
     def measurements(self, rr: RoundRanges) -> Measurements:

@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import argparse
+import faulthandler
 import logging
+import signal
 import sys
 
 from gateway.errors import ConfigError
@@ -29,5 +31,9 @@ def main(args: argparse.Namespace) -> int:
         print(f"uwb-gateway run: {exc}", file=sys.stderr)
         return 2
     from gateway.daemon import run_daemon
+
+    # `kill -USR1 <pid>` dumps every thread's stack to stderr (the journal): a hung daemon
+    # can be diagnosed without a debugger.
+    faulthandler.register(signal.SIGUSR1, all_threads=True)
 
     return run_daemon(cfg)

@@ -35,6 +35,9 @@ class Notifier:
         if self._address is not None:
             try:
                 self._sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM | socket.SOCK_CLOEXEC)
+                # Never block the real-time loop: a reader that does not keep up (the
+                # datagram queue holds only a few messages) costs a message, not a stall.
+                self._sock.setblocking(False)
             except OSError:
                 self._sock = None
                 self.errors += 1
@@ -52,7 +55,7 @@ class Notifier:
         try:
             self._sock.sendto(msg, self._address)
         except OSError:
-            # systemd gone or socket full: the service must keep running regardless.
+            # systemd gone or its queue full: the service must keep running regardless.
             self.errors += 1
             return False
         return True

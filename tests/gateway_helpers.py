@@ -131,7 +131,8 @@ class Collector:
 
 
 class NotifySocket:
-    """A datagram socket standing where systemd's NOTIFY_SOCKET would be."""
+    """A datagram socket standing where systemd's NOTIFY_SOCKET would be; a thread reads
+    it continuously (as systemd does) into ``messages``."""
 
     def __init__(self, directory: Path, abstract: bool = False) -> None:
         self.sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
@@ -143,29 +144,42 @@ class NotifySocket:
             path = directory / "notify.sock"
             self.sock.bind(str(path))
             self.address = str(path)
-        self.sock.settimeout(0.5)
+        self.sock.settimeout(0.2)
         self.messages: list[tuple[float, str]] = []
+        self._lock = threading.Lock()
+        self._stop = threading.Event()
+        self._t = threading.Thread(target=self._read, name="notify-socket", daemon=True)
+        self._t.start()
 
-    def wait_for(self, needle: str, timeout_s: float = EVENT_TIMEOUT_S) -> str:
-        """The first message containing the line ``needle`` (e.g. ``READY=1``)."""
-        for _, m in self.messages:
-            if needle in m.split("\n"):
-                return m
-        deadline = time.monotonic() + timeout_s
-        while time.monotonic() < deadline:
+    def _read(self) -> None:
+        while not self._stop.is_set():
             try:
                 data = self.sock.recv(4096)
             except TimeoutError:
                 continue
-            msg = data.decode()
-            self.messages.append((time.monotonic(), msg))
-            if needle in msg.split("\n"):
-                return msg
+            except OSError:
+                return
+            with self._lock:
+                self.messages.append((time.monotonic(), data.decode()))
+
+    def wait_for(self, needle: str, timeout_s: float = EVENT_TIMEOUT_S) -> str:
+        """The first message containing the line ``needle`` (e.g. ``READY=1``)."""
+        deadline = time.monotonic() + timeout_s
+        while True:
+            with self._lock:
+                for _, m in self.messages:
+                    if needle in m.split("\n"):
+                        return m
+            if time.monotonic() > deadline:
+                break
+            time.sleep(0.05)
         pytest.fail(f"no {needle} on the notify socket within {timeout_s} s; "
                     f"got {[m for _, m in self.messages][-5:]}")
 
     def close(self) -> None:
-        """Close the socket."""
+        """Stop the reader and close the socket."""
+        self._stop.set()
+        self._t.join(5)
         self.sock.close()
 
 
@@ -249,4 +263,121 @@ def sim_argv(*args: str) -> list[str]:
     exe = VENV_BIN / "uwb-sim"
     if exe.exists():
         return [str(exe), *args]
-    return [sys.executable, "-m", "sim_device.cli", *args]
+    return [sys.executable, "-m", "sim_device", *args]
+
+
+# --- end-to-end: the real simulator and daemon ------------------------------------------
+
+def read_truth(path: Path) -> list[dict[str, Any]]:
+    """The round lines of a simulator truth file (event lines left out)."""
+    out = []
+    for line in path.read_text().splitlines():
+        if line.strip():
+            d = json.loads(line)
+            if "seq" in d and "agents" in d:
+                out.append(d)
+    return out
+
+
+@pytest.fixture(scope="session")
+def warm_solver_cache() -> None:
+    """Compile the production solver into the shared numba cache once per test session,
+    so each daemon started afterwards loads it instead of compiling."""
+    code = ("from gateway.config import default_config\n"
+            "from gateway.pipeline import Pipeline\n"
+            "print(Pipeline(default_config()).warm_up())\n")
+    r = subprocess.run([sys.executable, "-c", code], env=subprocess_env(), cwd=str(REPO),
+                       capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr
+
+
+class Sim:
+    """``uwb-sim`` on a pty at ``link`` (a symlink path), with a truth file."""
+
+    def __init__(self, tmp: Path, *args: str, name: str = "hub") -> None:
+        self.link = tmp / name
+        self.truth = tmp / f"{name}.truth.jsonl"
+        self.proc = Proc(sim_argv("--link", f"pty:{self.link}", "--truth", str(self.truth),
+                                  *args), subprocess_env(), f"sim-{name}")
+
+    def wait_ready(self) -> None:
+        """Until the simulator says ``ready``."""
+        self.proc.wait_line("ready")
+
+    def wait_done(self, timeout_s: float = EVENT_TIMEOUT_S) -> None:
+        """Until the run is over (``done`` line, process exited)."""
+        self.proc.wait_line("done rounds=", timeout_s)
+        self.proc.p.wait(timeout_s)
+
+    def rounds(self) -> list[dict[str, Any]]:
+        """Truth of every round made."""
+        return read_truth(self.truth)
+
+    def stop(self) -> int:
+        """Stop and reap."""
+        return self.proc.stop()
+
+
+class Gateway:
+    """``uwb-gateway run`` as a subprocess, with its own notify socket."""
+
+    def __init__(self, tmp: Path, port: Path | str, gateway_id: str, *args: str,
+                 watchdog_usec: int = 1_000_000) -> None:
+        self.id = gateway_id
+        self.notify = NotifySocket(_mkdir(tmp / f"notify-{gateway_id}"))
+        env = subprocess_env({"NOTIFY_SOCKET": self.notify.address,
+                              "WATCHDOG_USEC": str(watchdog_usec)})
+        self.proc = Proc(gateway_argv("run", "--port", str(port), "--id", gateway_id, *args),
+                         env, f"gateway-{gateway_id}")
+
+    def wait_ready(self) -> str:
+        """The READY=1 message."""
+        return self.notify.wait_for("READY=1")
+
+    def stop(self) -> tuple[int, float]:
+        """SIGTERM; returns (exit status, seconds until exit)."""
+        t0 = time.monotonic()
+        rc = self.proc.stop()
+        dt = time.monotonic() - t0
+        self.notify.close()
+        return rc, dt
+
+
+def _mkdir(p: Path) -> Path:
+    p.mkdir(parents=True, exist_ok=True)
+    return p
+
+
+def pose_errors(poses: list[dict[str, Any]], truth_by_seq: dict[int, dict[str, Any]]
+                ) -> dict[str, list[float]]:
+    """Position error (m) per agent of every valid pose matched to its truth by seq."""
+    import numpy as np
+
+    out: dict[str, list[float]] = {}
+    for p in poses:
+        t = truth_by_seq.get(p["seq"])
+        if t is None:
+            continue
+        true_pos = {a["name"]: a["position_m"] for a in t["agents"]}
+        for a in p["agents"]:
+            if a["valid"] and None not in a["position"]:
+                err = float(np.linalg.norm(np.subtract(a["position"], true_pos[a["name"]])))
+                out.setdefault(a["name"], []).append(err)
+    return out
+
+
+def crlb_rms(body: Any, truths: list[dict[str, Any]], every: int = 5) -> dict[str, float]:
+    """RMS over rounds of the per-agent CRLB position bound at the true poses, m."""
+    import numpy as np
+
+    from solver.api import Angles
+    from solver.crlb import crlb
+
+    acc: dict[str, list[float]] = {n: [] for n in body.agent_names}
+    for t in truths[::every]:
+        sigma = np.repeat(np.array([a["sigma_m"] for a in t["agents"]])[:, None],
+                          body.n_anchors, axis=1)
+        r = crlb(body, Angles(np.array(t["azimuth"]), np.array(t["polar"])), sigma)
+        for k, n in enumerate(body.agent_names):
+            acc[n].append(float(r.rmse_bound_m[k]))
+    return {n: float(np.sqrt(np.mean(np.square(v)))) for n, v in acc.items()}
