@@ -129,7 +129,8 @@ class StreamDecoder:
         self._buf = bytearray()  # the unfinished frame: at most MAX_ENCODED bytes
         self._discarding = False  # inside an oversize run or a resync: drop to next 0x00
         self._last_seq: int | None = None
-        self._carry = b""  # strict mode: bytes after the frame that raised
+        # strict mode: the rest of the chunk after the frame that raised
+        self._carry: tuple[list[tuple[list[bytes], int]], bytes] | None = None
         self._carry_frames: list[DecodedFrame] = []
 
     # --- public ----------------------------------------------------------------------
@@ -142,25 +143,37 @@ class StreamDecoder:
         self._counts["bytes"] += len(chunk)
         out = self._carry_frames
         self._carry_frames = []
-        if self._carry:
-            data = self._carry + bytes(chunk)
-            self._carry = b""
+        if self._carry is not None:
+            # strict mode: finish what followed the error before the new bytes
+            runs, tail = self._carry
+            self._carry = None
+            if chunk:
+                parts = (tail + bytes(chunk)).split(b"\x00")
+                tail = parts.pop()
+                runs.append((parts, 0))
+        elif chunk:
+            parts = bytes(chunk).split(b"\x00")
+            tail = parts.pop()  # bytes after the last delimiter: an unfinished frame
+            runs = [(parts, 0)]
         else:
-            data = bytes(chunk)
-        if not data:
             return out
-        parts = data.split(b"\x00")
-        tail = parts.pop()  # bytes after the last delimiter: an unfinished frame
-        for k, part in enumerate(parts):
-            try:
-                self._frame_end(part, out)
-            except FrameError:
-                # strict: keep what is decoded and what follows for the next feed()
-                self._carry_frames = out
-                self._carry = b"\x00".join([*parts[k + 1 :], tail])
-                raise
-        self._extend(tail)
+        self._run(runs, tail, out)
         return out
+
+    def _run(self, runs: list[tuple[list[bytes], int]], tail: bytes,
+             out: list[DecodedFrame]) -> None:
+        """Complete every ``parts[start:]`` of ``runs`` (each ended by a 0x00), buffer ``tail``."""
+        for r, (parts, start) in enumerate(runs):
+            for k in range(start, len(parts)):
+                try:
+                    self._frame_end(parts[k], out)
+                except FrameError:
+                    # strict: keep what is decoded and what follows, by reference (no
+                    # copy, so resuming after each of many errors stays linear)
+                    self._carry_frames = out
+                    self._carry = ([(parts, k + 1), *runs[r + 1 :]], tail)
+                    raise
+        self._extend(tail)
 
     def drain(self) -> list[DecodedFrame]:
         """After a strict error: the frames decoded before it, without decoding further.

@@ -258,6 +258,39 @@ def test_drain_returns_only_the_frames_before_a_strict_error() -> None:
     assert [d.frame.seq for d in dec.feed(b"")] == [3]
 
 
+@given(noisy_streams(), st.integers(1, 500))
+@settings(max_examples=100, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+def test_strict_mode_resumed_after_every_error_loses_nothing(stream: bytes, chunk: int) -> None:
+    whole, counts = decode_all(stream)
+    dec = StreamDecoder(strict=True)
+    got = []
+    for k in range(0, len(stream), chunk):
+        piece = stream[k : k + chunk]
+        while True:
+            try:
+                got += dec.feed(piece)
+                break
+            except FrameError:
+                got += dec.drain()
+                piece = b""  # the rest of this chunk is kept by the decoder
+    got += dec.feed(b"")
+    assert got == whole
+    assert dec.counters() == counts
+
+
+def test_strict_new_bytes_after_an_error_come_after_the_kept_ones() -> None:
+    dec = StreamDecoder(strict=True)
+    a = encode_frame(_status(1)) + _bad_crc(2) + encode_frame(_status(3)) + _bad_crc(4)
+    b = encode_frame(_status(5))
+    with pytest.raises(CrcError):
+        dec.feed(a[:-5])
+    with pytest.raises(CrcError):  # the kept bytes run first and hit the second error
+        dec.feed(a[-5:] + b)
+    assert [d.frame.seq for d in dec.drain()] == [1, 3]
+    assert [d.frame.seq for d in dec.feed(b"")] == [5]
+    assert dec.counters()["crc_error"] == 2 and dec.counters()["bytes"] == len(a + b)
+
+
 def test_strict_raises_on_oversize() -> None:
     dec = StreamDecoder(strict=True)
     with pytest.raises(OversizeError):
