@@ -31,6 +31,7 @@ sys.path[:0] = [str(ROOT), str(ROOT / "tests")]
 
 from drivers_helpers import HubModel, SimClock, paper_distances, random_distances  # noqa: E402
 
+from drivers import cobs  # noqa: E402
 from drivers.decoder import StreamDecoder  # noqa: E402
 from drivers.protocol import RangingRound, encode_frame, parse  # noqa: E402
 from drivers.ranges import RangeConverter  # noqa: E402
@@ -66,7 +67,7 @@ def make_stream(hub: HubModel, n_rounds: int) -> bytes:
     return b"".join(parts)
 
 
-def naive_decode(stream: bytes) -> int:
+def naive_decode(stream: bytes, parse_frames: bool = True) -> int:
     """Per-byte COBS state machine + the same parser: the baseline to beat."""
     frames = 0
     out = bytearray()
@@ -76,7 +77,8 @@ def naive_decode(stream: bytes) -> int:
         if byte == 0:
             if out and left == 0:
                 try:
-                    parse(bytes(out))
+                    if parse_frames:
+                        parse(bytes(out))
                     frames += 1
                 except Exception:
                     pass
@@ -133,11 +135,26 @@ def bench(name: str, hub: HubModel, n_rounds: int, repeat: int) -> dict[str, flo
                     conv.feed(df)
         return n
 
+    def block_framing() -> int:
+        # what StreamDecoder does before parsing: split at 0x00, COBS-decode each piece
+        n = 0
+        tail = b""
+        for c in chunks:
+            parts = (tail + c).split(b"\x00")
+            tail = parts.pop()
+            for p in parts:
+                if p:
+                    cobs.decode(p)
+                    n += 1
+        return n
+
     t_dec, n_dec = timed(decode_only, repeat, "decode")
     t_all, n_all = timed(decode_and_range, repeat, "decode+ranges")
     n_naive = max(200, n_rounds // 10)
     naive_stream = stream[: int(n_naive * bytes_per_round)]
     t_naive, n_naive_frames = timed(lambda: naive_decode(naive_stream), repeat, "naive baseline")
+    t_nframe, _ = timed(lambda: naive_decode(naive_stream, False), repeat, "naive framing")
+    t_frame, _ = timed(block_framing, repeat, "block framing")
     assert n_all == n_rounds and n_dec >= n_rounds
     assert n_naive_frames == len(StreamDecoder().feed(naive_stream)), "naive baseline is wrong"
     link_rounds_s = BAUD / 10 / bytes_per_round
@@ -151,6 +168,8 @@ def bench(name: str, hub: HubModel, n_rounds: int, repeat: int) -> dict[str, flo
         "link_rounds_s": link_rounds_s,
         "naive_rounds_s": naive_rounds_s,
         "us_per_round": t_all / n_rounds * 1e6,
+        "framing_mb_s": len(stream) / t_frame / 1e6,
+        "naive_framing_mb_s": len(naive_stream) / t_nframe / 1e6,
     }
     print(f"\n{name}: {hub.n_anchors} anchors x {len(hub.agent_ids)} agents, "
           f"{bytes_per_round:.1f} wire bytes per round, {n_rounds} rounds")
@@ -162,6 +181,9 @@ def bench(name: str, hub: HubModel, n_rounds: int, repeat: int) -> dict[str, flo
           f"is {res['total_rounds_s'] / link_rounds_s:.1f}x the link")
     print(f"  baseline naive per-byte   {naive_rounds_s:>7,.0f} rounds/s  -> decoder "
           f"is {res['decode_rounds_s'] / naive_rounds_s:.1f}x naive")
+    print(f"  framing only (split + block COBS) {res['framing_mb_s']:>6.1f} MB/s vs naive per-byte "
+          f"{res['naive_framing_mb_s']:.1f} MB/s -> "
+          f"{res['framing_mb_s'] / res['naive_framing_mb_s']:.1f}x")
     return res
 
 
