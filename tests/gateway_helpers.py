@@ -330,9 +330,18 @@ class Gateway:
         self.proc = Proc(gateway_argv("run", "--port", str(port), "--id", gateway_id, *args),
                          env, f"gateway-{gateway_id}")
 
-    def wait_ready(self) -> str:
-        """The READY=1 message."""
-        return self.notify.wait_for("READY=1")
+    def wait_ready(self, timeout_s: float = 3 * EVENT_TIMEOUT_S) -> str:
+        """The READY=1 message (start-up may include compiling the solver)."""
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            with self.notify._lock:
+                for _, m in self.notify.messages:
+                    if "READY=1" in m.split("\n"):
+                        return m
+            if self.proc.p.poll() is not None:
+                break
+            time.sleep(0.05)
+        pytest.fail(f"{self.proc.name}: no READY=1; output:\n{self.proc.output()[-3000:]}")
 
     def stop(self) -> tuple[int, float]:
         """SIGTERM; returns (exit status, seconds until exit)."""

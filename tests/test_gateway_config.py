@@ -25,8 +25,8 @@ def test_default_config_is_the_paper_arm() -> None:
     cfg = default_config()
     assert cfg.body.name == "paper_arm"
     assert cfg.body.agent_names == ("elbow", "wrist")
-    assert cfg.zenoh.mode == "peer"
-    assert cfg.zenoh.listen == ("tcp/127.0.0.1:7447",)
+    assert cfg.zenoh.mode is None  # the defaults apply: peer, tcp/127.0.0.1:7447
+    assert cfg.zenoh.listen is None
     assert cfg.zenoh.multicast_scouting is False
     assert cfg.record.dir is None
     d = cfg.to_dict()

@@ -27,6 +27,10 @@ def test_session_config_defaults_and_file(tmp_path: Path) -> None:
     assert json.loads(conf.get_json("mode")) == "peer"
     assert json.loads(conf.get_json("listen/endpoints")) == ["tcp/127.0.0.1:7447"]
     assert json.loads(conf.get_json("scouting/multicast/enabled")) is False
+    # A client does not listen unless told to.
+    conf = session_config(replace(cfg.zenoh, mode="client", connect=("tcp/127.0.0.1:7999",)))
+    assert json.loads(conf.get_json("mode")) == "client"
+    assert json.loads(conf.get_json("listen/endpoints")) != ["tcp/127.0.0.1:7447"]
 
     zfile = tmp_path / "z.json5"
     zfile.write_text('{ mode: "client", connect: { endpoints: ["tcp/127.0.0.1:7999"] } }')
