@@ -321,6 +321,8 @@ class SerialDeviceTransport(_PyserialTransport):
                 self.port, self.baudrate, timeout=0.1, exclusive=self._exclusive
             )
             self._timeout = 0.1
+        except (ValueError, OverflowError) as exc:  # a baud rate the port cannot express
+            raise _PermanentOpenError(f"bad serial settings for {self.port}: {exc}") from exc
         except _PORT_ERRORS as exc:
             raise TransportError(f"cannot open {self.port}: {exc}") from exc
 

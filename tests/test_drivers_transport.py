@@ -179,3 +179,12 @@ def test_bad_arguments_are_value_errors() -> None:
         open_transport("loop://", 0)
     with pytest.raises(ValueError):
         open_transport("loop://", backoff_min_s=2.0, backoff_max_s=1.0)
+
+
+def test_a_baud_rate_the_port_cannot_do_fails_at_once(tmp_path: Path) -> None:
+    hub = PtyHub(str(tmp_path / "odd"))
+    try:
+        with pytest.raises(TransportError, match="bad serial settings"):
+            open_transport(hub.link, 10**12)  # no termios can express it
+    finally:
+        hub.close()
