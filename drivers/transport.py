@@ -122,7 +122,8 @@ class Transport(ABC):
         with backoff; the caller just sees b"" until data flows again.
 
         Raises:
-            TransportError: the transport was closed with :meth:`close`.
+            TransportError: the transport was closed with :meth:`close`, or the port
+                can never be opened with these settings (a permanent error).
         """
         deadline = time.monotonic() + max(0.0, timeout_s)
         while True:
