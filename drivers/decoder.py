@@ -173,7 +173,11 @@ class StreamDecoder:
                     self._carry_frames = out
                     self._carry = ([(parts, k + 1), *runs[r + 1 :]], tail)
                     raise
-        self._extend(tail)
+        try:
+            self._extend(tail)
+        except FrameError:
+            self._carry_frames = out  # an oversize tail: it is dropped, the frames are not
+            raise
 
     def drain(self) -> list[DecodedFrame]:
         """After a strict error: the frames decoded before it, without decoding further.

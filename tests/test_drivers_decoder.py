@@ -294,7 +294,8 @@ def test_strict_new_bytes_after_an_error_come_after_the_kept_ones() -> None:
 def test_strict_raises_on_oversize() -> None:
     dec = StreamDecoder(strict=True)
     with pytest.raises(OversizeError):
-        dec.feed(b"\x11" * (MAX_ENCODED + 1))
+        dec.feed(encode_frame(_status(8)) + b"\x11" * (MAX_ENCODED + 1))
+    assert [d.frame.seq for d in dec.drain()] == [8]
     assert [d.frame.seq for d in dec.feed(b"\x00" + encode_frame(_status(9)))] == [9]
 
 
