@@ -26,6 +26,9 @@ import numpy as np
 from gateway.stats import SlidingWindow
 from gateway.zenoh_io import PREFIX, client_config, open_session
 
+#: How long a pose waits for its truth line before it counts as unmatched, s.
+MATCH_WAIT_S = 5.0
+
 
 class TruthTail:
     """Reads a truth file (JSON lines with ``seq`` and ``agents[].position_m``) as it grows.
@@ -153,6 +156,7 @@ class Watcher:
         ]
         self.views: dict[str, GatewayView] = {}
         self.truth = TruthTail(truth) if truth is not None else None
+        self._pending: list[tuple[float, GatewayView, int, list[dict[str, Any]]]] = []
         self.started = time.monotonic()
 
     def _cb(self, kind: str) -> Any:
@@ -175,6 +179,7 @@ class Watcher:
         """Fold queued samples into the views; returns how many were handled."""
         if self.truth is not None:
             self.truth.poll()
+            self._match_pending()
         n = 0
         deadline = time.monotonic() + timeout_s
         while True:
@@ -213,23 +218,40 @@ class Watcher:
         if msg.get("latency_us") is not None:
             v.latency_us.add(float(msg["latency_us"]))
         v.iterations.add(float(msg.get("iterations", 0)))
-        truth = self.truth.get(seq) if self.truth is not None else None
-        if self.truth is not None and truth is None:
-            v.unmatched += 1
         for a in msg.get("agents", []):
             tr = v.agents.setdefault(a["name"], AgentTrack())
             tr.n += 1
             tr.position = a["position"]
             tr.valid = bool(a["valid"])
-            tr.error_m = None
             if tr.valid:
                 tr.n_valid += 1
-            if tr.valid and truth is not None and a["name"] in truth \
-                    and None not in a["position"]:
-                err = float(np.linalg.norm(np.subtract(a["position"], truth[a["name"]])))
-                tr.error_m = err
-                tr.sq_sum += err * err
-                tr.n_err += 1
+        if self.truth is not None:
+            # The truth file may lag the poses (the simulator writes it as it goes):
+            # match when its line has been read, or give up after a while.
+            self._pending.append((now, v, seq, msg.get("agents", [])))
+
+    def _match_pending(self, final: bool = False) -> None:
+        if self.truth is None:
+            return
+        now = time.monotonic()
+        keep = []
+        for item in self._pending:
+            t_arr, v, seq, agents = item
+            truth = self.truth.get(seq)
+            if truth is None:
+                if final or now - t_arr > MATCH_WAIT_S:
+                    v.unmatched += 1
+                else:
+                    keep.append(item)
+                continue
+            for a in agents:
+                tr = v.agents.setdefault(a["name"], AgentTrack())
+                if a["valid"] and a["name"] in truth and None not in a["position"]:
+                    err = float(np.linalg.norm(np.subtract(a["position"], truth[a["name"]])))
+                    tr.error_m = err
+                    tr.sq_sum += err * err
+                    tr.n_err += 1
+        self._pending = keep
 
     # --- presentation ------------------------------------------------------------------
     def render(self) -> str:
@@ -270,6 +292,9 @@ class Watcher:
 
     def summary(self) -> dict[str, Any]:
         """Per gateway: counts, rates, RMSE per agent, iterations, latency, drops."""
+        if self.truth is not None:
+            self.truth.poll()
+            self._match_pending(final=True)
         out: dict[str, Any] = {}
         for gid, v in sorted(self.views.items()):
             st = v.status or {}

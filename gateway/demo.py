@@ -1,0 +1,199 @@
+"""``uwb-gateway demo``: simulated hub on a pty → the daemon → the live watch view.
+
+Starts ``uwb-sim`` on a pseudo-terminal (with its ground-truth file) and ``uwb-gateway
+run`` on that pty, both as subprocesses, on a free loopback Zenoh port; shows the live
+poses with their error against the simulator's truth for ``--duration`` seconds, then
+stops both (SIGTERM) and prints a summary: RMSE per agent next to its Cramér–Rao bound,
+iterations, latency and drops.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+from types import FrameType
+from typing import Any
+
+
+def configure(p: argparse.ArgumentParser) -> None:
+    """Options of ``demo``."""
+    p.add_argument("--duration", type=float, default=12.0,
+                   help="seconds of live view once poses flow (default 12)")
+    p.add_argument("--rate", type=float, default=100.0, help="round rate, Hz (default 100)")
+    p.add_argument("--body", default="paper_arm", help="built-in body (default paper_arm)")
+    p.add_argument("--motion", default="walk", help="simulated motion (default walk)")
+    p.add_argument("--clock-case", help="clock case of the simulation and the solver")
+    p.add_argument("--seed", type=int, default=1, help="simulation seed")
+    p.add_argument("--startup-timeout", type=float, default=300.0,
+                   help="seconds to wait for the first pose (the first start compiles "
+                        "the solver)")
+
+
+def _free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+class _Child:
+    """A subprocess whose output lines are kept (and optionally echoed)."""
+
+    def __init__(self, argv: list[str], name: str, env: dict[str, str]) -> None:
+        self.name = name
+        self.p = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                                  stdin=subprocess.DEVNULL, env=env)
+        self.lines: list[str] = []
+        self._t = threading.Thread(target=self._pump, name=f"demo-{name}", daemon=True)
+        self._t.start()
+
+    def _pump(self) -> None:
+        assert self.p.stdout is not None
+        for raw in self.p.stdout:
+            self.lines.append(raw.decode("utf-8", "replace").rstrip())
+
+    def wait_line(self, needle: str, timeout_s: float) -> bool:
+        end = time.monotonic() + timeout_s
+        while time.monotonic() < end:
+            if any(needle in line for line in list(self.lines)):
+                return True
+            if self.p.poll() is not None:
+                return False
+            time.sleep(0.05)
+        return False
+
+    def stop(self, timeout_s: float = 10.0) -> int:
+        if self.p.poll() is None:
+            self.p.send_signal(signal.SIGTERM)
+        try:
+            rc = self.p.wait(timeout_s)
+        except subprocess.TimeoutExpired:
+            self.p.kill()
+            rc = self.p.wait()
+        self._t.join(2)
+        if self.p.stdout is not None:
+            self.p.stdout.close()
+        return rc
+
+    def tail(self, n: int = 15) -> str:
+        return "\n".join(self.lines[-n:])
+
+
+def _crlb_reference(body: Any, truth_file: Path, every: int = 10) -> dict[str, float]:
+    """RMS over the run of each agent's Cramér–Rao position bound at the true poses, m."""
+    import json
+
+    import numpy as np
+
+    from solver.api import Angles
+    from solver.crlb import crlb
+
+    acc: dict[str, list[float]] = {n: [] for n in body.agent_names}
+    with open(truth_file, encoding="utf-8") as fh:
+        for i, line in enumerate(fh):
+            if i % every:
+                continue
+            d = json.loads(line)
+            if "agents" not in d or "azimuth" not in d:
+                continue
+            sigma = np.repeat(np.array([a["sigma_m"] for a in d["agents"]])[:, None],
+                              body.n_anchors, axis=1)
+            r = crlb(body, Angles(np.array(d["azimuth"]), np.array(d["polar"])), sigma)
+            for k, n in enumerate(body.agent_names):
+                acc[n].append(float(r.rmse_bound_m[k]))
+    return {n: float(np.sqrt(np.mean(np.square(v)))) for n, v in acc.items() if v}
+
+
+def main(args: argparse.Namespace) -> int:
+    """Run the demo; 0 when poses flowed and everything stopped cleanly."""
+    from gateway.watch import Watcher, format_summary
+    from solver.body import builtin_body
+
+    body = builtin_body(args.body)
+    if args.clock_case:
+        body = body.with_clock_case(args.clock_case)
+    port = _free_port()
+    ep = f"tcp/127.0.0.1:{port}"
+    env = dict(os.environ)
+    env["PYTHONUNBUFFERED"] = "1"
+    for k in ("NOTIFY_SOCKET", "WATCHDOG_USEC", "WATCHDOG_PID"):
+        env.pop(k, None)
+    interrupted = {"yes": False}
+
+    def on_signal(signum: int, frame: FrameType | None) -> None:
+        interrupted["yes"] = True
+        raise KeyboardInterrupt
+
+    signal.signal(signal.SIGTERM, on_signal)
+    with tempfile.TemporaryDirectory(prefix="uwb-demo-") as tmp:
+        link = Path(tmp) / "hub0"
+        truth = Path(tmp) / "truth.jsonl"
+        cfg = Path(tmp) / "gateway.toml"
+        cfg.write_text(
+            f'[gateway]\nid = "demo"\n[body]\nbuiltin = "{args.body}"\n'
+            + (f'clock_case = "{args.clock_case}"\n' if args.clock_case else ""),
+            encoding="utf-8",
+        )
+        sim_argv = [sys.executable, "-m", "sim_device", "--link", f"pty:{link}",
+                    "--truth", str(truth), "--rate", str(args.rate), "--body", args.body,
+                    "--motion", args.motion, "--seed", str(args.seed)]
+        if args.clock_case:
+            sim_argv += ["--clock-case", args.clock_case]
+        print(f"demo: simulated hub ({args.body}, {args.motion}, {args.rate:g} Hz) on a pty, "
+              f"gateway on it, Zenoh on {ep}")
+        sim = _Child(sim_argv, "sim", env)
+        gw: _Child | None = None
+        watcher: Watcher | None = None
+        summary: dict[str, Any] = {}
+        ok = False
+        try:
+            if not sim.wait_line("ready", 60):
+                print(f"demo: the simulator did not start:\n{sim.tail()}", file=sys.stderr)
+                return 1
+            gw = _Child([sys.executable, "-m", "gateway.cli", "run", "--config", str(cfg),
+                         "--port", str(link), "--listen", ep], "gateway", env)
+            watcher = Watcher("demo", connect=[ep], truth=truth)
+            print("demo: waiting for the first pose (the very first start compiles the "
+                  "solver, which can take a minute)...")
+            end = time.monotonic() + args.startup_timeout
+            while time.monotonic() < end and not any(v.poses for v in watcher.views.values()):
+                watcher.pump(timeout_s=0.2)
+                if gw.p.poll() is not None:
+                    break
+            if not any(v.poses for v in watcher.views.values()):
+                print(f"demo: no pose from the gateway:\n{gw.tail()}", file=sys.stderr)
+                return 1
+            watcher.started = time.monotonic()
+            watcher.run(args.duration)
+            ok = True
+        except KeyboardInterrupt:
+            ok = any(v.poses for v in watcher.views.values()) if watcher else False
+        finally:
+            if watcher is not None:
+                watcher.pump()
+                summary = watcher.summary()
+            gw_rc = gw.stop() if gw is not None else 0
+            sim_rc = sim.stop()
+            if watcher is not None:
+                watcher.close()
+        print()
+        print("summary")
+        print(format_summary(summary))
+        try:
+            bound = _crlb_reference(body, truth)
+            if bound:
+                print("  Cramér–Rao bound (RMS over the run): " + ", ".join(
+                    f"{n} {b * 100:.2f} cm" for n, b in bound.items()))
+        except (OSError, ValueError) as exc:
+            print(f"  (no CRLB reference: {exc})")
+        print(f"  processes: gateway exit {gw_rc}, simulator exit {sim_rc}")
+        if gw_rc != 0 and gw is not None:
+            print(gw.tail(), file=sys.stderr)
+    return 0 if ok and gw_rc == 0 and not interrupted["yes"] else 1
