@@ -258,7 +258,7 @@ def test_drain_returns_only_the_frames_before_a_strict_error() -> None:
     assert [d.frame.seq for d in dec.feed(b"")] == [3]
 
 
-@given(noisy_streams(), st.integers(1, 500))
+@given(noisy_streams(), st.one_of(st.integers(1, 500), st.integers(4000, 20000)))
 @settings(max_examples=100, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 def test_strict_mode_resumed_after_every_error_loses_nothing(stream: bytes, chunk: int) -> None:
     whole, counts = decode_all(stream)
