@@ -3,8 +3,8 @@
 The schema (documented in ``docs/config.md``)::
 
     [gateway]    id, status_period_s, stats_window
-    [body]       builtin = "paper_arm" | file = "arm.toml" | the body schema inline;
-                 clock_case (optional)
+    [body]       builtin = "paper_arm" (the default) | file = "arm.toml" | the body
+                 schema inline; clock_case (optional)
     [clock_groups]   agent name -> clock group (overrides the body's grouping)
     [serial]     port, baudrate, read_timeout_s
     [antenna_delays] rx_ticks = [per anchor], tx_ticks = {agent name = ticks}
@@ -317,6 +317,8 @@ def _body(b: Mapping[str, Any], groups: Mapping[str, Any], delays: Mapping[str, 
           base: Path) -> Body:
     spec = dict(b)
     clock_case = spec.pop("clock_case", None)
+    if not spec:
+        spec = {"builtin": "paper_arm"}  # the paper's arm unless told otherwise
     builtin = spec.pop("builtin", None)
     file = spec.pop("file", None)
     given = [k for k, v in (("builtin", builtin), ("file", file)) if v is not None]

@@ -75,6 +75,12 @@ def test_body_needs_exactly_one_source() -> None:
         config_from_dict(data)
 
 
+def test_body_defaults_to_the_paper_arm() -> None:
+    cfg = config_from_dict({"body": {"clock_case": "group"}})
+    assert cfg.body.name == "paper_arm"
+    assert cfg.body.clock_case == "group"
+
+
 def test_inline_body_errors_name_the_body_key() -> None:
     data = _default_data()
     data["body"] = {

@@ -1,0 +1,71 @@
+"""The command line: check-config, bad options, and the run/replay error paths."""
+
+from __future__ import annotations
+
+import subprocess
+from pathlib import Path
+
+from gateway_helpers import gateway_argv, subprocess_env
+
+from gateway.cli import COMMANDS, build_parser
+
+
+def _run(*args: str, timeout: float = 120) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(gateway_argv(*args), env=subprocess_env(), capture_output=True,
+                          text=True, timeout=timeout)
+
+
+def test_registered_commands_are_kept() -> None:
+    assert {"decode", "run", "replay", "watch", "check-config", "demo",
+            "experiments"} <= set(COMMANDS)
+    assert build_parser().prog == "uwb-gateway"
+
+
+def test_check_config_ok_and_errors(tmp_path: Path) -> None:
+    good = tmp_path / "good.toml"
+    good.write_text('[gateway]\nid = "left"\n[body]\nbuiltin = "full_body"\n')
+    r = _run("check-config", str(good))
+    assert r.returncode == 0, r.stderr
+    assert "OK" in r.stdout and "full_body" in r.stdout
+    bad = tmp_path / "bad.toml"
+    bad.write_text('[serial]\nbaudrate = "fast"\n')
+    r = _run("check-config", str(bad))
+    assert r.returncode == 2
+    assert f"{bad}: serial.baudrate" in r.stderr
+
+
+def test_run_with_bad_config_exits_2(tmp_path: Path) -> None:
+    bad = tmp_path / "bad.toml"
+    bad.write_text('[solver]\nname = "oracle"\n')
+    r = _run("run", "--config", str(bad))
+    assert r.returncode == 2
+    assert "solver.name" in r.stderr
+
+
+def test_replay_missing_capture_exits_2(tmp_path: Path) -> None:
+    r = _run("replay", str(tmp_path / "nothing.bin"))
+    assert r.returncode == 2
+    assert "no such capture" in r.stderr
+
+
+def test_replay_of_a_simulated_capture(tmp_path: Path) -> None:
+    """A capture written by the simulator replays to one pose per intact round."""
+    import json
+    import sys
+
+    cap, truth = tmp_path / "cap.bin", tmp_path / "truth.jsonl"
+    sim = subprocess.run([sys.executable, "-m", "sim_device", "--link", f"file:{cap}",
+                          "--truth", str(truth), "--rounds", "60", "--flip-bits", "0.05",
+                          "--seed", "5"], env=subprocess_env(), capture_output=True,
+                         text=True, timeout=120)
+    assert sim.returncode == 0, sim.stderr
+    out = tmp_path / "poses.jsonl"
+    r = _run("replay", str(cap), "--output", str(out), timeout=600)
+    assert r.returncode == 0, r.stderr
+    poses = [json.loads(line) for line in out.read_text().splitlines()]
+    rounds = [json.loads(line) for line in truth.read_text().splitlines()]
+    intact = [d["seq"] for d in rounds if "agents" in d and d["delivered"]]
+    # The decoder may need the first frame to resynchronise; every other intact round counts.
+    assert [p["seq"] for p in poses] == intact[len(intact) - len(poses):]
+    assert len(poses) >= len(intact) - 1
+    assert json.loads(r.stderr.strip().splitlines()[-1])["rounds"] == len(poses)
