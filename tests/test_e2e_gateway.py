@@ -285,3 +285,17 @@ def test_three_hubs_behind_one_router(tmp_path: Path) -> None:
         if sub_session is not None:
             sub_session.close()
         router.close()
+
+
+def test_demo_runs_and_summarises() -> None:
+    """The README's main command: simulator, daemon and watch, then a summary; exit 0."""
+    r = subprocess.run(gateway_argv("demo", "--duration", "3"), env=subprocess_env(),
+                       capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
+    out = r.stdout
+    summary = out[out.index("summary"):]
+    assert "elbow" in summary and "wrist" in summary and "RMSE" in summary
+    assert "Cramér–Rao bound" in summary
+    assert "gateway exit 0" in summary
+    rmse_lines = [line for line in summary.splitlines() if "RMSE" in line]
+    assert all("n/a" not in line for line in rmse_lines), summary
