@@ -26,6 +26,7 @@ import subprocess
 import sys
 import tempfile
 import time
+from collections import Counter
 from pathlib import Path
 
 import numpy as np
@@ -119,16 +120,31 @@ def make_frames(body: Body, n: int, seed: int, scale: float) -> tuple[list, list
     return frames, starts, truths
 
 
+CPU_US: dict[int, np.ndarray] = {}
+
+
 def time_solver(s: ProductionSolver, frames: list, starts: list) -> tuple[np.ndarray, list]:
+    """Wall-clock µs per solve (returned) and this thread's CPU µs (in CPU_US[id(s)]): on a
+    shared machine the wall-clock tail is mostly the scheduler preempting us."""
     ts = np.empty(len(frames))
+    cpu = np.empty(len(frames))
     out = []
     for i, (r, st) in enumerate(zip(frames, starts, strict=True)):
         m = Measurements(r)
+        c0 = time.thread_time_ns()
         t0 = time.perf_counter()
         res = s.solve(m, st)
         ts[i] = time.perf_counter() - t0
+        cpu[i] = time.thread_time_ns() - c0
         out.append(res)
+    CPU_US[id(s)] = cpu / 1e3
     return ts * 1e6, out
+
+
+def cpu_line(s: ProductionSolver) -> str:
+    c = CPU_US[id(s)]
+    return (f"               CPU time: median {np.median(c):7.1f} µs  p99 "
+            f"{np.percentile(c, 99):7.1f} µs  max {c.max():7.1f} µs")
 
 
 def partial_arm(body: Body) -> Body:
@@ -209,6 +225,7 @@ def main() -> int:
     it_prod = np.array([r.iterations for r in res_prod])
     say(f"production   : median {np.median(t_prod):7.1f} µs  p99 {np.percentile(t_prod, 99):7.1f}"
         f" µs  iterations median {np.median(it_prod):.0f} p99 {np.percentile(it_prod, 99):.0f}")
+    say(cpu_line(prod))
 
     t_np, d_np, it_np = [], [], []
     for i in range(n_scipy):
@@ -256,7 +273,8 @@ def main() -> int:
     say(f"production   : median {np.median(t_full):7.1f} µs  p99 {np.percentile(t_full, 99):7.1f}"
         f" µs  max {t_full.max():7.1f} µs  iterations median {np.median(it_full):.0f} "
         f"p99 {np.percentile(it_full, 99):.0f}; statuses "
-        f"{dict(zip(*np.unique([r.status for r in res_full], return_counts=True), strict=True))}")
+        f"{dict(Counter(r.status for r in res_full))}")
+    say(cpu_line(pf))
 
     say("\n== batch (compiled loop over frames), paper arm, warm starts")
     nb = 20000 if not args.quick else 5000

@@ -1376,10 +1376,12 @@ def reinit_all(anchors: np.ndarray, lengths: np.ndarray, base: np.ndarray, paren
             a = comp_agents[q]
             for x in range(3):
                 keep[q - p0, x] = U[a, x]
-        _b, it0 = init_escalate(c, U, anchors, lengths, base, parent, group, comp_ptr,
-                                comp_agents, comp_gptr, comp_groups, loc, anc_ptr, anc_idx,
-                                ranges, w_base, ws, dirs, chi2_thr, beam, n_seeds, nms_cos,
-                                init_iter, tol, robust, huber_k, lam_state)
+        # no escalation here: most failed tests are the test's own 1-in-1000 false alarms,
+        # for which a second, larger search would only find the warm solution again
+        _b, it0 = init_comp(c, U, anchors, lengths, base, parent, group, comp_ptr, comp_agents,
+                            comp_gptr, comp_groups, loc, anc_ptr, anc_idx, ranges, w_base, ws,
+                            dirs, beam, n_seeds, nms_cos, init_iter, tol, robust, huber_k,
+                            lam_state)
         it2, conv2 = lm_comp(c, U, anchors, lengths, base, parent, group, comp_ptr,
                              comp_agents, comp_gptr, comp_groups, loc, anc_ptr, anc_idx, ranges,
                              w_base, ws, max_iter, tol, robust, huber_k, lam_state, dummy)

@@ -111,15 +111,35 @@ def test_batch_equals_per_frame(name: str) -> None:
         assert b.residual_rms_m[f] == pytest.approx(res.residual_rms_m, rel=1e-12, nan_ok=True)
         for i, g in enumerate(body.groups):
             assert b.offsets_m[f, i] == pytest.approx(res.offsets_m[g], rel=1e-12, nan_ok=True)
-    # threads split the frames; results are bit-identical
-    b2 = solve_batch(body, ranges, init, threads=2)
-    np.testing.assert_array_equal(b2.azimuth, b.azimuth)
-    np.testing.assert_array_equal(b2.iterations, b.iterations)
     # cold starts in a batch are the solver's cold starts
     bc = solve_batch(body, ranges[:2], None)
     for f in range(2):
         res = s.solve(Measurements(ranges[f]), None)
         np.testing.assert_array_equal(bc.positions_m[f], res.positions_m)
+
+
+@pytest.mark.slow
+def test_threaded_batch_is_bit_identical() -> None:
+    """Marked slow: the first run compiles the parallel kernel (~40 s without a cache)."""
+    from solver.batch import solve_batch
+
+    body = builtin_body("paper_arm")
+    rng = np.random.default_rng(23)
+    frames, az0, po0 = [], [], []
+    for _ in range(40):
+        az, po = random_pose(body, rng)
+        frames.append(frame(body, az, po, rng)[0])
+        st = perturb(az, po, rng, 0.05)
+        az0.append(st.azimuth)
+        po0.append(st.polar)
+    init = Angles(np.stack(az0), np.stack(po0))
+    b1 = solve_batch(body, np.stack(frames), init)
+    b2 = solve_batch(body, np.stack(frames), init, threads=2)
+    np.testing.assert_array_equal(b2.azimuth, b1.azimuth)
+    np.testing.assert_array_equal(b2.positions_m, b1.positions_m)
+    np.testing.assert_array_equal(b2.iterations, b1.iterations)
+    with pytest.raises(ValueError, match="threads"):
+        solve_batch(body, np.stack(frames), init, threads=0)
 
 
 def test_batch_tracking_follows_a_trajectory() -> None:
