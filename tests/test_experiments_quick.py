@@ -107,8 +107,11 @@ def test_report_redraws_from_the_csv(quick_run: tuple[Path, list[Row]]) -> None:
     args = parser.parse_args(["report", "--out", str(out), "--no-progress"])
     assert cli.main(args) == 0
     after = (out / "summary.md").read_text()
-    # same table and findings; only the header line differs
-    assert before.split("## Position error", 1)[1] == after.split("## Position error", 1)[1]
+    # same tables and findings; the header keeps the run's description from run.md
+    assert before.split("\n## ", 1)[1] == after.split("\n## ", 1)[1]
+    run = (out / "run.md").read_text().strip()
+    assert run.startswith("`uwb-gateway experiments all` with seed 1")
+    assert run in after and "Redrawn from `trials.csv`" in after
 
 
 def test_same_seed_same_csv(quick_run: tuple[Path, list[Row]], tmp_path: Path) -> None:

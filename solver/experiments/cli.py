@@ -5,7 +5,8 @@ Usage::
     uwb-gateway experiments [fig2|fig3|fig4|iterations|all|report] --out DIR
                             [--quick] [--trials N] [--seed S] [--no-plots] [--no-progress]
 
-Writes ``DIR/trials.csv`` (one row per solve and agent), ``DIR/summary.md`` (median and
+Writes ``DIR/trials.csv`` (one row per solve and agent), ``DIR/run.md`` (how it was
+made), ``DIR/summary.md`` (median and
 90th percentile per method and case, and the paper's findings checked) and the PNG
 figures. ``report`` redraws the summary and figures from an existing ``trials.csv``.
 Exit status: 0 on success (also when only the plots were skipped because matplotlib is
@@ -31,6 +32,8 @@ from solver.experiments.runner import FIGURES, run_figures
 CHOICES = (*FIGURES, "all", "report")
 CSV_NAME = "trials.csv"
 SUMMARY_NAME = "summary.md"
+#: How the CSV of the folder was made (command, seed, sizes, time, source), for ``report``.
+RUN_NAME = "run.md"
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
@@ -98,9 +101,14 @@ def _main(args: argparse.Namespace) -> int:
             from exc
     csv_path = out / CSV_NAME
     started = time.monotonic()
+    run_path = out / RUN_NAME
     if args.what == "report":
         rows = read_csv(csv_path)
-        header = f"Redrawn from `{csv_path.name}` ({len(rows)} rows)."
+        try:
+            run = run_path.read_text(encoding="utf-8").strip()
+        except OSError:
+            run = "(no run.md: how the CSV was made is not recorded)"
+        header = f"{run}\n\nRedrawn from `{csv_path.name}` ({len(rows)} rows)."
     else:
         figures = FIGURES if args.what == "all" else (args.what,)
 
@@ -121,6 +129,10 @@ def _main(args: argparse.Namespace) -> int:
             f"{time.monotonic() - started:.0f} s; source `{source_version()}`."
         )
         print(f"wrote {csv_path} ({len(rows)} rows)")
+        try:
+            run_path.write_text(header + "\n", encoding="utf-8")
+        except OSError as exc:
+            raise ExperimentError(f"{run_path}: cannot write: {exc.strerror or exc}") from exc
     summary = out / SUMMARY_NAME
     try:
         summary.write_text(render_markdown(rows, header), encoding="utf-8")

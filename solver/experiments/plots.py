@@ -32,7 +32,7 @@ STYLES: dict[str, dict[str, Any]] = {
                        "label": "paper TS, previous estimate"},
     "production@random": {"color": "tab:red", "linestyle": "-.",
                           "label": "production, random start"},
-    "production_local@random": {"color": "tab:gray", "linestyle": "--",
+    "production_local@random": {"color": "navy", "linestyle": (0, (5, 2, 1, 2)),
                                 "label": "production without re-init., random start"},
     "production@own": {"color": "tab:purple", "linestyle": ":",
                        "label": "production, own cold start"},
@@ -102,9 +102,15 @@ def _error_panel(
     return drawn
 
 
+def _legend_below(fig: Any, ax: Any, ncol: int) -> None:
+    handles, labels = ax.get_legend_handles_labels()
+    fig.legend(handles, labels, loc="upper center", bbox_to_anchor=(0.5, 0.0), ncol=ncol,
+               fontsize=9, frameon=False)
+
+
 def _save(fig: Any, path: Path) -> Path:
     try:
-        fig.savefig(path, dpi=110)
+        fig.savefig(path, dpi=110, bbox_inches="tight")
     except OSError as exc:
         raise ExperimentError(f"{path}: cannot write plot: {exc.strerror or exc}") from exc
     finally:
@@ -144,9 +150,9 @@ def plot_fig2(rows: Sequence[Row], out: Path) -> list[Path]:
         for i, agent in enumerate(("elbow", "wrist")):
             for k, case in enumerate(config.ARM_CASES):
                 _error_panel(axes[i, k], g, "arm", case, agent, labels, f"{agent}, {case}")
-        axes[0, 0].legend(fontsize=7, loc="upper left")
         fig.suptitle("Fig. 2 with the production solver and the CRLB, paper arm", fontsize=11)
         fig.tight_layout()
+        _legend_below(fig, axes[0, 0], ncol=3)
         written.append(_save(fig, out / "fig2.png"))
         plt.close(fig)
 
@@ -156,8 +162,8 @@ def plot_fig2(rows: Sequence[Row], out: Path) -> list[Path]:
         for ax, agent in zip(axes, ("left_elbow", "left_wrist"), strict=True):
             _error_panel(ax, g, "full_body", config.FULL_BODY_CASE, agent, labels,
                          f"full body, partial group synchronous: {agent}")
-        axes[0].legend(fontsize=7, loc="upper left")
         fig.tight_layout()
+        _legend_below(fig, axes[0], ncol=3)
         written.append(_save(fig, out / "fig2_partial.png"))
         plt.close(fig)
     return written
@@ -214,7 +220,7 @@ def plot_fig4(rows: Sequence[Row], out: Path) -> list[Path]:
         ax.set_xlabel("x (cm, to the body's left)")
         ax.set_ylabel("y (cm, down the torso)")
         ax.set_title(f"{method}: wrist estimates, asynchronous", fontsize=10)
-        ax.legend(fontsize=7, loc="lower left")
+        ax.legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.13))
         ax.grid(True, alpha=0.3)
     ax = axes[2]
     for method in ("paper", "production"):
@@ -230,7 +236,7 @@ def plot_fig4(rows: Sequence[Row], out: Path) -> list[Path]:
     ax.set_xlabel("time (s)")
     ax.set_ylabel("wrist position error (cm)")
     ax.set_title("wrist error along the trajectory (run 0)", fontsize=10)
-    ax.legend(fontsize=7)
+    ax.legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.13), ncol=2)
     ax.grid(True, which="both", alpha=0.3)
     fig.tight_layout()
     path = _save(fig, out / "fig4.png")
@@ -269,8 +275,8 @@ def plot_iterations(rows: Sequence[Row], out: Path) -> list[Path]:
         ax.set_title(f"trajectory, {case}", fontsize=10)
         ax.grid(True, which="both", alpha=0.3)
     axes[0].set_ylabel("CDF (frames converged)")
-    axes[0].legend(fontsize=7, loc="upper left")
     fig.tight_layout()
+    _legend_below(fig, axes[0], ncol=4)
     path = _save(fig, out / "iterations.png")
     plt.close(fig)
     return [path]
