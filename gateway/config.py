@@ -76,7 +76,7 @@ class PredictorConfig:
     than ``reset_gap_s`` and after ``reset_after_invalid`` consecutive rounds without a
     valid agent; shorter gaps (lost frames) are coasted through by prediction."""
 
-    name: str = "constant_velocity"
+    name: str = "previous"
     reset_gap_s: float = 0.5
     reset_after_invalid: int = 5
 

@@ -145,13 +145,28 @@ class Pipeline:
         self.solver.solve(meas, None, max_iterations=self.cfg.solver.max_iterations)
         self.solver.solve(meas, Angles(az + 0.01, po - 0.01),
                           max_iterations=self.cfg.solver.max_iterations)
+        # The live loop always passes a deadline, which may take its own code path.
+        self.solver.solve(meas, Angles(az - 0.01, po + 0.01),
+                          max_iterations=self.cfg.solver.max_iterations,
+                          deadline=time.perf_counter() + 10.0)
         # Missing ranges and low-quality ones take other paths (masking, re-weighting).
         holes = np.array(meas.ranges_m, copy=True)
         holes[0, 0] = np.nan
         q = np.full(d.shape, 40, dtype=np.uint8)
         q[0, 0] = 0
         self.solver.solve(Measurements(ranges_m=holes, quality=q), Angles(az, po),
-                          max_iterations=self.cfg.solver.max_iterations)
+                          max_iterations=self.cfg.solver.max_iterations,
+                          deadline=time.perf_counter() + 10.0)
+        # And the predictor's arithmetic, on a scratch instance when the class allows.
+        try:
+            scratch = type(self.predictor)(self.body)
+            for k in range(3):
+                r = self.solver.solve(meas, Angles(az, po),
+                                      max_iterations=self.cfg.solver.max_iterations)
+                scratch.update(0.01 * k, r)
+                scratch.predict(0.01 * (k + 1))
+        except Exception:  # only a warm-up: a predictor that cannot be cloned is fine
+            pass
         return time.perf_counter() - t0
 
     def measurements(self, rr: RoundRanges) -> Measurements:

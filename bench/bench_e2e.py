@@ -1,0 +1,268 @@
+"""End-to-end benchmark of the gateway on loopback: pty write → Zenoh subscriber callback.
+
+For each scenario the simulated hub's bytes (generated beforehand, so the simulator costs
+nothing during the run) are written round by round, paced at the round rate, to the
+master side of a pseudo-terminal; the real daemon (``uwb-gateway run``, a subprocess)
+reads the slave side; this process subscribes to ``uwb/<id>/pose`` and notes when each
+round's pose arrives. Reported per scenario:
+
+* latency from the write of a round to the arrival of its pose: p50 / p99 / max;
+* rounds written, poses received, rounds the daemon skipped (newest-wins hand-off);
+* CPU of the daemon process per round (user + system, from /proc) and in % of one core.
+
+Baseline, measured in the same run: a bare relay (read the pty, publish each chunk on
+Zenoh; no decoding, no solving) over the same path, so ``ratio`` = daemon latency over
+the floor of pty + Zenoh on this machine.
+
+Goals (issue 5): paper's arm at 1 kHz for 60 s with no skipped round and p99 ≤ 2 ms;
+CPU ≤ 5 % of a core at 100 Hz. ``--quick`` shortens every scenario (not the goal run).
+Only loopback: every endpoint is tcp/127.0.0.1 on a free port, multicast scouting off.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import pty
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+import tty
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(REPO))
+
+from gateway.zenoh_io import client_config  # noqa: E402
+from sim_device.hub import SimConfig, SimulatedHub  # noqa: E402
+
+CLK_TCK = os.sysconf("SC_CLK_TCK")
+
+
+def free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def cpu_s(pid: int) -> float:
+    """User + system CPU seconds of a process."""
+    with open(f"/proc/{pid}/stat") as fh:
+        fields = fh.read().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / CLK_TCK
+
+
+@dataclass
+class Result:
+    name: str
+    rate_hz: float
+    written: int
+    received: int
+    skipped: int
+    p50_us: float
+    p99_us: float
+    max_us: float
+    cpu_us_per_round: float
+    cpu_pct: float
+    daemon_p99_us: float | None = None
+
+
+def generate(body: str, rate_hz: float, n_rounds: int, seed: int) -> list[tuple[int, bytes]]:
+    """(seq, bytes to write) per round, the status/hello frames riding along."""
+    hub = SimulatedHub(SimConfig(body=body, rate_hz=rate_hz, seed=seed))
+    return [(truth.seq, wire) for wire, truth in hub.rounds(n_rounds)]
+
+
+def _wait_ready(session: Any, key: str, timeout_s: float) -> None:
+    seen: list[Any] = []
+    sub = session.liveliness().declare_subscriber(key, seen.append, history=True)
+    end = time.monotonic() + timeout_s
+    try:
+        while not seen and time.monotonic() < end:
+            time.sleep(0.05)
+    finally:
+        sub.undeclare()
+    if not seen:
+        raise SystemExit(f"no liveliness token {key} within {timeout_s} s")
+
+
+def run_scenario(name: str, body: str, rate_hz: float, duration_s: float, *,
+                 relay: bool = False, seed: int = 1, predictor: str | None = None) -> Result:
+    """One timed run; ``relay`` runs the bare baseline instead of the daemon."""
+    import zenoh
+
+    n = int(rate_hz * duration_s)
+    rounds = generate(body, rate_hz, n, seed)
+    master, slave = pty.openpty()
+    tty.setraw(slave)
+    path = os.ttyname(slave)
+    port = free_port()
+    ep = f"tcp/127.0.0.1:{port}"
+    gid = "bench"
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    tmp = tempfile.TemporaryDirectory(prefix="uwb-bench-")
+    if relay:
+        argv = [sys.executable, __file__, "--relay", path, ep]
+    else:
+        cfg = Path(tmp.name) / "gw.toml"
+        cfg.write_text(f'[gateway]\nid = "{gid}"\n[body]\nbuiltin = "{body}"\n'
+                       + (f'[predictor]\nname = "{predictor}"\n' if predictor else ""))
+        argv = [sys.executable, "-m", "gateway.cli", "run", "--config", str(cfg),
+                "--port", path, "--listen", ep, "--log-level", "WARNING"]
+    proc = subprocess.Popen(argv, env=env, cwd=str(REPO), stdin=subprocess.DEVNULL)
+    arrivals: list[tuple[float, bytes]] = []
+    session = zenoh.open(client_config(connect=[ep], shared_memory=False))
+    try:
+        _wait_ready(session, f"uwb/{gid}", 600.0)
+        sub = session.declare_subscriber(
+            f"uwb/{gid}/pose", lambda s: arrivals.append((time.perf_counter(),
+                                                          s.payload.to_bytes())))
+        time.sleep(1.0)  # let the subscription propagate
+        written: dict[int, float] = {}
+        period = 1.0 / rate_hz
+        c0 = cpu_s(proc.pid)
+        t0 = time.perf_counter()
+        for k, (seq, data) in enumerate(rounds):
+            target = t0 + k * period
+            delay = target - time.perf_counter()
+            if delay > 0:
+                time.sleep(delay)
+            written[seq] = time.perf_counter()
+            os.write(master, data)
+        wall = time.perf_counter() - t0
+        time.sleep(1.0)
+        c1 = cpu_s(proc.pid)
+        sub.undeclare()
+    finally:
+        session.close()
+        proc.terminate()
+        try:
+            proc.wait(15)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+        os.close(master)
+        os.close(slave)
+        tmp.cleanup()
+
+    lat: list[float] = []
+    skipped = 0
+    daemon_lat: list[float] = []
+    seqs = set()
+    for t_arr, payload in arrivals:
+        if relay:
+            seq = int.from_bytes(payload[:2], "little")
+        else:
+            msg = json.loads(payload)
+            seq = int(msg["seq"])
+            skipped = max(skipped, int(msg.get("skipped", 0)))
+            daemon_lat.append(float(msg["latency_us"]))
+        if seq in written and seq not in seqs:
+            seqs.add(seq)
+            lat.append((t_arr - written[seq]) * 1e6)
+    a = np.array(lat) if lat else np.array([np.nan])
+    cpu = c1 - c0
+    return Result(
+        name=name, rate_hz=rate_hz, written=len(rounds), received=len(seqs),
+        skipped=skipped if not relay else len(rounds) - len(seqs),
+        p50_us=float(np.percentile(a, 50)), p99_us=float(np.percentile(a, 99)),
+        max_us=float(np.max(a)), cpu_us_per_round=cpu / max(1, len(rounds)) * 1e6,
+        cpu_pct=100.0 * cpu / wall,
+        daemon_p99_us=float(np.percentile(daemon_lat, 99)) if daemon_lat else None,
+    )
+
+
+def relay_main(path: str, ep: str) -> int:
+    """The baseline: read the pty, publish each frame's seq + bytes on Zenoh, nothing else."""
+    import signal
+
+    import zenoh
+
+    from drivers import cobs
+
+    session = zenoh.open(client_config(listen=[ep], shared_memory=False))
+    pub = session.declare_publisher("uwb/bench/pose", express=True)
+    tok = session.liveliness().declare_token("uwb/bench")
+    running = [True]
+    signal.signal(signal.SIGTERM, lambda *_: running.__setitem__(0, False))
+    fd = os.open(path, os.O_RDONLY | os.O_NOCTTY)
+    buf = b""
+    import select
+
+    while running[0]:
+        r, _, _ = select.select([fd], [], [], 0.1)
+        if not r:
+            continue
+        buf += os.read(fd, 65536)
+        *frames, buf = buf.split(b"\x00")
+        for f in frames:
+            if not f:
+                continue
+            try:
+                payload = cobs.decode(f)
+            except Exception:
+                continue
+            # seq sits at offset 2 of the payload header
+            pub.put(payload[2:4] + payload)
+    os.close(fd)
+    tok.undeclare()
+    session.close()
+    return 0
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--quick", action="store_true", help="short runs (smoke test)")
+    ap.add_argument("--relay", nargs=2, metavar=("PTY", "ENDPOINT"), help=argparse.SUPPRESS)
+    ap.add_argument("--only", help="run only scenarios whose name contains this")
+    ap.add_argument("--json", metavar="FILE", help="also write the results as JSON")
+    ap.add_argument("--predictor", help="override the configuration's predictor")
+    args = ap.parse_args()
+    if args.relay:
+        return relay_main(*args.relay)
+    q = args.quick
+    scenarios = [
+        ("baseline relay, paper arm 1 kHz", "paper_arm", 1000.0, 5.0 if q else 20.0, True),
+        ("gateway, paper arm 100 Hz", "paper_arm", 100.0, 5.0 if q else 20.0, False),
+        ("gateway, paper arm 1 kHz", "paper_arm", 1000.0, 5.0 if q else 60.0, False),
+        ("gateway, full body 200 Hz", "full_body", 200.0, 5.0 if q else 20.0, False),
+    ]
+    results: list[Result] = []
+    for name, body, rate, dur, relay in scenarios:
+        if args.only and args.only not in name:
+            continue
+        print(f"running: {name}, {dur:g} s ...", flush=True)
+        results.append(run_scenario(name, body, rate, dur, relay=relay,
+                                    predictor=args.predictor))
+    base = next((r for r in results if r.name.startswith("baseline")), None)
+    print()
+    print(f"{'scenario':<34} {'rounds':>7} {'poses':>7} {'skip':>5} {'p50 us':>8} "
+          f"{'p99 us':>8} {'max us':>8} {'cpu us/r':>9} {'cpu %':>6} {'p50/base':>9}")
+    for r in results:
+        ratio = f"{r.p50_us / base.p50_us:9.2f}" if base and r is not base else f"{'-':>9}"
+        print(f"{r.name:<34} {r.written:7d} {r.received:7d} {r.skipped:5d} {r.p50_us:8.0f} "
+              f"{r.p99_us:8.0f} {r.max_us:8.0f} {r.cpu_us_per_round:9.0f} {r.cpu_pct:6.1f} "
+              f"{ratio}")
+    print()
+    for r in results:
+        if r.name == "gateway, paper arm 1 kHz":
+            ok = r.skipped == 0 and r.p99_us <= 2000
+            print(f"goal 1 kHz paper arm (no skipped round, p99 <= 2000 us): "
+                  f"{'met' if ok else 'NOT met'} (skipped {r.skipped}, p99 {r.p99_us:.0f} us)")
+        if r.name == "gateway, paper arm 100 Hz":
+            print(f"goal CPU at 100 Hz <= 5 % of a core: "
+                  f"{'met' if r.cpu_pct <= 5 else 'NOT met'} ({r.cpu_pct:.1f} %)")
+    if args.json:
+        Path(args.json).write_text(json.dumps([r.__dict__ for r in results], indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
