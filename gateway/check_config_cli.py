@@ -12,13 +12,23 @@ from gateway.errors import ConfigError
 
 def configure(p: argparse.ArgumentParser) -> None:
     """Options of ``check-config``."""
-    p.add_argument("file", help="configuration TOML to validate")
+    p.add_argument("file", nargs="?", help="configuration TOML to validate")
+    p.add_argument("--default", action="store_true",
+                   help="print the shipped configuration (the paper's arm) and exit")
     p.add_argument("--print", action="store_true", dest="print_config",
                    help="print the effective configuration as JSON")
 
 
 def main(args: argparse.Namespace) -> int:
     """Exit 0 when valid, 2 with the key and the problem on stderr otherwise."""
+    if args.default:
+        from gateway.config import default_config_text
+
+        print(default_config_text(), end="")
+        return 0
+    if not args.file:
+        print("uwb-gateway check-config: give a FILE (or --default)", file=sys.stderr)
+        return 2
     try:
         cfg = load_config(args.file)
     except ConfigError as exc:

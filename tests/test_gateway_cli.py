@@ -32,6 +32,11 @@ def test_check_config_ok_and_errors(tmp_path: Path) -> None:
     r = _run("check-config", str(bad))
     assert r.returncode == 2
     assert f"{bad}: serial.baudrate" in r.stderr
+    shipped = tmp_path / "shipped.toml"
+    r = _run("check-config", "--default")
+    assert r.returncode == 0 and "[solver]" in r.stdout
+    shipped.write_text(r.stdout)
+    assert _run("check-config", str(shipped)).returncode == 0
 
 
 def test_run_with_bad_config_exits_2(tmp_path: Path) -> None:
