@@ -277,6 +277,33 @@ def iterations_table(rows: Sequence[Row], experiment: str = "iterations") -> lis
     return out
 
 
+def large_error_table(rows: Sequence[Row], experiment: str = "arm",
+                      threshold_m: float = OFF_PATH_M) -> list[str]:
+    """Markdown table: share of trials with an error above ``threshold_m`` per agent,
+    and the share that did so although the solver reported convergence (wrong minimum)."""
+    sel = [r for r in rows if r.experiment == experiment]
+    if not sel:
+        return []
+    agents = list(dict.fromkeys(r.agent for r in sel))[:2]
+    lim = f"{100 * threshold_m:g} cm"
+    head = " | ".join(f"{a} > {lim}" for a in agents)
+    out = [f"| clock case | method@start | {head} | {agents[-1]} > {lim} and converged |",
+           "|---|---|" + "---:|" * (len(agents) + 1)]
+    groups = group_rows(sel)
+    keys = list(dict.fromkeys((k[1], k[2]) for k in groups))
+    for case, label in keys:
+        cells = []
+        for a in agents:
+            g = groups.get((experiment, case, label, a), [])
+            cells.append(f"{100 * sum(not r.error_m <= threshold_m for r in g) / len(g):.1f}%"
+                         if g else "")
+        g = groups.get((experiment, case, label, agents[-1]), [])
+        wrong = sum(r.converged and not r.error_m <= threshold_m for r in g)
+        cells.append(f"{100 * wrong / len(g):.1f}%" if g else "")
+        out.append(f"| {case} | {label} | " + " | ".join(cells) + " |")
+    return out
+
+
 def rows_first_agent(rows: Sequence[Row], experiment: str) -> str:
     """The first agent named in an experiment's rows (iterations are per frame)."""
     return next((r.agent for r in rows if r.experiment == experiment), "")
@@ -297,6 +324,10 @@ def render_markdown(rows: Sequence[Row], header: str = "") -> str:
     table = iterations_table(rows)
     if table:
         lines += ["## Iterations to convergence (trajectory, per frame)\n", *table, ""]
+    table = large_error_table(rows)
+    if table:
+        lines += [f"## Large errors, paper arm (share of trials above {100 * OFF_PATH_M:g} cm)\n",
+                  *table, ""]
     lines.append("## Position error per method and case (cm)\n")
     lines.append("| experiment | clock case | method@start | agent | n | median | p90 | "
                  "failed | CRLB median | iterations (median) | converged |")
