@@ -1,0 +1,134 @@
+"""The pipeline shared by run and replay: body order, deadline budget, predictor policy,
+pose messages; and the daemon's reader on real bytes from the simulator."""
+
+from __future__ import annotations
+
+import threading
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from drivers.ranges import RoundRanges
+from gateway.config import default_config
+from gateway.daemon import Reader
+from gateway.handoff import NewestWins
+from gateway.pipeline import PeriodEstimator, Pipeline, RoundItem
+from sim_device.hub import SimConfig, SimulatedHub
+from solver.kinematics import distances, positions
+
+
+class CountingPredictor:
+    """A real predictor wrapped to count resets (the policy is what is under test)."""
+
+    def __init__(self, inner: object) -> None:
+        self.inner = inner
+        self.resets = 0
+
+    def predict(self, t_s: float):  # type: ignore[no-untyped-def]
+        return self.inner.predict(t_s)  # type: ignore[attr-defined]
+
+    def update(self, t_s: float, result: object) -> None:
+        self.inner.update(t_s, result)  # type: ignore[attr-defined]
+
+    def reset(self) -> None:
+        self.resets += 1
+        self.inner.reset()  # type: ignore[attr-defined]
+
+    def smoothed(self):  # type: ignore[no-untyped-def]
+        return self.inner.smoothed()  # type: ignore[attr-defined]
+
+
+@pytest.fixture(scope="module")
+def pipe() -> Pipeline:
+    from solver.predict import make_predictor
+
+    cfg = default_config()
+    p = Pipeline(cfg, predictor=CountingPredictor(make_predictor("previous", cfg.body)))
+    p.warm_up()
+    return p
+
+
+def _round(body, seq: int, t: float, order: tuple[int, ...]) -> RoundRanges:  # type: ignore[no-untyped-def]
+    az = np.array([0.4, 0.9])
+    po = np.array([1.3, 1.0])
+    d = distances(body, positions(body, az, po))
+    rows = [body.radio_ids.index(rid) for rid in order]
+    return RoundRanges(seq=seq, hub_time_s=t, agent_ids=order, ranges_m=d[rows],
+                       quality=np.full(d[rows].shape, 200, dtype=np.uint8),
+                       groups=tuple(None for _ in order))
+
+
+def test_rows_go_to_body_order_and_absent_agents_are_nan(pipe: Pipeline) -> None:
+    body = pipe.body
+    rr = _round(body, 1, 0.0, (2, 1))  # wrist first on the wire
+    meas = pipe.measurements(rr)
+    want = distances(body, positions(body, np.array([0.4, 0.9]), np.array([1.3, 1.0])))
+    np.testing.assert_allclose(meas.ranges_m, want)
+    only_wrist = replace(rr, agent_ids=(2,), ranges_m=rr.ranges_m[:1], quality=rr.quality[:1])
+    meas = pipe.measurements(only_wrist)
+    assert np.all(np.isnan(meas.ranges_m[0])) and np.all(meas.quality[0] == 0)
+    np.testing.assert_allclose(meas.ranges_m[1], want[1])
+
+
+def test_pose_message_and_solution(pipe: Pipeline) -> None:
+    out = pipe.process(_round(pipe.body, 7, 1.0, (1, 2)), gateway_id="g", received_unix_s=5.0)
+    p = out.pose
+    assert (p["gateway"], p["seq"], p["hub_time"], p["time"]) == ("g", 7, 1.0, 5.0)
+    assert [a["name"] for a in p["agents"]] == ["elbow", "wrist"]
+    want = positions(pipe.body, np.array([0.4, 0.9]), np.array([1.3, 1.0]))
+    for k, a in enumerate(p["agents"]):
+        assert a["valid"]
+        np.testing.assert_allclose(a["position"], want[k], atol=1e-6)
+    assert set(p["offsets"]) == {"elbow", "wrist"}
+    agent = Pipeline.agent_message(p, p["agents"][1])
+    assert agent["name"] == "wrist" and agent["seq"] == 7
+
+
+def test_predictor_reset_policy(pipe: Pipeline) -> None:
+    pred = pipe.predictor
+    pipe.process(_round(pipe.body, 10, 10.0, (1, 2)), epoch=0)
+    before = pred.resets
+    pipe.process(_round(pipe.body, 11, 10.01, (1, 2)), epoch=0)
+    pipe.process(_round(pipe.body, 13, 10.03, (1, 2)), epoch=0)  # lost frames: coast
+    assert pred.resets == before
+    out = pipe.process(_round(pipe.body, 14, 11.0, (1, 2)), epoch=0)  # gap > reset_gap_s
+    assert out.predictor_reset == "gap" and pred.resets == before + 1
+    out = pipe.process(_round(pipe.body, 1, 11.01, (1, 2)), epoch=1)  # hub rebooted
+    assert out.predictor_reset == "reboot"
+    assert pipe.resets["reboot"] >= 1 and pipe.resets["gap"] >= 1
+
+
+def test_deadline_budget_follows_the_period(pipe: Pipeline) -> None:
+    s = pipe.cfg.solver
+    assert pipe.deadline_budget_s(None) == pytest.approx(s.deadline_fraction * s.initial_period_s)
+    assert pipe.deadline_budget_s(0.001) == pytest.approx(0.0005)
+    assert pipe.deadline_budget_s(1e-6) == s.deadline_min_s
+    assert pipe.deadline_budget_s(10.0) == s.deadline_max_s
+
+
+def test_period_estimator_ignores_gaps() -> None:
+    p = PeriodEstimator(max_step_s=0.5)
+    for k in range(10):
+        p.update(k * 0.01)
+    p.update(5.0)  # a gap
+    p.update(5.02)  # one lost round
+    assert p.period_s == pytest.approx(0.01)
+
+
+def test_reader_on_simulated_bytes_epochs_and_skips() -> None:
+    """The daemon's reader over real simulator bytes, including a reboot: every round
+    reaches the hand-off, the reboot bumps the epoch, a busy solver means skips."""
+    from sim_device.faults import FaultConfig
+
+    cfg = default_config()
+    hub = SimulatedHub(SimConfig(seed=2, rate_hz=100, faults=FaultConfig(reboot_at=(0.5,))))
+    data = b"".join(hub.flush() + [w for w, _ in hub.rounds(100)])
+    h: NewestWins[RoundItem] = NewestWins()
+    reader = Reader(cfg, h, None, threading.Event())
+    reader.feed(data, 0, 0.0)
+    assert reader.rounds >= 99  # the decoder may need the first frame to synchronise
+    assert reader.epoch == 1
+    assert h.put_count == reader.rounds and h.skipped == reader.rounds - 1
+    item = h.get(0)
+    assert item is not None and item.epoch == 1 and item.period_s == pytest.approx(0.01)
