@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import sys
 from pathlib import Path
 
 import pytest
@@ -126,3 +127,15 @@ def test_same_seed_same_csv(quick_run: tuple[Path, list[Row]], tmp_path: Path) -
     shared = set(again) & set(first)
     assert len(shared) == 20 * 6 * 2
     assert all(again[k] == first[k] for k in shared)
+
+
+def test_without_matplotlib_csv_and_summary_are_still_written(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+        capsys: pytest.CaptureFixture[str]) -> None:
+    monkeypatch.setitem(sys.modules, "matplotlib", None)  # as if the extra were absent
+    status = gateway_main(["experiments", "fig3", "--quick", "--trials", "3", "--out",
+                           str(tmp_path), "--no-progress"])
+    assert status == 0
+    assert "uwb-gateway[plots]" in capsys.readouterr().err
+    assert len(read_csv(tmp_path / "trials.csv")) == 3 * 6 * 2
+    assert (tmp_path / "summary.md").exists() and not list(tmp_path.glob("*.png"))

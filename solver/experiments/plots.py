@@ -126,7 +126,8 @@ def plot_fig2(rows: Sequence[Row], out: Path) -> list[Path]:
     plt = _pyplot()
     g = group_rows(rows)
     written = []
-    if any(k[0] == "arm" and k[2] == "paper@random" for k in g):
+    # Fig. 2 needs all three clock cases (a fig3-only run has the asynchronous one only)
+    if all(("arm", case, "paper@random", "wrist") in g for case in config.ARM_CASES):
         fig, axes = plt.subplots(1, 2, figsize=(11, 4.4))
         for ax, agent, title in zip(axes, ("elbow", "wrist"), ("(a) Elbow", "(b) Wrist"),
                                     strict=True):
