@@ -70,16 +70,26 @@ def settings_from_args(args: argparse.Namespace) -> Settings:
 
 
 def source_version() -> str:
-    """``git describe`` of the tree the solvers come from, or "unknown" outside git."""
-    here = Path(__file__).resolve().parent
+    """The commit the solvers come from and whether ``solver/`` has uncommitted edits.
+
+    ``"<git describe> (solver/ clean)"``, ``"... (solver/ modified)"``, or "unknown"
+    outside a git checkout.
+    """
+    package = Path(__file__).resolve().parent.parent  # the solver package
     try:
-        out = subprocess.run(
-            ["git", "describe", "--always", "--dirty"], cwd=here, capture_output=True,
+        desc = subprocess.run(
+            ["git", "describe", "--always", "--dirty"], cwd=package, capture_output=True,
             text=True, timeout=10, check=True,
-        )
+        ).stdout.strip()
+        changed = subprocess.run(
+            ["git", "status", "--porcelain", "--", "."], cwd=package, capture_output=True,
+            text=True, timeout=10, check=True,
+        ).stdout.strip()
     except (OSError, subprocess.SubprocessError):
         return "unknown"
-    return out.stdout.strip() or "unknown"
+    if not desc:
+        return "unknown"
+    return f"{desc} (solver/ {'modified' if changed else 'clean'})"
 
 
 def main(args: argparse.Namespace) -> int:
