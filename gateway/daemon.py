@@ -328,7 +328,9 @@ class Daemon:
         latency_us = (time.perf_counter_ns() - item.received_ns) / 1e3
         pose["latency_us"] = round(latency_us, 1)
         text = dumps(pose)
-        agents = {a["name"]: dumps(Pipeline.agent_message(pose, a)) for a in pose["agents"]}
+        zn = self.zenoh
+        agents = {a["name"]: dumps(Pipeline.agent_message(pose, a)) for a in pose["agents"]
+                  if zn is not None and zn.agent_wanted(a["name"])}
         if self.zenoh is not None:
             self.zenoh.publish_pose(text, agents)
         self.published += 1

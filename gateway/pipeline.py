@@ -159,7 +159,7 @@ class Pipeline:
                           deadline=time.perf_counter() + 10.0)
         # And the predictor's arithmetic, on a scratch instance when the class allows.
         try:
-            scratch = type(self.predictor)(self.body)
+            scratch: Any = type(self.predictor)(self.body)  # type: ignore[call-arg]
             for k in range(3):
                 r = self.solver.solve(meas, Angles(az, po),
                                       max_iterations=self.cfg.solver.max_iterations)

@@ -146,6 +146,13 @@ class GatewayZenoh:
                     agent_key(gid, name), encoding=enc, congestion_control=drop, express=True)
                 for name in cfg.body.agent_names
             }
+            # Per-agent samples cost a JSON encoding and a put each: only made while someone
+            # subscribes (Zenoh tells us through matching listeners; callbacks set a flag).
+            self._agent_wanted = dict.fromkeys(self._agents, False)
+            self._listeners = [
+                pub.declare_matching_listener(self._matching(name))
+                for name, pub in self._agents.items()
+            ]
             self._status = self.session.declare_publisher(
                 status_key(gid), encoding=enc, congestion_control=drop)
             self._token = self.session.liveliness().declare_token(liveliness_key(gid))
@@ -154,6 +161,15 @@ class GatewayZenoh:
             self.session.close()
             raise ZenohError(f"gateway {gid}: cannot declare Zenoh entities: {exc}") from exc
         self._closed = False
+
+    def _matching(self, name: str) -> Callable[[Any], None]:
+        def cb(status: Any) -> None:
+            self._agent_wanted[name] = bool(status.matching)
+        return cb
+
+    def agent_wanted(self, name: str) -> bool:
+        """True while some subscriber matches ``uwb/<id>/agent/<name>/position``."""
+        return self._agent_wanted.get(name, False)
 
     def _on_query(self, query: zenoh.Query) -> None:
         # Runs on a Zenoh thread: reply with prepared text, nothing else.
@@ -193,7 +209,7 @@ class GatewayZenoh:
             if self._closed:
                 return
             self._closed = True
-        entities: list[Any] = [self._queryable, self._token, self._status,
+        entities: list[Any] = [self._queryable, self._token, self._status, *self._listeners,
                                *self._agents.values(), self._pose]
         for obj in entities:
             try:
