@@ -19,6 +19,7 @@ the stop event and the daemon is down within the read timeout plus Zenoh's close
 
 from __future__ import annotations
 
+import gc
 import logging
 import signal
 import sys
@@ -368,6 +369,10 @@ class Daemon:
         # are not skipped behind the JIT.
         warm_s = self.pipeline.warm_up()
         _log.info("solver %s ready in %.2f s", cfg.solver.name, warm_s)
+        # Everything allocated so far (modules, compiled code, configuration) lives for the
+        # whole run: keep it out of the collector's way so full collections stay short.
+        gc.collect()
+        gc.freeze()
         self.zenoh = GatewayZenoh(cfg, info=self.info_text)
         try:
             if cfg.record.dir is not None:
