@@ -3,9 +3,13 @@
 :class:`StreamDecoder` is fed chunks of any size (one byte or megabytes, as they come
 off the serial port) and returns the complete, valid frames they finish, each wrapped
 in a :class:`DecodedFrame` with the number of frames lost on the link before it and
-whether it announces a hub reboot. Everything that is not a valid frame is counted by
-reason (see :data:`COUNTER_KEYS`) and, by default, logged (rate-limited); with
-``strict=True`` the first error is raised instead (pyubx2's ``quitonerror`` idea).
+whether it announces a hub reboot. A valid frame whose seq was already accepted (the
+newest one, or one of the :data:`SEQ_WINDOW` before it) is a repeat: counted in
+``duplicates``, never returned again, no gap. A frame up to that far behind the newest
+whose seq had not been seen arrives ``late``: returned once. Everything that is not a
+valid frame is counted by reason (see :data:`COUNTER_KEYS`) and, by default, logged
+(rate-limited); with ``strict=True`` the first error is raised instead (pyubx2's
+``quitonerror`` idea).
 
 Framing works on whole blocks: ``bytes.split`` finds every 0x00 delimiter of a chunk
 at C speed, and only the bytes of the one unfinished frame are kept between calls. A
@@ -44,10 +48,17 @@ COUNTER_KEYS: tuple[str, ...] = (
     "oversize",  # runs of junk longer than MAX_ENCODED, each counted once
     "seq_gaps",  # frames lost on the link, from seq gaps (16-bit wrap)
     "hub_reboots",  # HELLO frames whose seq did not follow
+    "duplicates",  # valid frames whose seq was already accepted: dropped, no gap
+    "late",  # frames behind a newer one, not seen before (in seq_gaps already): returned
 )
 
 #: Modulus of the 16-bit frame sequence number.
 SEQ_MOD = 1 << 16
+
+#: A frame whose seq is this many or fewer behind the newest accepted seq is a repeat or
+#: a late arrival (a bridge re-sending its buffer), not a jump forward by ~65,000 frames.
+SEQ_WINDOW = 32
+_SEEN_MASK = (1 << (SEQ_WINDOW + 1)) - 1
 
 #: Called with the error and the wire bytes of the dropped frame (without delimiter).
 ErrorHandler = Callable[[FrameError, bytes], None]
@@ -59,17 +70,22 @@ class DecodedFrame:
 
     Attributes:
         frame: the parsed frame (never an :class:`~drivers.protocol.UnknownFrame`).
-        lost_before: frames lost on the link between the previous valid frame and this
-            one, from the 16-bit seq (0 for the first frame and after a reboot).
-        reboot: this is a HELLO whose seq does not follow the previous frame: the hub
-            restarted, seq and hub_time start afresh.
+        lost_before: frames lost on the link between the previous accepted frame and
+            this one, from the 16-bit seq (0 for the first frame and after a reboot).
+        reboot: this is a HELLO whose seq does not follow the newest accepted frame and
+            that does not repeat the last HELLO byte for byte: the hub restarted, seq
+            and hub_time start afresh.
         raw: the wire bytes of this frame, COBS-encoded, including the 0x00 delimiter.
+        late: the frame arrived after a newer one (within :data:`SEQ_WINDOW` seqs) and
+            had not been seen: returned once, out of seq order; it was counted in
+            ``seq_gaps`` when the newer one came, and ``lost_before`` is 0.
     """
 
     frame: Frame
     lost_before: int
     reboot: bool
     raw: bytes
+    late: bool = False
 
 
 class _RateLimitedLog:
@@ -128,7 +144,9 @@ class StreamDecoder:
         self._counts = dict.fromkeys(COUNTER_KEYS, 0)
         self._buf = bytearray()  # the unfinished frame: at most MAX_ENCODED bytes
         self._discarding = False  # inside an oversize run or a resync: drop to next 0x00
-        self._last_seq: int | None = None
+        self._last_seq: int | None = None  # seq of the newest accepted frame
+        self._seen = 0  # bit k: seq (newest - k) was accepted, k = 0..SEQ_WINDOW
+        self._last_hello = b""  # wire bytes of the last accepted HELLO: tells a repeat
         # strict mode: the rest of the chunk after the frame that raised
         self._carry: tuple[list[tuple[list[bytes], int]], bytes] | None = None
         self._carry_frames: list[DecodedFrame] = []
@@ -203,6 +221,8 @@ class StreamDecoder:
     def reset_seq(self) -> None:
         """Forget the last seq, so the next frame counts no gap (e.g. after a reconnect)."""
         self._last_seq = None
+        self._seen = 0
+        self._last_hello = b""
 
     @property
     def buffered(self) -> int:
@@ -258,8 +278,41 @@ class StreamDecoder:
         counts = self._counts
         seq = frame.seq
         last = self._last_seq
-        self._last_seq = seq
-        lost = 0 if last is None else (seq - last - 1) % SEQ_MOD
+        ahead = 1 if last is None else (seq - last) % SEQ_MOD
+        is_hello = isinstance(frame, Hello)
+        late = False
+        bit = 0
+        if ahead > SEQ_MOD - 1 - SEQ_WINDOW or ahead == 0:
+            # the newest seq again or a few behind it: hubs and USB bridges can repeat a
+            # frame or re-send a few. Counting that as a gap would claim ~65,000 lost
+            # frames; returning a repeat would make the solver solve a round twice. A
+            # HELLO is a repeat only if byte-identical to the last accepted HELLO; any
+            # other HELLO that does not follow is a reboot (below).
+            bit = 1 << ((SEQ_MOD - ahead) % SEQ_MOD)
+            if is_hello:
+                repeat = enc == self._last_hello and bool(self._seen & bit)
+            else:
+                repeat = bool(self._seen & bit)
+                late = not repeat
+            if repeat:
+                counts["duplicates"] += 1
+                _log.debug("frame seq %d after seq %s: a repeat, dropped", seq, last)
+                return
+        if late:
+            # behind a newer frame and not seen before (counted in seq_gaps when the newer
+            # one came): returned once, out of order, without moving the newest seq
+            self._seen |= bit
+            counts["late"] += 1
+            lost = 0
+        elif is_hello and ahead != 1:
+            # the hub restarted: seq starts afresh, nothing was lost
+            self._last_seq = seq
+            self._seen = 1
+            lost = 0
+        else:
+            self._last_seq = seq
+            self._seen = (self._seen << ahead | 1) & _SEEN_MASK if ahead <= SEQ_WINDOW else 1
+            lost = ahead - 1
         reboot = False
         if isinstance(frame, RangingRound):
             counts["ranging_round"] += 1
@@ -267,10 +320,9 @@ class StreamDecoder:
             counts["hub_status"] += 1
         elif isinstance(frame, Hello):
             counts["hello"] += 1
-            if lost:
-                # the hub restarted: seq starts afresh, nothing was lost
+            self._last_hello = enc
+            if ahead != 1:
                 reboot = True
-                lost = 0
                 counts["hub_reboots"] += 1
         else:
             # a newer hub's frame type: its seq still counts, the frame is skipped
@@ -279,7 +331,7 @@ class StreamDecoder:
             return
         counts["frames"] += 1
         counts["seq_gaps"] += lost
-        out.append(DecodedFrame(frame, lost, reboot, enc + b"\x00"))
+        out.append(DecodedFrame(frame, lost, reboot, enc + b"\x00", late))
 
     def _error(self, err: FrameError, enc: bytes) -> None:
         self._counts[err.reason] += 1

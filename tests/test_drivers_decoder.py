@@ -11,7 +11,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from drivers import cobs
-from drivers.decoder import COUNTER_KEYS, StreamDecoder, decode_all
+from drivers.decoder import COUNTER_KEYS, SEQ_MOD, SEQ_WINDOW, StreamDecoder, decode_all
 from drivers.errors import CrcError, FrameError, OversizeError
 from drivers.protocol import (
     MAX_ENCODED,
@@ -85,12 +85,15 @@ def test_encode_decode_round_trip(fs: list[Frame]) -> None:
 
 @st.composite
 def noisy_streams(draw: st.DrawFn) -> bytes:
-    """Valid frames mixed with keep-alives, junk, oversize runs and damaged frames."""
+    """Valid frames mixed with keep-alives, junk, oversize runs, damaged and repeated frames."""
     parts: list[bytes] = []
     for f in draw(frame_lists(6)):
         parts.append(encode_frame(f))
-        extra = draw(st.sampled_from(["", "", "keepalive", "junk", "oversize", "damaged"]))
-        if extra == "keepalive":
+        extra = draw(st.sampled_from(["", "", "keepalive", "junk", "oversize", "damaged",
+                                      "repeat"]))
+        if extra == "repeat":
+            parts.append(encode_frame(f))
+        elif extra == "keepalive":
             parts.append(b"\x00" * draw(st.integers(1, 3)))
         elif extra == "junk":
             parts.append(draw(st.binary(max_size=40)))
@@ -161,13 +164,157 @@ def test_random_corruption_costs_only_what_it_touched(
     assert len(out) >= len(fs) - 2 * len(touched_pos)
 
 
+@st.composite
+def repeated_streams(draw: st.DrawFn) -> tuple[list[Frame], bytes, int]:
+    """Consecutive frames, each followed by repeats of recently sent ones.
+
+    Returns the frames, the stream and the number of repeats. A HELLO is only repeated
+    while it is the newest HELLO (an older HELLO that is not the last one is a reboot by
+    design).
+    """
+    fs = draw(frame_lists(12))
+    parts: list[bytes] = []
+    n = 0
+    for k, f in enumerate(fs):
+        parts.append(encode_frame(f))
+        newest_hello = max((j for j in range(k + 1) if isinstance(fs[j], Hello)), default=-1)
+        for _ in range(draw(st.integers(0, 2))):
+            j = draw(st.integers(max(0, k - SEQ_WINDOW), k))
+            if isinstance(fs[j], Hello) and j != newest_hello:
+                continue
+            parts.append(encode_frame(fs[j]))
+            n += 1
+    return fs, b"".join(parts), n
+
+
+@given(repeated_streams(), st.integers(1, 400))
+@settings(max_examples=150, deadline=None)
+def test_repeated_frames_are_returned_once_without_gap_or_reboot(
+    case: tuple[list[Frame], bytes, int], chunk: int
+) -> None:
+    fs, stream, n = case
+    dec = StreamDecoder()
+    out = []
+    for k in range(0, len(stream), chunk):
+        out += dec.feed(stream[k : k + chunk])
+    c = dec.counters()
+    assert [d.frame for d in out] == fs
+    assert all(d.lost_before == 0 and not d.reboot and not d.late for d in out)
+    assert c["duplicates"] == n
+    assert c["seq_gaps"] == 0 and c["hub_reboots"] == 0 and c["late"] == 0
+    assert c["frames"] == len(fs) == c["ranging_round"] + c["hub_status"] + c["hello"]
+
+
+@given(frame_lists(12), st.data())
+@settings(max_examples=150, deadline=None)
+def test_frames_overtaken_within_the_window_are_returned_once(
+    fs: list[Frame], data: st.DataObject
+) -> None:
+    """Non-HELLO frames swapped with a later neighbour, and repeated: each returned once."""
+    order = list(range(len(fs)))
+    for k in range(1, len(fs) - 1):  # never the first: it sets the start
+        hello = any(isinstance(fs[j], Hello) for j in (k, k + 1))
+        if data.draw(st.booleans()) and not hello and order[k] == k:  # not moved yet
+            order[k], order[k + 1] = order[k + 1], order[k]
+    wire = b"".join(encode_frame(fs[j]) for j in order) + b"".join(
+        encode_frame(fs[j]) for j in order if not isinstance(fs[j], Hello))
+    out, c = decode_all(wire)
+    swapped = sum(1 for k, j in enumerate(order) if j < k)  # those that came after a newer one
+    assert [d.frame for d in out] == [fs[j] for j in order]
+    assert [d.late for d in out] == [j < k for k, j in enumerate(order)]
+    assert c["late"] == swapped == c["seq_gaps"]  # overtaken: counted lost, then late
+    assert c["hub_reboots"] == 0
+    assert c["duplicates"] == sum(1 for f in fs if not isinstance(f, Hello))
+
+
+def _round(seq: int, t: int = 5000) -> RangingRound:
+    return RangingRound(seq, t, 1, (AgentBlock(1, 1, t, (t + 7,), (200,)),))
+
+
+def test_a_repeated_round_is_a_duplicate_not_65535_lost_frames() -> None:
+    r = _round(9)
+    out, c = decode_all(encode_frame(_status(8)) + encode_frame(r) * 3 + encode_frame(_status(10)))
+    assert [d.frame.seq for d in out] == [8, 9, 10]
+    assert [d.lost_before for d in out] == [0, 0, 0]
+    assert c["duplicates"] == 2 and c["seq_gaps"] == 0 and c["ranging_round"] == 1
+    # same seq, other contents: still not a newer frame
+    out, c = decode_all(encode_frame(r) + encode_frame(_round(9, t=6000)))
+    assert len(out) == 1 and c["duplicates"] == 1
+
+
+def test_window_boundary() -> None:
+    run = b"".join(encode_frame(_status(s)) for s in range(50, 101))
+    for behind, repeat in ((1, True), (SEQ_WINDOW, True), (SEQ_WINDOW + 1, False)):
+        out, c = decode_all(run + encode_frame(_status(100 - behind)))
+        if repeat:
+            assert len(out) == 51 and c["duplicates"] == 1 and c["seq_gaps"] == 0, behind
+        else:  # too far behind to be a repeat: a jump forward across the wrap
+            assert out[-1].lost_before == SEQ_MOD - behind - 1 == c["seq_gaps"]
+            assert c["duplicates"] == 0 and not out[-1].late
+
+
+def test_a_late_frame_after_a_gap_is_returned_once() -> None:
+    stream = b"".join(encode_frame(_status(s)) for s in (1, 2, 4, 3, 5, 3))
+    out, c = decode_all(stream)
+    assert [(d.frame.seq, d.lost_before, d.late) for d in out] == [
+        (1, 0, False), (2, 0, False), (4, 1, False), (3, 0, True), (5, 0, False)]
+    assert c["late"] == 1 and c["seq_gaps"] == 1 and c["duplicates"] == 1
+
+
+def test_unknown_type_repeat_is_a_duplicate() -> None:
+    u = encode_frame(UnknownFrame(2, 5, 0x42, b"x"))
+    out, c = decode_all(encode_frame(_status(1)) + u + u + encode_frame(_status(3)))
+    assert [d.frame.seq for d in out] == [1, 3]
+    assert c["unknown_type"] == 1 and c["duplicates"] == 1 and c["seq_gaps"] == 0
+
+
+def test_hello_repeat_versus_reboot() -> None:
+    h = Hello(0, 700, 1, 1, 4)
+    # the boot HELLO twice (a bridge repeated it): one HELLO, no reboot
+    out, c = decode_all(encode_frame(h) * 2 + encode_frame(_status(1)))
+    assert [(d.frame.seq, d.reboot) for d in out] == [(0, False), (1, False)]
+    assert c["duplicates"] == 1 and c["hub_reboots"] == 0
+    # the last HELLO again after other frames, byte for byte: a repeat, not a reboot
+    out, c = decode_all(encode_frame(h) + encode_frame(_status(1)) + encode_frame(h))
+    assert len(out) == 2 and c["duplicates"] == 1 and c["hub_reboots"] == 0
+    # seq 0 again with another hub_time: the hub restarted right after booting
+    out, c = decode_all(encode_frame(h) + encode_frame(Hello(0, 900, 1, 1, 4)))
+    assert [d.reboot for d in out] == [False, True] and c["duplicates"] == 0
+    # a HELLO a few seqs behind that repeats nothing: a reboot as well
+    out, c = decode_all(b"".join(encode_frame(_status(s)) for s in range(1, 6))
+                        + encode_frame(Hello(0, 900, 1, 1, 4)) + encode_frame(_status(1)))
+    assert [(d.frame.seq, d.reboot, d.lost_before) for d in out][-2:] == [(0, True, 0),
+                                                                           (1, False, 0)]
+    assert c["hub_reboots"] == 1 and c["duplicates"] == 0 and c["seq_gaps"] == 0
+
+
+def test_reboot_with_lost_hello_just_after_boot_costs_a_bounded_run() -> None:
+    # the hub restarts 21 frames after booting and its HELLO is lost: the new frames
+    # 1..20 look like repeats of the old ones; what is dropped is bounded by the window
+    old = [encode_frame(_status(s, t=1000 * s)) for s in range(21)]
+    new = [encode_frame(_status(s, t=1000 * s + 7)) for s in range(1, 60)]
+    out, c = decode_all(b"".join(old + new))
+    assert c["duplicates"] == 20 <= SEQ_WINDOW + 1
+    assert len(out) == 21 + 59 - 20 and out[21].frame.seq == 21
+    assert c["seq_gaps"] == 0
+
+
+def test_reset_seq_forgets_the_last_hello() -> None:
+    h = encode_frame(Hello(3, 700, 1, 1, 4))
+    dec = StreamDecoder()
+    assert len(dec.feed(h)) == 1
+    dec.reset_seq()
+    out = dec.feed(h)  # after a reconnect the first frame is taken as it is
+    assert len(out) == 1 and not out[0].reboot and dec.counters()["duplicates"] == 0
+
+
 # --- counters and reasons ---------------------------------------------------------------
 def test_counter_keys_are_the_published_ones() -> None:
     assert set(StreamDecoder().counters()) == set(COUNTER_KEYS)
     assert set(COUNTER_KEYS) >= {
         "bytes", "frames", "ranging_round", "hub_status", "hello", "unknown_type",
         "cobs_error", "crc_error", "bad_length", "bad_version", "bad_field", "oversize",
-        "seq_gaps", "hub_reboots",
+        "seq_gaps", "hub_reboots", "duplicates", "late",
     }
 
 

@@ -44,7 +44,7 @@ def _decode_lines(stream: bytes, chunk: int) -> str:
 def test_every_kind_of_vector_is_there() -> None:
     expected = {"valid_round", "valid_round_8x16", "valid_status", "valid_hello", "unknown_type",
                 "keepalive", "bad_crc", "truncated", "bad_length", "bad_version", "bad_field",
-                "junk", "oversize", "seq_gap_reboot", "capture"}
+                "junk", "oversize", "seq_gap_reboot", "duplicate", "capture"}
     assert expected <= set(VECTORS)
 
 
@@ -76,6 +76,25 @@ def test_damaged_vectors_count_exactly_their_damage() -> None:
     assert counters("truncated")["crc_error"] == counters("truncated")["cobs_error"] == 1
     assert counters("seq_gap_reboot")["hub_reboots"] == 1
     assert counters("seq_gap_reboot")["seq_gaps"] == 3
+    dup = counters("duplicate")
+    assert (dup["duplicates"], dup["late"], dup["seq_gaps"], dup["hub_reboots"]) == (8, 1, 1, 2)
+    # every valid frame lands in exactly one counter; only the printed ones in "frames"
+    for name in VECTORS:
+        c = counters(name)
+        assert c["frames"] == c["ranging_round"] + c["hub_status"] + c["hello"], name
+        lines = (DATA / f"{name}.jsonl").read_text().splitlines()
+        assert c["frames"] == len(lines) - 1, name
+
+
+def test_cli_prints_a_repeated_round_once() -> None:
+    res = _cli(str(DATA / "duplicate.bin"))
+    assert res.returncode == 0, res.stderr
+    recs = [json.loads(x) for x in res.stdout.decode().splitlines()]
+    seqs = [r["seq"] for r in recs[:-1]]
+    assert seqs == [0, 1, 2, 3, 4, 5, 6, 7, 8, 10, 9, 11, 0, 0, 1]
+    assert [r["reboot"] for r in recs[:-1]].count(True) == 2
+    assert [r["lost_before"] for r in recs[:-1]].count(1) == 1
+    assert recs[-1]["counters"]["frames"] == len(seqs)
 
 
 def _cli(*args: str, stdin: bytes | None = None) -> subprocess.CompletedProcess[bytes]:

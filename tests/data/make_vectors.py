@@ -53,10 +53,12 @@ class Vector:
     lines: list[str] = field(default_factory=list)
     counts: dict[str, int] = field(default_factory=lambda: dict.fromkeys(COUNTER_KEYS, 0))
 
-    def frame(self, f: Frame, lost_before: int = 0, reboot: bool = False) -> None:
+    def frame(self, f: Frame, lost_before: int = 0, reboot: bool = False,
+              late: bool = False) -> None:
         """A valid frame: it must come out as written."""
         wire = encode_frame(f)
         self.stream += wire
+        self.counts["late"] += late
         if isinstance(f, UnknownFrame):
             self.counts["unknown_type"] += 1
         else:
@@ -66,6 +68,11 @@ class Vector:
             self.lines.append(json.dumps(frame_record(DecodedFrame(f, lost_before, reboot, wire))))
         self.counts["seq_gaps"] += lost_before
         self.counts["hub_reboots"] += reboot
+
+    def repeat(self, wire: bytes) -> None:
+        """Wire bytes of a valid frame that is a repeat: counted, never printed, no gap."""
+        self.stream += wire
+        self.counts["duplicates"] += 1
 
     def bad(self, wire: bytes, reason: str) -> None:
         """Damaged bytes (with their 0x00) that must cost exactly one ``reason``."""
@@ -260,6 +267,40 @@ def build() -> dict[str, tuple[bytes, str]]:
         if k % 10 != 9:
             v.frame(paper_round(s, tick(), rng), lost_before=lost)
         s += 1
+
+    # Repeats: a hub or USB bridge sends a frame twice, or re-sends a few older ones.
+    v = vec("duplicate")
+    h0 = hello(0, tick())
+    v.frame(h0)
+    v.repeat(encode_frame(h0))  # the boot HELLO twice: no reboot
+    r1 = paper_round(1, tick(), rng)
+    v.frame(r1)
+    v.repeat(encode_frame(r1))  # the same round twice: solved once
+    v.frame(status(2, tick()))
+    r3, r4 = paper_round(3, tick(), rng), paper_round(4, tick(), rng)
+    v.frame(r3)
+    v.frame(r4)
+    v.frame(paper_round(5, tick(), rng))
+    v.repeat(encode_frame(r3))  # a bridge re-sends what it buffered
+    v.repeat(encode_frame(r4))
+    v.frame(paper_round(6, tick(), rng))  # follows 5: no gap
+    # the same seq with other contents is no newer round either
+    v.repeat(encode_frame(paper_round(6, tick(), rng)))
+    h7 = hello(7, tick())
+    v.frame(h7)  # the periodic HELLO
+    v.repeat(encode_frame(h7))
+    v.frame(status(8, tick()))
+    v.repeat(encode_frame(h7))  # the last HELLO again, byte for byte: a repeat
+    r9 = paper_round(9, tick(), rng)
+    v.frame(paper_round(10, tick(), rng), lost_before=1)  # 9 overtaken ...
+    v.frame(r9, late=True)  # ... arrives late: returned once, in the order received
+    v.repeat(encode_frame(r9))
+    v.frame(paper_round(11, tick(), rng))
+    t = 77_000  # the hub restarts, and again right after its boot HELLO
+    v.frame(hello(0, t), reboot=True)
+    t = 91_000
+    v.frame(hello(0, t), reboot=True)  # seq 0 again, other hub_time: a reboot, no repeat
+    v.frame(paper_round(1, tick(), rng))
     return {name: vec.output() for name, vec in vectors.items()}
 
 
