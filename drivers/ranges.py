@@ -333,6 +333,10 @@ class RoundRanges:
         unknown_agents: radio ids in the frame that the configuration does not know
             (their blocks are dropped).
         reboot: the hub restarted just before this round.
+        late: the decoder returned this round after a newer frame
+            (:attr:`DecodedFrame.late <drivers.decoder.DecodedFrame.late>`); if its
+            hub time is before the newest frame's, ``hub_time_s`` is that earlier time
+            (the time base does not move) and the clock trackers skip the round.
     """
 
     seq: int
@@ -344,6 +348,7 @@ class RoundRanges:
     clocks: Mapping[str, ClockEstimate] = field(default_factory=dict)
     unknown_agents: tuple[int, ...] = ()
     reboot: bool = False
+    late: bool = False
 
     @property
     def valid(self) -> NDArray[np.bool_]:
@@ -408,15 +413,27 @@ class RangeConverter:
         self._warned_unknown: set[int] = set()
 
     # --- time base -------------------------------------------------------------------
-    def note_hub_time(self, hub_time: int, reboot: bool = False) -> float:
+    def note_hub_time(self, hub_time: int, reboot: bool = False, late: bool = False) -> float:
         """Advance the continuous time base with a frame's hub_time; returns it in seconds.
 
         Across the 40-bit wrap the time is unwrapped (consecutive frames must be less
         than 17.2 s apart). After a reboot the hub's clock starts afresh; the time then
         continues from the last value plus the new hub_time (the hub's time since boot,
-        a lower bound of the outage), so it never goes backwards.
+        a lower bound of the outage), so it never goes backwards. A ``late`` frame (the
+        decoder saw a newer one first) whose hub_time is before the latest gets that
+        earlier time and leaves the time base where it is; read as a forward step it
+        would push the time base 17.2 s ahead for good.
         """
+        return self._frame_ticks(hub_time, reboot, late)[0] * TICK_S
+
+    def _frame_ticks(self, hub_time: int, reboot: bool, late: bool) -> tuple[int, bool]:
+        """Continuous ticks of a frame (see :meth:`note_hub_time`), and whether it is
+        a late frame behind the time base (which then stays where it is)."""
         last = self._last_raw
+        if late and last is not None and not reboot:
+            back = wrap40_signed(hub_time - last)
+            if back < 0:
+                return self._total_ticks + back, True
         if last is None:
             self._total_ticks = hub_time
         elif reboot:
@@ -427,7 +444,7 @@ class RangeConverter:
         else:
             self._total_ticks += (hub_time - last) % WRAP40
         self._last_raw = hub_time
-        return self._total_ticks * TICK_S
+        return self._total_ticks, False
 
     @property
     def hub_time_s(self) -> float | None:
@@ -443,12 +460,17 @@ class RangeConverter:
         """
         frame = decoded.frame
         if isinstance(frame, RangingRound):
-            return self.convert(frame, decoded.reboot)
-        self.note_hub_time(frame.hub_time, decoded.reboot and isinstance(frame, Hello))
+            return self.convert(frame, decoded.reboot, late=decoded.late)
+        self.note_hub_time(frame.hub_time, decoded.reboot and isinstance(frame, Hello),
+                           late=decoded.late)
         return None
 
-    def convert(self, round: RangingRound, reboot: bool = False) -> RoundRanges:
+    def convert(self, round: RangingRound, reboot: bool = False, *,
+                late: bool = False) -> RoundRanges:
         """Pseudo-ranges of one round (see the module docstring for the method).
+
+        ``late``: the decoder returned the round after a newer frame; see
+        :attr:`RoundRanges.late`.
 
         Raises:
             RangeError: the round's anchor count differs from the configuration's.
@@ -462,8 +484,9 @@ class RangeConverter:
         counts = self._counts
         counts["rounds"] += 1
         hub_raw = round.hub_time
-        hub_s = self.note_hub_time(hub_raw, reboot)
-        hub_total = self._total_ticks
+        # continuous ticks of this frame (before the time base for a late round)
+        hub_total, behind = self._frame_ticks(hub_raw, reboot, late)
+        hub_s = hub_total * TICK_S
         rx_delay = self._rx_delay
         agent_cfg = self._agent
         max_ticks = self._max_ticks
@@ -534,6 +557,8 @@ class RangeConverter:
 
         clocks = self._clocks
         for group, gb in blinks.items():
+            if behind:
+                break  # an older round than the trackers' last: their pairs stay as they are
             clock = clocks[group]
             rejects, relocks = clock.rejects, clock.relocks
             clock.update(gb)
@@ -580,6 +605,7 @@ class RangeConverter:
             clocks={g: c.estimate() for g, c in clocks.items()},
             unknown_agents=tuple(unknown),
             reboot=reboot,
+            late=late,
         )
 
     def counters(self) -> dict[str, int]:

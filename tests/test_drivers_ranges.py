@@ -232,6 +232,25 @@ def test_hub_time_never_goes_backwards_across_a_reboot() -> None:
     assert np.all(np.ptp(rr.ranges_m - hub.distances_m, axis=1) < 2 * QUANT_M)
 
 
+def test_a_late_round_gets_its_own_earlier_time_and_leaves_the_time_base() -> None:
+    hub = HubModel(random_distances(3, 4, 5), [1, 2, 3], ["g", "g", None],
+                   {"g": SimClock(3e11, 9e-6)}, tau0_ticks=WRAP40 - 0.035 / TICK_S)
+    rounds = [hub.round() for _ in range(10)]
+    order = [0, 1, 2, 4, 3, 5, 6, 7, 8, 9]  # round 3 overtaken by 4, across the 40-bit wrap
+    conv = RangeConverter(hub.config())
+    out = [conv.feed(df) for df in StreamDecoder().feed(
+        b"".join(encode_frame(rounds[k]) for k in order))]
+    assert all(rr is not None for rr in out)
+    got = {rr.seq: rr for rr in out if rr is not None}
+    assert [got[k].late for k in range(10)] == [k == 3 for k in range(10)]
+    times = [got[k].hub_time_s for k in range(10)]
+    np.testing.assert_allclose(np.diff(times), 0.01, atol=2 * TICK_S)  # no 17.2 s jump
+    for k in range(4, 10):  # late or not, the ranges are right
+        b = _offsets(got[k], hub.distances_m)
+        assert np.all(np.abs(b[:2] - b[0]) < 2 * QUANT_M) and abs(b[2]) < QUANT_M
+    assert abs(conv.clock("g").rate_ppm - 9.0) < 0.01 and conv.counters()["clock_rejects"] == 0
+
+
 def test_unknown_agents_are_reported_not_fatal() -> None:
     d = random_distances(3, 4, 3)
     hub = HubModel(d, [1, 2, 99], [None, None, None], {})
