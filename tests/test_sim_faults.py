@@ -99,8 +99,6 @@ def test_scheduled_faults_fire_once_at_their_time() -> None:
     assert c["crc_error"] + c["cobs_error"] == 1
 
 
-@pytest.mark.xfail(strict=True, reason="drivers.decoder counts a repeated seq as 65535 lost "
-                   "frames (seq - last - 1 mod 2^16); a duplicate should cost no gap")
 def test_duplicated_frames_are_not_counted_as_lost() -> None:
     hub, d = _run(rates={"duplicate": 0.05})
     assert len(_damaged(hub, "duplicate")) > 5
