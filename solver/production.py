@@ -324,8 +324,10 @@ class ProductionSolver:
             if np.shape(az) != (na,) or np.shape(po) != (na,):
                 raise ValueError(f"initial: azimuth/polar shapes {np.shape(az)}/{np.shape(po)}, "
                                  f"expected ({na},)")
-            cold = not k.angles_to_unit(np.asarray(az, dtype=np.float64),
-                                        np.asarray(po, dtype=np.float64), U)
+            # contiguous float64 always: another layout would make numba compile a new
+            # specialisation (tens of seconds) in the middle of the stream
+            cold = not k.angles_to_unit(np.ascontiguousarray(az, dtype=np.float64),
+                                        np.ascontiguousarray(po, dtype=np.float64), U)
         mi = self.max_iterations if max_iterations is None else int(max_iterations)
         if mi < 1:
             raise ValueError(f"max_iterations: {max_iterations} must be ≥ 1")

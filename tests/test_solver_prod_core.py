@@ -303,6 +303,11 @@ def test_non_finite_input_is_flagged_not_raised(arm: Body) -> None:
     sig[1, :] = [0.0, -1.0, np.nan, 0.0]
     res = s.solve(Measurements(ranges, sigma_m=sig), Angles(az, po))
     assert res.valid.tolist() == [True, False]
+    # any memory layout or float dtype gives the same answer (and no recompilation)
+    ref = s.solve(Measurements(ranges), Angles(az, po))
+    odd = s.solve(Measurements(np.asfortranarray(ranges)),
+                  Angles(az.astype(np.float32)[::-1][::-1], np.asfortranarray(po)))
+    np.testing.assert_allclose(odd.positions_m, ref.positions_m, atol=1e-6)
     with pytest.raises(ValueError, match="ranges_m: shape"):
         s.solve(Measurements(ranges[:, :3]), None)
     with pytest.raises(ValueError, match="initial"):
