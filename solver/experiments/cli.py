@@ -111,6 +111,7 @@ def _main(args: argparse.Namespace) -> int:
             from exc
     csv_path = out / CSV_NAME
     started = time.monotonic()
+    source = source_version()  # before the run: the code that produced the numbers
     run_path = out / RUN_NAME
     if args.what == "report":
         rows = read_csv(csv_path)
@@ -136,7 +137,7 @@ def _main(args: argparse.Namespace) -> int:
             f"{settings.rate_hz:g} Hz; paper TS ≤{settings.paper_max_iterations} iterations "
             f"(iterations experiment ≤{settings.iterations_cap}), step threshold "
             f"{settings.paper_step_tol_rad:g} rad; {len(rows)} rows; "
-            f"{time.monotonic() - started:.0f} s; source `{source_version()}`."
+            f"{time.monotonic() - started:.0f} s; source `{source}`."
         )
         print(f"wrote {csv_path} ({len(rows)} rows)")
         try:
