@@ -47,6 +47,9 @@ ST_DEADLINE = 6
 # LM iterations of plain Gauss-Newton before the exact Hessian is tried (newton=True).
 NEWTON_AFTER = 3
 
+# Largest Marquardt λ at which an accepted step's size may declare convergence.
+LAM_CONVERGED = 1e-2
+
 # Robust modes.
 ROBUST_NONE = 0
 ROBUST_HUBER = 1
@@ -522,9 +525,10 @@ def lm_comp(c: int, U: np.ndarray, anchors: np.ndarray, lengths: np.ndarray, bas
     """Up to ``budget`` LM iterations (linear solves) on component c, updating U in place.
 
     Marquardt damping (H + λ diag H) with Nielsen's λ update, so a poor start cannot
-    diverge: a step is only taken when it lowers the cost. Converged when a proposed step
-    (accepted or rejected) rotates no limb by more than ``tol[0]`` rad, or when an accepted
-    step's predicted cost decrease (the Gauss-Newton decrement δᵀHδ, in χ² units: the step
+    diverge: a step is only taken when it lowers the cost. Converged when a rejected step
+    rotates no limb by more than ``tol[0]`` rad (no step that small lowers the cost), or
+    when an accepted, nearly undamped (λ ≤ LAM_CONVERGED) step does, or its predicted
+    cost decrease (the Gauss-Newton decrement δᵀHδ, in χ² units: the step
     measured in standard deviations, squared) is below ``tol[1]``. ``lam_state[c, :]``
     holds (λ, ν) between chunked calls (λ ≤ 0: start afresh). ``trace`` (if longer than
     the budget) receives the cost after each iteration, for tests.
@@ -658,7 +662,9 @@ def lm_comp(c: int, U: np.ndarray, anchors: np.ndarray, lengths: np.ndarray, bas
                 cost = cost_t
             if it - 1 < trace.shape[0]:
                 trace[it - 1] = cost
-            if step < tol[0] or pred < tol[1]:
+            # Only a (nearly) undamped step measures the distance to the minimum: after
+            # rejections λ is large and an accepted step can be tiny far from it.
+            if (step < tol[0] or pred < tol[1]) and lam <= LAM_CONVERGED:
                 conv = True
                 break
             build_comp(c, U, A, anchors, lengths, group, comp_ptr, comp_agents, comp_gptr,
