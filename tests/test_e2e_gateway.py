@@ -271,6 +271,20 @@ def test_three_hubs_behind_one_router(tmp_path: Path) -> None:
                 assert value["gateway"] == key.split("/")[1]
             time.sleep(0.1)
         assert all(seen.get(g, 0) >= 20 for g in ids), seen
+        # Subscribers come and go: the daemons keep running and serve the next one.
+        sub.undeclare()
+        sub = None
+        sub_session.close()
+        sub_session = open_test_session(connect=[endpoint(router_port)], mode="client")
+        col2 = Collector()
+        sub = sub_session.declare_subscriber("uwb/*/pose", col2)
+        again: set[str] = set()
+        deadline = time.monotonic() + EVENT_TIMEOUT_S
+        while time.monotonic() < deadline and again != set(ids):
+            again |= {k.split("/")[1] for k, _, _ in col2.drain()}
+            time.sleep(0.1)
+        assert again == set(ids)
+        assert all(g.proc.p.poll() is None for g in gws)
         for g in gws:
             rc, _ = g.stop()
             assert rc == 0, g.proc.output()[-2000:]
