@@ -191,6 +191,13 @@ class ClockTrackerConfig:
         relock_after: this many consecutive rejected rounds mean the clock really changed:
             the tracker restarts from the latest observation.
         lock_observations: observations needed before ``locked`` is reported.
+        outlier_mads: within a round, a pair slope further than this many robust standard
+            deviations (1.4826 × the median absolute deviation) from the median slope
+            is an outlier (a member whose clock jumped, a corrupted timestamp); the
+            round's observation is the mean of the others.
+        outlier_floor_ticks: the outlier limit is never tighter than this change of
+            rx - tx between two rounds, ticks (timestamp quantisation and motion; with
+            integer timestamps the deviation of most pairs can be 0).
     """
 
     gain_min: float = 0.02
@@ -198,6 +205,8 @@ class ClockTrackerConfig:
     gate_ppm: float = 2.0
     relock_after: int = 5
     lock_observations: int = 3
+    outlier_mads: float = 4.0
+    outlier_floor_ticks: float = 4.0
 
     def __post_init__(self) -> None:
         if not 0.0 < self.gain_min <= 1.0:
@@ -206,6 +215,8 @@ class ClockTrackerConfig:
             raise ValueError("max_rate_ppm and gate_ppm must be positive")
         if self.relock_after < 1 or self.lock_observations < 1:
             raise ValueError("relock_after and lock_observations must be at least 1")
+        if not (self.outlier_mads > 0 and self.outlier_floor_ticks > 0):
+            raise ValueError("outlier_mads and outlier_floor_ticks must be positive")
 
 
 class GroupClock:
@@ -215,9 +226,12 @@ class GroupClock:
     slope ``Δ(rx - tx) / Δtau`` where ``tau`` is the blink's time on the continuous
     (unwrapped) anchor time base. Between rounds the body moves millimetres while
     ``rx - tx`` moves by rate × Δtau (metres at 10 ppm and 10 ms per round), so one
-    pair slope is accurate to a few ppb; the median over the group's pairs ignores a
-    member whose clock jumped. Rounds are combined by a running mean that turns into an
-    exponential average (gain ``max(1/n, gain_min)``), with outlier gating once locked.
+    pair slope is accurate to a few ppb. The round's observation is the mean of the
+    pair slopes after dropping those far from their median (a member whose clock
+    jumped): the median alone would pick one integer-tick difference and bias the rate
+    by up to half a tick per round interval, and that bias does not average out over
+    rounds. Rounds are combined by a running mean that turns into an exponential
+    average (gain ``max(1/n, gain_min)``), with outlier gating once locked.
     """
 
     __slots__ = ("_cfg", "_prev", "n_obs", "rate", "rejects", "relocks")
@@ -270,7 +284,8 @@ class GroupClock:
         """Add one round: agent id -> (tau, [rx - tx per anchor, None if unheard]), ticks."""
         cfg = self._cfg
         lim = cfg.max_rate_ppm * 1e-6
-        slopes = []
+        slopes: list[float] = []
+        dt_min = 0
         prev = self._prev
         for aid, (tau, ds) in blinks.items():
             old = prev.get(aid)
@@ -279,16 +294,18 @@ class GroupClock:
             dt = tau - old[0]
             if dt <= 0:
                 continue
+            n0 = len(slopes)
             for d, d0 in zip(ds, old[1], strict=False):
                 if d is not None and d0 is not None:
                     s = (((d - d0 + _HALF40) & _MASK40) - _HALF40) / dt
                     if -lim < s < lim:
                         slopes.append(s)
+            if len(slopes) > n0 and (dt_min == 0 or dt < dt_min):
+                dt_min = dt
         self._prev = blinks
         if not slopes:
             return
-        slopes.sort()
-        obs = slopes[len(slopes) // 2]
+        obs = _robust_mean(slopes, cfg.outlier_mads, cfg.outlier_floor_ticks / dt_min)
         if self.n_obs and self.locked and abs(obs - self.rate) > cfg.gate_ppm * 1e-6:
             self.rejects += 1
             if self.rejects < cfg.relock_after:
@@ -300,6 +317,20 @@ class GroupClock:
         self.n_obs += 1
         gain = max(1.0 / self.n_obs, cfg.gain_min)
         self.rate += gain * (obs - self.rate)
+
+
+def _robust_mean(slopes: list[float], mads: float, floor: float) -> float:
+    """Mean of the values within ``max(mads × 1.4826 × MAD, floor)`` of their median."""
+    slopes.sort()
+    n = len(slopes)
+    h = n // 2
+    med = slopes[h] if n % 2 else 0.5 * (slopes[h - 1] + slopes[h])
+    dev = sorted([abs(v - med) for v in slopes])
+    mad = dev[h] if n % 2 else 0.5 * (dev[h - 1] + dev[h])
+    tol = max(mads * 1.4826 * mad, floor)
+    lo, hi = med - tol, med + tol
+    kept = [v for v in slopes if lo <= v <= hi]
+    return math.fsum(kept) / len(kept)  # never empty: the median's neighbours are kept
 
 
 def _coarse_reference(ds: list[int | None]) -> int:

@@ -134,6 +134,43 @@ def test_any_clock_gives_a_shared_bounded_offset(
     assert abs(rr.clocks["g"].rate_ppm - rate * 1e6) < 0.02
 
 
+#: The simulator's (and the paper's) range noise, m.
+SIGMA_M = math.sqrt(0.1e-4)
+
+
+@pytest.mark.parametrize(("rate", "seed"), [(19.9713e-6, 1), (-19.8377e-6, 2), (19.38e-6, 3)])
+def test_one_group_of_16_shares_its_offset_to_a_small_fraction_of_sigma(
+    rate: float, seed: int
+) -> None:
+    """The full body as one clock group: 16 blinks 1 ms apart, ±20 ppm, σ = 3.16 mm noise.
+
+    A rate error e moves member j's residual offset by e·c·(τ_j − τ_ref): 15 ms from
+    the first to the last blink. The median of integer-tick pair slopes was biased by
+    about 0.0002 ppm here (0.4..0.5 mm = 0.12..0.16 σ); the robust mean is unbiased
+    (measured < 1e-7 ppm, members shared to ≤ 0.02 σ). The rates are not commensurate
+    with the 20 ms period: at exactly 20 ppm the agents' integer tx rounding would repeat
+    every 25 rounds and leave each member a fixed ±0.02 tick (0.1 mm), a model artefact.
+    """
+    d = random_distances(16, 8, seed)
+    hub = HubModel(d, list(range(1, 17)), ["body"] * 16,
+                   {"body": SimClock(3.3e11 + seed * 1.7e10, rate)}, blink_spacing_s=1e-3,
+                   period_s=0.02, tau0_ticks=2e11, noise_ticks=SIGMA_M / M_PER_TICK, seed=seed)
+    conv = RangeConverter(hub.config())
+    for _ in range(200):  # lock, and let the running mean settle
+        conv.convert(hub.round())
+    n = 2000
+    dev = np.zeros(16)
+    rate_err = 0.0
+    for _ in range(n):
+        rr = conv.convert(hub.round())
+        b = _offsets(rr, d)
+        dev += b - b.mean()
+        rate_err += rr.clocks["body"].rate_ppm - rate * 1e6
+    dev /= n  # per member, what is not shared, averaged over the rounds (noise ≈ 0.04 mm)
+    assert abs(rate_err / n) < 5e-6  # ppm
+    assert np.abs(dev).max() < 0.05 * SIGMA_M
+
+
 def test_missing_and_invalid_tx_stay_missing() -> None:
     d = random_distances(3, 4, 1)
     hub = HubModel(d, [1, 2, 3], ["g", "g", None], {"g": SimClock(1e10, 5e-6)})
@@ -169,6 +206,26 @@ def test_agent_whose_clock_jumps_costs_only_its_own_ranges() -> None:
     assert abs(b[1] - b[0]) < 2 * QUANT_M
     assert conv.counters()["implausible"] == 4
     assert abs(conv.clock("g").rate_ppm - 8.0) < 0.01  # the tracker ignored the jump
+
+
+def test_a_member_slope_within_the_rate_limit_but_far_from_the_others_is_dropped() -> None:
+    # a corrupted tx_time off by 50,000 ticks: its pair slopes are ~78 ppm off, within
+    # max_rate_ppm, so only the median-based outlier rejection can keep them out
+    d = random_distances(3, 4, 6)
+    hub = HubModel(d, [1, 2, 3], ["g", "g", "g"], {"g": SimClock(2e11, 7.3e-6)},
+                   noise_ticks=0.7)
+    conv = RangeConverter(hub.config())
+    for k in range(12):
+        r = hub.round()
+        if k == 6:
+            a = r.agents[2]
+            bad = AgentBlock(a.agent_id, a.flags, (a.tx_time + 50_000) % WRAP40, a.rx_times,
+                             a.qualities)
+            r = RangingRound(r.seq, r.hub_time, r.n_anchors, (*r.agents[:2], bad))
+        conv.convert(r)
+        if k >= 1:  # a rate from the second round on
+            assert abs(conv.clock("g").rate_ppm - 7.3) < 0.01, k
+    assert conv.counters()["clock_rejects"] == 0
 
 
 def test_reference_blink_whose_clock_jumped_does_not_cost_the_group() -> None:
@@ -334,3 +391,10 @@ def test_arbitrary_timestamps_never_break_the_converter(rounds: list[RangingRoun
                     assert abs(rr.ranges_m[k, i]) < 100.0
         assert rr.hub_time_s >= last_t
         last_t = rr.hub_time_s
+
+
+def test_tracker_config_rejects_bad_outlier_settings() -> None:
+    with pytest.raises(ValueError, match="outlier_mads"):
+        ClockTrackerConfig(outlier_mads=0.0)
+    with pytest.raises(ValueError, match="outlier_floor_ticks"):
+        ClockTrackerConfig(outlier_floor_ticks=-1.0)
