@@ -171,6 +171,9 @@ class Pipeline:
 
     def measurements(self, rr: RoundRanges) -> Measurements:
         """The round's rows in body order; agents absent from the frame are all-NaN."""
+        if rr.agent_ids == self._ids:
+            # The hub sends the agents in body order: no copy needed.
+            return Measurements(ranges_m=rr.ranges_m, quality=rr.quality)
         n, m = self.body.n_agents, self.body.n_anchors
         ranges = np.full((n, m), np.nan)
         quality = np.zeros((n, m), dtype=np.uint8)
@@ -238,22 +241,27 @@ class Pipeline:
                      gateway_id: str | None, received_unix_s: float | None,
                      warm: bool) -> dict[str, Any]:
         """The ``uwb/<id>/pose`` sample as plain data (see docs/zenoh-api.md)."""
-        pos = np.asarray(result.positions_m, dtype=np.float64)
-        az = np.asarray(result.angles.azimuth, dtype=np.float64)
-        po = np.asarray(result.angles.polar, dtype=np.float64)
-        valid = np.asarray(result.valid, dtype=bool)
+        # One conversion to Python floats per array, not per element (this runs per round).
+        pos = np.asarray(result.positions_m, dtype=np.float64).tolist()
+        az = np.asarray(result.angles.azimuth, dtype=np.float64).tolist()
+        po = np.asarray(result.angles.polar, dtype=np.float64).tolist()
+        valid = np.asarray(result.valid, dtype=bool).tolist()
         cov = np.asarray(result.covariance_m2, dtype=np.float64)
+        if cov.ndim == 3 and cov.shape[0] == len(self._names):
+            with np.errstate(invalid="ignore"):
+                std = np.sqrt(np.clip(np.trace(cov, axis1=1, axis2=2), 0.0, None)).tolist()
+        else:
+            std = [math.nan] * len(self._names)
         agents = []
         for k, name in enumerate(self._names):
-            std = float(np.sqrt(max(np.trace(cov[k]), 0.0))) if cov.shape[0] > k else math.nan
             agents.append({
-                "id": int(self._ids[k]),
+                "id": self._ids[k],
                 "name": name,
-                "position": [_num(float(x)) for x in pos[k]],
-                "azimuth": _num(float(az[k])),
-                "polar": _num(float(po[k])),
-                "valid": bool(valid[k]),
-                "position_std": _num(std),
+                "position": [x if math.isfinite(x) else None for x in pos[k]],
+                "azimuth": _num(az[k]),
+                "polar": _num(po[k]),
+                "valid": valid[k],
+                "position_std": _num(std[k]),
             })
         offsets: Mapping[str, float] = result.offsets_m
         return {
