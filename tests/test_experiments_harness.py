@@ -327,6 +327,10 @@ def test_sizes_and_settings_validate() -> None:
         "arm": config.QUICK_SIZES.arm_trials}
     with pytest.raises(ExperimentError, match="METHOD@START"):
         parse_run("paper")
+    limited = parse_run("paper_converged@true:asynchronous,group")
+    assert limited.cases == ("asynchronous", "group") and limited.label == "paper_converged@true"
+    assert limited.runs_in("group") and not limited.runs_in("synchronous")
+    assert parse_run("ml@own").runs_in("synchronous")
 
 
 def _args(tmp_path: Path, *argv: str) -> argparse.Namespace:

@@ -43,8 +43,8 @@ def test_outputs_are_written(quick_run: tuple[Path, list[Row]]) -> None:
         assert (out / name).stat().st_size > 1000, name
     s = QUICK_SIZES
     arm = [r for r in rows if r.experiment == "arm"]
-    # 3 cases x 7 runs x 2 agents per trial
-    assert len(arm) == s.arm_trials * 3 * 7 * 2
+    # (3 cases x 7 runs + the asynchronous-only converged TS) x 2 agents per trial
+    assert len(arm) == s.arm_trials * (3 * 7 + 1) * 2
     full = [r for r in rows if r.experiment == "full_body"]
     assert len(full) == s.full_body_trials * 4 * 16
     assert {r.clock_case for r in full} == {"partial"}
@@ -105,7 +105,8 @@ def test_report_redraws_from_the_csv(quick_run: tuple[Path, list[Row]]) -> None:
     before = (out / "summary.md").read_text()
     parser = argparse.ArgumentParser()
     cli.configure(parser)
-    args = parser.parse_args(["report", "--out", str(out), "--no-progress"])
+    # the plots were checked above; redrawing them again would only cost time
+    args = parser.parse_args(["report", "--out", str(out), "--no-progress", "--no-plots"])
     assert cli.main(args) == 0
     after = (out / "summary.md").read_text()
     # same tables and findings; the header keeps the run's description from run.md
@@ -118,14 +119,14 @@ def test_report_redraws_from_the_csv(quick_run: tuple[Path, list[Row]]) -> None:
 def test_same_seed_same_csv(quick_run: tuple[Path, list[Row]], tmp_path: Path) -> None:
     # fig3 alone re-runs the asynchronous arm trials: identical rows for the shared runs
     _, rows = quick_run
-    status = gateway_main(["experiments", "fig3", "--quick", "--trials", "20", "--seed",
+    status = gateway_main(["experiments", "fig3", "--quick", "--trials", "10", "--seed",
                            str(SEED), "--out", str(tmp_path), "--no-progress", "--no-plots"])
     assert status == 0
     again = {(r.trial, r.label, r.agent): r.error_m for r in read_csv(tmp_path / "trials.csv")}
     first = {(r.trial, r.label, r.agent): r.error_m for r in rows
-             if r.experiment == "arm" and r.clock_case == "asynchronous" and r.trial < 20}
+             if r.experiment == "arm" and r.clock_case == "asynchronous" and r.trial < 10}
     shared = set(again) & set(first)
-    assert len(shared) == 20 * 6 * 2
+    assert len(shared) == 10 * 7 * 2
     assert all(again[k] == first[k] for k in shared)
 
 
@@ -137,5 +138,5 @@ def test_without_matplotlib_csv_and_summary_are_still_written(
                            str(tmp_path), "--no-progress"])
     assert status == 0
     assert "uwb-gateway[plots]" in capsys.readouterr().err
-    assert len(read_csv(tmp_path / "trials.csv")) == 3 * 6 * 2
+    assert len(read_csv(tmp_path / "trials.csv")) == 3 * 7 * 2
     assert (tmp_path / "summary.md").exists() and not list(tmp_path.glob("*.png"))

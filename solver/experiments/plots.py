@@ -26,6 +26,8 @@ STYLES: dict[str, dict[str, Any]] = {
     "ml@own": {"color": "black", "linestyle": "-", "label": "ML"},
     "paper@random": {"color": "tab:orange", "linestyle": "--", "label": "paper TS, random start"},
     "paper@true": {"color": "tab:blue", "linestyle": "-", "label": "paper TS, true start"},
+    "paper_converged@true": {"color": "tab:blue", "linestyle": ":",
+                             "label": "paper TS, true start, iterated to convergence"},
     "paper@predicted": {"color": "tab:green", "linestyle": "--",
                         "label": "paper TS, predicted start"},
     "paper@previous": {"color": "tab:olive", "linestyle": ":",
@@ -178,8 +180,8 @@ def plot_fig3(rows: Sequence[Row], out: Path) -> list[Path]:
     plt = _pyplot()
     fig, ax = plt.subplots(figsize=(7, 4.6))
     _error_panel(ax, g, "arm", "asynchronous", "wrist",
-                 ("paper@true", "paper@random", "production@true", "production@random",
-                  "production_local@random", "ml@own"),
+                 ("paper@true", "paper_converged@true", "paper@random", "production@true",
+                  "production@random", "production_local@random", "ml@own"),
                  "Fig. 3: asynchronous wrist, ≤100 iterations, true vs random start")
     ax.legend(fontsize=8, loc="upper left")
     fig.tight_layout()

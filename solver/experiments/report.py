@@ -208,6 +208,10 @@ def findings(rows: Iterable[Row]) -> list[Finding]:
         oks.append(_ratio(a, b) >= CLEAR_RATIO)
         ev.append(f"asynchronous wrist p90: random {_cm(a)} vs true {_cm(b)} cm "
                   f"(x{_ratio(a, b):.2f}); median {_cm(am or 0)} vs {_cm(bm or 0)} cm")
+        cm = s.get("arm", "asynchronous", "paper_converged@true", "wrist", 50)
+        cp = s.get("arm", "asynchronous", "paper_converged@true", "wrist", 90)
+        if cm is not None and cp is not None:
+            ev.append(f"true start iterated to convergence: median {_cm(cm)}, p90 {_cm(cp)} cm")
     out.append(Finding(5, _CLAIMS[5], _verdict(oks), "; ".join(ev)))
 
     # 6

@@ -41,10 +41,18 @@ TRAJECTORY_STARTS = ("random", "predicted", "previous", "true", "own")
 
 @dataclass(frozen=True)
 class Run:
-    """One estimator configuration: a registered solver name and a start."""
+    """One estimator configuration: a method name, a start, optionally only some cases.
+
+    ``cases`` None: every clock case of the experiment; else only those listed.
+    """
 
     method: str
     start: str
+    cases: tuple[str, ...] | None = None
+
+    def runs_in(self, case: str) -> bool:
+        """Whether this run is solved in clock case ``case``."""
+        return self.cases is None or case in self.cases
 
     @property
     def label(self) -> str:
@@ -53,17 +61,20 @@ class Run:
 
 
 def parse_run(text: str) -> Run:
-    """``"paper@random"`` → Run("paper", "random").
+    """``"paper@random"`` → Run("paper", "random"); ``"m@true:asynchronous"`` limits the
+    run to the listed (comma-separated) clock cases.
 
     Raises:
-        ExperimentError: not of the form ``method@start`` with a known start.
+        ExperimentError: not of the form ``method@start[:cases]`` with a known start.
     """
-    method, sep, start = text.partition("@")
+    spec, _, cases = text.partition(":")
+    method, sep, start = spec.partition("@")
     if not sep or not method or start not in TRAJECTORY_STARTS:
         raise ExperimentError(
-            f"run {text!r}: expected METHOD@START with START one of {', '.join(TRAJECTORY_STARTS)}"
+            f"run {text!r}: expected METHOD@START[:CASES] with START one of "
+            f"{', '.join(TRAJECTORY_STARTS)}"
         )
-    return Run(method, start)
+    return Run(method, start, tuple(cases.split(",")) if cases else None)
 
 
 #: Runs of each figure (the union is run when several are chosen).
@@ -71,7 +82,7 @@ ARM_RUNS = {
     "fig2": ("ml@own", "paper@random", "production@random", "production@own",
              "production_local@random"),
     "fig3": ("ml@own", "paper@random", "paper@true", "production@random", "production@true",
-             "production_local@random"),
+             "production_local@random", "paper_converged@true:asynchronous"),
 }
 FULL_BODY_RUNS = ("ml@own", "paper@random", "production@random", "production@own")
 TRAJECTORY_RUNS = (
@@ -86,11 +97,14 @@ ProgressFactory = Callable[[str, int], Progress]
 #: Method names of the rows → (registered solver name, options). ``production_local``
 #: is the production solver without its global re-initialisation (``reinitialise=False``):
 #: from a bad start it shows the local algorithm alone, not the rescue.
+#: ``paper_converged`` is the paper's TS iterated to its threshold (cap 5000): what the
+#: 100-iteration estimate would become, to tell the estimator from its start.
 METHODS: dict[str, tuple[str, dict[str, Any]]] = {
     "ml": ("ml", {}),
     "paper": ("paper", {}),
     "production": ("production", {}),
     "production_local": ("production", {"reinitialise": False}),
+    "paper_converged": ("paper", {"max_iterations": 5000}),
 }
 
 
@@ -99,7 +113,10 @@ def _options(method: str, settings: Settings, cap: int) -> dict[str, Any]:
     # solver runs with the defaults it ships with, ML with its own global search.
     if method == "paper":
         return {"max_iterations": cap, "step_tol_rad": settings.paper_step_tol_rad}
-    return dict(METHODS[method][1]) if method in METHODS else {}
+    options = dict(METHODS[method][1]) if method in METHODS else {}
+    if method in METHODS and METHODS[method][0] == "paper":
+        options["step_tol_rad"] = settings.paper_step_tol_rad
+    return options
 
 
 def _make(method: str, body: Body, **options: Any) -> Solver:
@@ -202,6 +219,8 @@ def run_monte_carlo(
             ranges = simulate_ranges(b, draw, settings.offset_max_m)
             bound = crlb_rmse(b, draw.truth)
             for run in runs:
+                if not run.runs_in(case):
+                    continue
                 initial = {"own": None, "random": draw.initial, "true": draw.truth}[run.start]
                 result = _solve(solvers.get(case, run.method, trial), run, ranges, initial,
                                 cap, f"{experiment} {case} trial {trial}")
@@ -252,6 +271,8 @@ def run_trajectory(
                 ranges = simulate_ranges(b, draw, settings.offset_max_m)
                 bound = crlb_rmse(b, truth)
                 for run in runs:
+                    if not run.runs_in(case):
+                        continue
                     prev = last[run.label]
                     initial: Angles | None
                     if run.start == "random":
