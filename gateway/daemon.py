@@ -72,6 +72,7 @@ class Reader:
         self.state_changes = 0
         self.last_error: str | None = None
         self.range_errors = 0
+        self.feed_errors = 0
         self.hub_status: HubStatus | None = None
         self.hub_status_unix_s: float | None = None
         self.hello: Hello | None = None
@@ -131,7 +132,13 @@ class Reader:
                     self.stop.wait(0.2)
                     continue
                 if chunk:
-                    self.feed(chunk, time.perf_counter_ns(), time.time())
+                    try:
+                        self.feed(chunk, time.perf_counter_ns(), time.time())
+                    except Exception:
+                        # A bug triggered by some bytes must cost only those bytes.
+                        self.feed_errors += 1
+                        _log.exception("processing %d received bytes failed", len(chunk))
+                        self.decoder.resync()
         except Exception:
             _log.exception("serial reader crashed")
             self.last_error = "reader crashed: " + repr(sys.exc_info()[1])
@@ -261,6 +268,7 @@ class Daemon:
             "hub_reboots": dec.get("hub_reboots", 0),
             "ranges": r.converter.counters() if r else {},
             "range_errors": r.range_errors if r else 0,
+            "feed_errors": r.feed_errors if r else 0,
             "rounds": {
                 "received": r.rounds if r else 0,
                 "solved": self.handoff.taken,
@@ -385,13 +393,13 @@ class Daemon:
             self._publish_status()
             self.notifier.ready(self.summary_line(self._last_status or self.status()))
             _log.info("gateway %s running on %s", cfg.gateway_id, cfg.serial.port)
-            self._loop()
+            rc = self._loop()
         finally:
             self.notifier.stopping()
             self._shutdown()
-        return 0
+        return rc
 
-    def _loop(self) -> None:
+    def _loop(self) -> int:
         period = self.cfg.status_period_s
         wd = self.notifier.watchdog_interval_s
         wait = 0.1 if wd is None else max(0.001, min(0.1, wd / 4))
@@ -406,10 +414,17 @@ class Daemon:
                     _log.exception("round %s failed", item.ranges.seq)
                     self.not_converged += 1
             now = time.monotonic()
+            if self.reader is not None and not self.reader.thread.is_alive() \
+                    and not self.stop_event.is_set():
+                # Without its reader the daemon is useless: fail, so systemd restarts it
+                # (and stop petting the watchdog).
+                _log.error("the serial reader stopped: %s", self.reader.last_error)
+                return 1
             self.notifier.watchdog(now)
             if now >= next_status:
                 next_status = max(next_status + period, now + period / 2)
                 self._publish_status()
+        return 0
 
     def _shutdown(self) -> None:
         self.stop_event.set()
