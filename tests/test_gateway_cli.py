@@ -74,3 +74,13 @@ def test_replay_of_a_simulated_capture(tmp_path: Path) -> None:
     assert [p["seq"] for p in poses] == intact[len(intact) - len(poses):]
     assert len(poses) >= len(intact) - 1
     assert json.loads(r.stderr.strip().splitlines()[-1])["rounds"] == len(poses)
+
+    # Paced replay gives the same poses (the pipeline is deterministic given the bytes).
+    paced = tmp_path / "paced.jsonl"
+    r = _run("replay", str(cap), "--output", str(paced), "--realtime", "--speed", "20",
+             timeout=600)
+    assert r.returncode == 0, r.stderr
+    again = [json.loads(line) for line in paced.read_text().splitlines()]
+    assert [p["seq"] for p in again] == [p["seq"] for p in poses]
+    for a, b in zip(poses, again, strict=True):
+        assert [x["position"] for x in a["agents"]] == [x["position"] for x in b["agents"]]
