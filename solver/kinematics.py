@@ -48,7 +48,10 @@ def positions(body: Body, azimuth: FloatArray, polar: FloatArray) -> FloatArray:
 
 
 def position_jacobian(body: Body, azimuth: FloatArray, polar: FloatArray) -> FloatArray:
-    """K = ∂A/∂ω, shape (n_agents, 3, 2·n_agents): A_j depends on its own and its ancestors' angles."""
+    """K = ∂A/∂ω, shape (n_agents, 3, 2·n_agents).
+
+    A_j depends on its own angles and on those of every ancestor on its chain.
+    """
     az = np.asarray(azimuth, float)
     po = np.asarray(polar, float)
     st, ct, sp, cp = np.sin(az), np.cos(az), np.sin(po), np.cos(po)
