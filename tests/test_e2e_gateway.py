@@ -261,9 +261,15 @@ def test_three_hubs_behind_one_router(tmp_path: Path) -> None:
                             name=f"hub-{gid}"))
         for s in sims:
             s.wait_ready()
+        # Two are told on the command line, the third through Zenoh's own config file.
+        zfile = tmp_path / "zenoh.json5"
+        zconf = {"mode": "client", "connect": {"endpoints": [endpoint(router_port)]},
+                 "scouting": {"multicast": {"enabled": False}}}
+        zfile.write_text(json.dumps(zconf))  # JSON is JSON5
         for gid, s in zip(ids, sims, strict=True):
-            gws.append(Gateway(tmp_path, s.link, gid, "--mode", "client", "--connect",
-                               endpoint(router_port)))
+            zenoh_args = (["--zenoh-config", str(zfile)] if gid == "head" else
+                          ["--mode", "client", "--connect", endpoint(router_port)])
+            gws.append(Gateway(tmp_path, s.link, gid, *zenoh_args))
         for g in gws:
             g.wait_ready()
         seen: dict[str, int] = {}
