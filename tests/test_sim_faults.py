@@ -105,11 +105,12 @@ def test_duplicated_frames_are_not_counted_as_lost() -> None:
     assert d.counters["seq_gaps"] == 0 and d.counters["hub_reboots"] == 0
 
 
-def test_duplicated_frames_arrive_twice() -> None:
+def test_duplicated_frames_are_counted_not_returned() -> None:
     hub, d = _run(rates={"duplicate": 0.05})
     n = len(_damaged(hub, "duplicate"))
     assert n > 5
-    assert d.counters["frames"] == hub.frames_sent + n
+    assert d.counters["frames"] == hub.frames_sent
+    assert d.counters["duplicates"] == n
     assert _errors(d.counters) == {}
 
 
