@@ -2,7 +2,7 @@
 
 The schema (documented in ``docs/config.md``)::
 
-    [gateway]    id, status_period_s, stats_window
+    [gateway]    id, status_period_s, stats_window, handoff_depth, handoff_max_wait
     [body]       builtin = "paper_arm" (the default) | file = "arm.toml" | the body
                  schema inline; clock_case (optional)
     [clock_groups]   agent name -> clock group (overrides the body's grouping)
@@ -116,6 +116,8 @@ class GatewayConfig:
     gateway_id: str = "hub0"
     status_period_s: float = 1.0
     stats_window: int = 2000
+    handoff_depth: int = 4
+    handoff_max_wait: float = 1.0
     serial: SerialConfig = field(default_factory=SerialConfig)
     solver: SolverConfig = field(default_factory=SolverConfig)
     predictor: PredictorConfig = field(default_factory=PredictorConfig)
@@ -128,7 +130,8 @@ class GatewayConfig:
         return {
             "source": self.source,
             "gateway": {"id": self.gateway_id, "status_period_s": self.status_period_s,
-                        "stats_window": self.stats_window},
+                        "stats_window": self.stats_window, "handoff_depth": self.handoff_depth,
+                        "handoff_max_wait": self.handoff_max_wait},
             "body": self.body.to_dict(),
             "serial": {"port": self.serial.port, "baudrate": self.serial.baudrate,
                        "read_timeout_s": self.serial.read_timeout_s},
@@ -152,7 +155,7 @@ class GatewayConfig:
 # --- loading ----------------------------------------------------------------------------
 
 _SECTIONS: dict[str, set[str]] = {
-    "gateway": {"id", "status_period_s", "stats_window"},
+    "gateway": {"id", "status_period_s", "stats_window", "handoff_depth", "handoff_max_wait"},
     "body": set(),  # checked by the body loader
     "clock_groups": set(),
     "serial": {"port", "baudrate", "read_timeout_s"},
@@ -304,6 +307,8 @@ def _build(data: Mapping[str, Any], base: Path, where: str) -> GatewayConfig:
         gateway_id=gateway_id,
         status_period_s=_float(g, "status_period_s", "gateway", 1.0, lo=0.05, hi=3600.0),
         stats_window=_int(g, "stats_window", "gateway", 2000, lo=10, hi=10_000_000),
+        handoff_depth=_int(g, "handoff_depth", "gateway", 4, lo=1, hi=1000),
+        handoff_max_wait=_float(g, "handoff_max_wait", "gateway", 1.0, lo=0.0, hi=1000.0),
         serial=serial,
         solver=solver,
         predictor=predictor,

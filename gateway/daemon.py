@@ -169,7 +169,10 @@ class Reader:
                 self.rounds += 1
                 self.last_round_unix_s = received_unix_s
                 period = self.period.update(rr.hub_time_s)
-                self.handoff.put(RoundItem(rr, received_ns, received_unix_s, self.epoch, period))
+                if period is not None:
+                    self.handoff.max_wait_ns = int(period * self.cfg.handoff_max_wait * 1e9)
+                self.handoff.put(RoundItem(rr, received_ns, received_unix_s, self.epoch, period),
+                                 received_ns)
             else:
                 if d.reboot:
                     self.epoch += 1
@@ -197,7 +200,9 @@ class Daemon:
         self.cfg = cfg
         self.notifier = notifier or Notifier()
         self.stop_event = threading.Event()
-        self.handoff: NewestWins[RoundItem] = NewestWins()
+        self.handoff: NewestWins[RoundItem] = NewestWins(
+            cfg.handoff_depth,
+            int(cfg.solver.initial_period_s * cfg.handoff_max_wait * 1e9))
         self.pipeline = pipeline or Pipeline(cfg)
         self._transport_factory = transport_factory
         self.recorder: Recorder | None = None

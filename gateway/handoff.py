@@ -1,53 +1,80 @@
-"""The bounded hand-off between the serial reader and the solver loop: newest wins.
+"""The bounded hand-off between the serial reader and the solver loop.
 
 The reader must never block on the solver, and a solver that falls behind should work on
-the freshest data rather than a backlog. So the hand-off holds one item: ``put`` replaces
-a pending item (counting it as skipped) and never blocks; ``get`` waits for an item.
+fresh data rather than a backlog. The hand-off holds at most ``capacity`` items:
+
+* ``put`` never blocks: when full it drops the oldest item (counted as skipped);
+* ``get`` returns the oldest item that is still fresh. An item is stale when a newer one
+  is waiting and it has waited longer than ``max_wait_ns``; stale items are dropped
+  (counted as skipped), so a solver that fell behind jumps to the newest round.
+
+``capacity=1`` is the pure newest-wins slot. A small capacity with ``max_wait_ns`` of
+about one round period absorbs a momentary hiccup (a page fault, another process taking
+the core) without losing a round, while bounding the extra latency to that wait.
 """
 
 from __future__ import annotations
 
 import threading
+import time
+from collections import deque
 from typing import Generic, TypeVar
 
 T = TypeVar("T")
 
 
 class NewestWins(Generic[T]):
-    """A one-slot mailbox; ``skipped`` counts items replaced before they were taken."""
+    """Bounded mailbox; ``skipped`` counts items dropped before they were taken.
 
-    def __init__(self) -> None:
+    Args:
+        capacity: most items held (>= 1).
+        max_wait_ns: an item older than this is dropped at ``get`` when a newer one
+            waits (None: never, only capacity drops). Can be changed at run time.
+
+    Raises:
+        ValueError: capacity < 1.
+    """
+
+    def __init__(self, capacity: int = 1, max_wait_ns: int | None = None) -> None:
+        if capacity < 1:
+            raise ValueError(f"capacity must be at least 1, got {capacity}")
         self._cond = threading.Condition(threading.Lock())
-        self._item: T | None = None
-        self._has = False
+        self._items: deque[tuple[int, T]] = deque()
+        self._capacity = capacity
+        self.max_wait_ns = max_wait_ns
         self._closed = False
         self.put_count = 0
         self.taken = 0
         self.skipped = 0
 
-    def put(self, item: T) -> bool:
-        """Offer an item; returns True when it replaced one not yet taken. Never blocks
-        beyond the lock's few instructions."""
+    def put(self, item: T, t_ns: int | None = None) -> bool:
+        """Offer an item received at ``t_ns`` (``perf_counter_ns``, default now); returns
+        True when an older item had to be dropped. Never blocks beyond the lock."""
+        t = time.perf_counter_ns() if t_ns is None else t_ns
         with self._cond:
-            replaced = self._has
-            if replaced:
+            dropped = len(self._items) >= self._capacity
+            if dropped:
+                self._items.popleft()
                 self.skipped += 1
-            self._item = item
-            self._has = True
+            self._items.append((t, item))
             self.put_count += 1
             self._cond.notify()
-        return replaced
+        return dropped
 
-    def get(self, timeout_s: float | None = None) -> T | None:
-        """The newest item, or None after ``timeout_s`` seconds (or once closed and empty)."""
+    def get(self, timeout_s: float | None = None, now_ns: int | None = None) -> T | None:
+        """The oldest fresh item, or None after ``timeout_s`` (or once closed and empty)."""
         with self._cond:
-            if not self._has and not self._closed:
+            if not self._items and not self._closed:
                 self._cond.wait(timeout_s)
-            if not self._has:
+            if not self._items:
                 return None
-            item = self._item
-            self._item = None
-            self._has = False
+            limit = self.max_wait_ns
+            if limit is not None and len(self._items) > 1:
+                now = time.perf_counter_ns() if now_ns is None else now_ns
+                while len(self._items) > 1 and now - self._items[0][0] > limit:
+                    self._items.popleft()
+                    self.skipped += 1
+            _, item = self._items.popleft()
             self.taken += 1
             return item
 
@@ -58,7 +85,7 @@ class NewestWins(Generic[T]):
             self._cond.notify_all()
 
     @property
-    def pending(self) -> bool:
-        """True when an item is waiting."""
+    def pending(self) -> int:
+        """Number of items waiting."""
         with self._cond:
-            return self._has
+            return len(self._items)

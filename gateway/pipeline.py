@@ -172,8 +172,11 @@ class Pipeline:
     def measurements(self, rr: RoundRanges) -> Measurements:
         """The round's rows in body order; agents absent from the frame are all-NaN."""
         if rr.agent_ids == self._ids:
-            # The hub sends the agents in body order: no copy needed.
-            return Measurements(ranges_m=rr.ranges_m, quality=rr.quality)
+            # Body order already. Still fresh C-contiguous writable arrays: the compiled
+            # solver specialises on array layout and flags, and a read-only or strided
+            # input would trigger a new compilation (seconds) in the middle of the run.
+            return Measurements(ranges_m=np.array(rr.ranges_m, dtype=np.float64, order="C"),
+                                quality=np.array(rr.quality, dtype=np.uint8, order="C"))
         n, m = self.body.n_agents, self.body.n_anchors
         ranges = np.full((n, m), np.nan)
         quality = np.zeros((n, m), dtype=np.uint8)

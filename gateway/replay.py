@@ -37,8 +37,9 @@ class _Direct:
     def __init__(self, fn: Callable[[RoundItem], None]) -> None:
         self._fn = fn
         self.skipped = 0
+        self.max_wait_ns: int | None = None
 
-    def put(self, item: RoundItem) -> bool:
+    def put(self, item: RoundItem, t_ns: int | None = None) -> bool:
         self._fn(item)
         return False
 

@@ -91,20 +91,42 @@ def test_handoff_wakes_getter_and_close() -> None:
     assert got == ["x", None]
 
 
-@given(st.lists(st.integers(0, 3), min_size=1, max_size=200))
-def test_handoff_accounting_property(ops: list[int]) -> None:
-    """Every item put is either taken or skipped, or is the one still pending."""
-    h: NewestWins[int] = NewestWins()
+@given(st.lists(st.integers(0, 3), min_size=1, max_size=200), st.integers(1, 5),
+       st.one_of(st.none(), st.integers(0, 5)))
+def test_handoff_accounting_property(ops: list[int], capacity: int,
+                                     max_wait: int | None) -> None:
+    """Every item put is taken, skipped or still pending; order is kept; nothing taken is
+    older than allowed while a newer one waited; the bound holds."""
+    h: NewestWins[int] = NewestWins(capacity, max_wait)
     last_taken = -1
     for i, op in enumerate(ops):
+        clock = i + 1
         if op == 0:
-            item = h.get(0.0)
+            item = h.get(0.0, now_ns=clock)
             if item is not None:
                 assert item > last_taken
                 last_taken = item
         else:
-            h.put(i)
-    assert h.put_count == h.taken + h.skipped + (1 if h.pending else 0)
+            h.put(i, t_ns=clock)
+        assert h.pending <= capacity
+    assert h.put_count == h.taken + h.skipped + h.pending
+
+
+def test_handoff_queue_absorbs_a_hiccup_then_jumps_to_newest() -> None:
+    h: NewestWins[int] = NewestWins(capacity=4, max_wait_ns=10)
+    h.put(1, t_ns=100)
+    h.put(2, t_ns=105)
+    # Both fresh: taken in order, nothing lost.
+    assert h.get(0.0, now_ns=108) == 1
+    assert h.get(0.0, now_ns=108) == 2
+    for k in range(6):
+        h.put(10 + k, t_ns=200 + k)  # capacity 4: the two oldest go at once
+    assert h.skipped == 2
+    # Much later: the stale ones are skipped, the newest is taken.
+    assert h.get(0.0, now_ns=300) == 15
+    assert h.skipped == 5 and h.pending == 0
+    with pytest.raises(ValueError):
+        NewestWins(0)
 
 
 @given(st.lists(st.floats(-1e6, 1e6), min_size=1, max_size=300), st.integers(1, 50))
