@@ -45,7 +45,15 @@ ST_NO_DATA = 5
 ST_DEADLINE = 6
 
 # LM iterations of plain Gauss-Newton before the exact Hessian is tried (newton=True).
-NEWTON_AFTER = 3
+# From a warm start 0.03-0.2 rad away, GN's first steps are the safer ones, and on
+# (near) zero-residual frames GN alone is quadratic while a Newton matrix with a weak
+# direction can overshoot; after two GN steps the exact Hessian takes over, because on
+# this weakly observable geometry GN is otherwise only linear (rate 0.1-0.4 per step).
+# Measured on the accuracy bench's frames: 2 gives the fewest iterations (p99) of 0..3.
+NEWTON_AFTER = 2
+
+# On a rejected LM step, try the 1-D quadratic minimiser along it before raising λ.
+LINE_SEARCH = True
 
 # Largest Marquardt λ at which an accepted step's size may declare convergence.
 LAM_CONVERGED = 1e-2
@@ -529,7 +537,9 @@ def lm_comp(c: int, U: np.ndarray, anchors: np.ndarray, lengths: np.ndarray, bas
     rotates no limb by more than ``tol[0]`` rad (no step that small lowers the cost), or
     when an accepted, nearly undamped (λ ≤ LAM_CONVERGED) step does, or its predicted
     cost decrease (the Gauss-Newton decrement δᵀHδ, in χ² units: the step
-    measured in standard deviations, squared) is below ``tol[1]``. ``lam_state[c, :]``
+    measured in standard deviations, squared) is below ``tol[1]``. A rejected step is
+    retried once, in the same iteration, at the minimiser of the 1-D quadratic along it
+    (``LINE_SEARCH``); λ grows either way. ``lam_state[c, :]``
     holds (λ, ν) between chunked calls (λ ≤ 0: start afresh). ``trace`` (if longer than
     the budget) receives the cost after each iteration, for tests.
     Returns (iterations used, converged).
@@ -567,8 +577,9 @@ def lm_comp(c: int, U: np.ndarray, anchors: np.ndarray, lengths: np.ndarray, bas
     m = build_comp(c, U, A, anchors, lengths, group, comp_ptr, comp_agents, comp_gptr,
                    comp_groups, loc, anc_ptr, anc_idx, r, w, Sw, Swr, E, H, g, S, jr, jc)
     Sn = ws[20]
-    # Newton only once GN has had NEWTON_AFTER iterations: small-residual frames converge
-    # quadratically under GN anyway, and the curvature term costs as much as the build.
+    # Newton only once GN has had NEWTON_AFTER iterations: far from the minimum the GN
+    # model is the safer one; near it GN is only linear here (residual curvature against a
+    # weakly determined direction), the exact Hessian quadratic.
     newton = tol[2] > 0.0
     sn_valid = False
     lam = lam_state[c, 0]
@@ -671,13 +682,62 @@ def lm_comp(c: int, U: np.ndarray, anchors: np.ndarray, lengths: np.ndarray, bas
                        comp_groups, loc, anc_ptr, anc_idx, r, w, Sw, Swr, E, H, g, S, jr, jc)
             sn_valid = False
         else:
+            if step < tol[0]:
+                lam *= nu
+                nu *= 2.0
+                if it - 1 < trace.shape[0]:
+                    trace[it - 1] = cost
+                conv = True  # no step of this size lowers the cost: at the minimum
+                break
+            # The model overshot (curved valley, weakly observable frame). Before raising λ,
+            # try the minimiser of the 1-D quadratic through F(0), F'(0) = −2gᵀδ and F(δ)
+            # along the same step: one more evaluation, no new linearisation, and it saves
+            # the run of rejected iterations that doubling λ needs to reach that scale.
+            gd = 0.0
+            for p in range(m):
+                gd += g[p] * dlt[p]
+            accepted = False
+            if LINE_SEARCH and gd > 0.0 and math.isfinite(cost_t):
+                alpha = gd / (cost_t - cost + 2.0 * gd)  # ≤ 1/2 since cost_t ≥ cost
+                if alpha < 0.1:
+                    alpha = 0.1
+                for q in range(p0, p1):
+                    a = comp_agents[q]
+                    la = 2 * loc[a]
+                    exp_step(U, a, E, alpha * dlt[la], alpha * dlt[la + 1], Ut)
+                forward_comp(c, Ut, lengths, base, parent, comp_ptr, comp_agents, At)
+                resid_comp(c, At, anchors, ranges, w, group, comp_ptr, comp_agents, rt, Swt,
+                           Swrt)
+                cost_a = cost_comp(c, rt, w, group, comp_ptr, comp_agents, Swt, Swrt)
+                if math.isfinite(cost_a) and cost_a < cost:
+                    accepted = True
+                    for q in range(p0, p1):
+                        a = comp_agents[q]
+                        for x in range(3):
+                            U[a, x] = Ut[a, x]
+                            A[a, x] = At[a, x]
+                        for i in range(nr):
+                            r[a, i] = rt[a, i]
+                    for t in range(comp_gptr[c], comp_gptr[c + 1]):
+                        k = comp_groups[t]
+                        Sw[k] = Swt[k]
+                        Swr[k] = Swrt[k]
+                    if robust == ROBUST_HUBER:
+                        huber_reweight(c, r, w_base, w, group, comp_ptr, comp_agents, Sw, Swr,
+                                       huber_k)
+                        cost = cost_comp(c, r, w, group, comp_ptr, comp_agents, Sw, Swr)
+                    else:
+                        cost = cost_a
+            # λ grows either way: the undamped model was not trusted over the full step.
             lam *= nu
             nu *= 2.0
             if it - 1 < trace.shape[0]:
                 trace[it - 1] = cost
-            if step < tol[0]:
-                conv = True  # no step of this size lowers the cost: at the minimum
-                break
+            if accepted:
+                build_comp(c, U, A, anchors, lengths, group, comp_ptr, comp_agents, comp_gptr,
+                           comp_groups, loc, anc_ptr, anc_idx, r, w, Sw, Swr, E, H, g, S, jr,
+                           jc)
+                sn_valid = False
     lam_state[c, 0] = lam
     lam_state[c, 1] = nu
     return it, conv

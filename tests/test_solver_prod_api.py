@@ -161,12 +161,14 @@ def test_batch_tracking_follows_a_trajectory() -> None:
     assert np.median(err[:, 0]) < 0.02 and np.median(err[:, 1]) < 0.05
     assert np.median(b.iterations[1:]) <= 4  # warm from the previous frame
     # tracking equals solving each frame from the previous frame's solution (up to the
-    # round trip of the start through azimuth/polar, which tracking skips)
+    # round trip of the start through azimuth/polar, which tracking skips: starts 1e-16
+    # apart may stop at different last steps below the 1e-6 rad tolerance, i.e. within
+    # ~1e-8 rad of the same minimum)
     s = ProductionSolver(body)
     prev = Angles(b.azimuth[0], b.polar[0])
     for f in range(1, 20):
         res = s.solve(Measurements(ranges[f]), prev)
-        np.testing.assert_allclose(res.angles.azimuth, b.azimuth[f], rtol=0, atol=1e-9)
+        np.testing.assert_allclose(res.angles.azimuth, b.azimuth[f], rtol=0, atol=1e-7)
         prev = res.angles
     with pytest.raises(ValueError, match="tracking"):
         solve_batch(body, ranges, None, tracking=True, threads=2)
@@ -178,3 +180,44 @@ def test_warmup_runs_every_entry_point() -> None:
     from solver.production import warmup
 
     assert warmup(builtin_body("paper_arm")) >= 0.0
+
+
+def _same_result(a: object, b: object) -> None:
+    import dataclasses
+
+    for f in dataclasses.fields(a):  # type: ignore[arg-type]
+        va, vb = getattr(a, f.name), getattr(b, f.name)
+        if f.name == "angles":
+            np.testing.assert_array_equal(va.azimuth, vb.azimuth)
+            np.testing.assert_array_equal(va.polar, vb.polar)
+        elif isinstance(va, np.ndarray):
+            np.testing.assert_array_equal(va, vb)
+        else:
+            assert va == vb or (va != va and vb != vb), f.name  # NaN equals NaN here
+
+
+def test_direct_compiled_call_equals_the_dispatcher_and_results_are_complete() -> None:
+    import dataclasses
+
+    from solver.api import SolveResult
+
+    body = builtin_body("paper_arm").with_clock_case("group")
+    rng = np.random.default_rng(11)
+    s = ProductionSolver(body)
+    for _ in range(3):
+        az, po = random_pose(body, rng)
+        ranges, _ = frame(body, az, po, rng)
+        start = perturb(az, po, rng, 0.05)
+        first = s.solve(Measurements(ranges), start)  # fast path after the first call
+        assert s._entry is not None
+        ro = ranges.copy()
+        ro.flags.writeable = False  # another numba type: always the dispatcher
+        other = s.solve(Measurements(ro), start)
+        _same_result(first, other)
+        # the result is the complete frozen dataclass __init__ would build
+        assert set(vars(first)) == {f.name for f in dataclasses.fields(SolveResult)}
+        rebuilt = dataclasses.replace(first)
+        _same_result(first, rebuilt)
+        assert set(vars(first.angles)) == {"azimuth", "polar"}
+        with pytest.raises(dataclasses.FrozenInstanceError):
+            first.status = "x"  # type: ignore[misc]

@@ -249,7 +249,10 @@ def test_missing_measurements(arm: Body) -> None:
     az, po = random_pose(body, rng)
     ranges, _ = frame(body, az, po, rng, noise=False)
     truth = positions(body, az, po)
-    s = ProductionSolver(body)
+    # zero degrees of freedom for the wrist below: its weakest direction is so flat that the
+    # default decrement test (0.001 σ) may stop µm from the noise-free truth; a tighter
+    # decrement makes "exact" checkable at 1 µm
+    s = ProductionSolver(body, decrement_tol=1e-12)
     start = perturb(az, po, rng, 0.05)
     # one anchor missing for the wrist: 3 ranges for 2 angles + 1 offset — still determined
     r = ranges.copy()
