@@ -2,17 +2,25 @@
 """Accuracy and convergence of the warm-started production solver vs the CRLB, ML and the paper.
 
 Scenario: the paper's arm (Section V) following a smooth random motion sampled at
-100 Hz (each angle a sum of three sinusoids, 0.15-0.9 Hz, polar kept in 0.35..π−0.35),
+100 Hz (each angle a sum of three sinusoids, 0.15-0.9 Hz, polar kept in 0.35..π−0.35;
+azimuth swings up to ±0.9 rad, polar ±0.45 rad around a random centre: peak angular
+speeds of 1-4 rad/s, i.e. ordinary reaching/gesturing speeds of a human arm, with
+no pose held still for long),
 ranges with N(0, σ²) noise (σ = 0.3162 cm) and one constant random clock offset per
 group (N(0, 0.3 m)). For each clock case:
 
 * ``production`` (solver.registry.make_solver("production")), warm-started from the
-  predictor (default ``previous``: last estimate, the paper's Fig. 4c), first frame cold;
+  predictor — by default the gateway's default (``gateway.config.PredictorConfig``,
+  ``previous``: the last estimate, the paper's Fig. 4c) — first frame cold;
 * ``paper`` (solver.paper.PaperSolver, max 100 iterations, step 1e-6 rad), warm-started
   the same way from its own estimates;
-* ``ml``: solver.ml.MlSolver refined from the true pose (``global_search=False``), i.e.
-  the ML estimate in the true basin — the efficiency baseline the production solver
-  is compared with (target ≤ 2 % above);
+* ``ml``: the ML estimate, i.e. the global minimiser of the cost (eq. 5 with the
+  offsets eliminated) found as well as we can: per frame, the lowest-cost of three
+  candidates, each a solver.ml.MlSolver estimate — refined from the true pose
+  (``global_search=False``), its global search (cold), and refined from the production
+  solver's estimate (``global_search=False``). The efficiency baseline the production
+  solver is compared with (target ≤ 2 % above). The table also lists the candidates'
+  own MSEs ("ml@truth", "ml glob") and how often each candidate was the lowest;
 * ``ml glob``: MlSolver with its global search every frame (cold). In the
   asynchronous case the wrist is ambiguous at some poses (a mirror solution fits the
   noisy ranges better than the truth), so the single-frame global ML is sometimes in
@@ -46,11 +54,12 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from gateway.config import PredictorConfig
 from solver import kinematics
 from solver.api import Angles, Measurements, Solver, SolveResult
 from solver.body import Body, builtin_body
 from solver.crlb import crlb
-from solver.ml import MlSolver
+from solver.ml import MlSolver, ml_cost
 from solver.paper import PaperSolver
 from solver.predict import make_predictor
 from solver.registry import make_solver
@@ -94,6 +103,7 @@ class Run:
     iterations: np.ndarray  # (n_frames,)
     converged: np.ndarray  # (n_frames,)
     statuses: dict[str, int]
+    estimates: list[Angles]
 
 
 def run_tracked(solver: Solver, body: Body, poses: list[Angles], frames: list[Measurements],
@@ -101,6 +111,7 @@ def run_tracked(solver: Solver, body: Body, poses: list[Angles], frames: list[Me
     """Solve every frame, warm-started from the predictor (cold on the first frame)."""
     pred = make_predictor(predictor, body)
     sq, its, conv = [], [], []
+    est: list[Angles] = []
     statuses: dict[str, int] = {}
     for k, (p, m) in enumerate(zip(poses, frames, strict=True)):
         t = k / RATE_HZ
@@ -110,20 +121,47 @@ def run_tracked(solver: Solver, body: Body, poses: list[Angles], frames: list[Me
         sq.append(np.sum((res.positions_m - truth) ** 2, axis=1))
         its.append(res.iterations)
         conv.append(res.converged)
+        est.append(res.angles)
         statuses[res.status] = statuses.get(res.status, 0) + 1
         progress(label, k + 1, len(frames))
-    return Run(np.array(sq), np.array(its), np.array(conv), statuses)
+    return Run(np.array(sq), np.array(its), np.array(conv), statuses, est)
+
+
+@dataclass
+class MlRun:
+    sq_err: np.ndarray  # (n_frames, n_agents) m²
+    cost: np.ndarray  # (n_frames,) χ² (ml_cost)
 
 
 def run_ml(solver: MlSolver, body: Body, poses: list[Angles], frames: list[Measurements],
-           label: str, from_truth: bool) -> np.ndarray:
-    sq = []
+           starts: list[Angles] | None, label: str) -> MlRun:
+    """MlSolver on every frame, refined from ``starts`` (None: cold, global search)."""
+    w = 1.0 / body.sigma_matrix**2  # every range present in this scenario
+    sq, cost = [], []
     for k, (p, m) in enumerate(zip(poses, frames, strict=True)):
-        res = solver.solve(m, p if from_truth else None)
+        res = solver.solve(m, None if starts is None else starts[k])
         truth = kinematics.positions(body, p.azimuth, p.polar)
         sq.append(np.sum((res.positions_m - truth) ** 2, axis=1))
+        cost.append(ml_cost(body, m.ranges_m, w, res.angles.azimuth, res.angles.polar))
         progress(label, k + 1, len(frames))
-    return np.array(sq)
+    return MlRun(np.array(sq), np.array(cost))
+
+
+def lowest_cost(runs: list[MlRun]) -> tuple[np.ndarray, np.ndarray]:
+    """Per frame, the candidate of lowest cost: (squared errors, index of the winner)."""
+    costs = np.stack([r.cost for r in runs])
+    best = np.argmin(costs, axis=0)
+    sq = np.stack([r.sq_err for r in runs])[best, np.arange(best.size)]
+    return sq, best
+
+
+def angular_speed(poses: list[Angles]) -> np.ndarray:
+    """Per frame and agent, the limb direction's angular speed (rad/s)."""
+    az = np.array([p.azimuth for p in poses])
+    po = np.array([p.polar for p in poses])
+    u = np.stack([np.sin(po) * np.cos(az), np.sin(po) * np.sin(az), np.cos(po)], axis=-1)
+    cosang = np.clip(np.sum(u[1:] * u[:-1], axis=-1), -1.0, 1.0)
+    return np.arccos(cosang) * RATE_HZ
 
 
 _last_progress = [0.0]
@@ -143,7 +181,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--full-body-frames", type=int, default=100,
                     help="frames of the full-body partial case (0 to skip)")
     ap.add_argument("--seed", type=int, default=1)
-    ap.add_argument("--predictor", default="previous",
+    ap.add_argument("--predictor", default=PredictorConfig.name,
                     choices=("previous", "constant_velocity", "alpha_beta", "kalman"))
     args = ap.parse_args(argv)
 
@@ -156,6 +194,7 @@ def main(argv: list[str] | None = None) -> int:
 
     acc_rows, conv_rows = [], []
     ambiguous: list[tuple[str, int, int]] = []
+    winners: list[tuple[str, np.ndarray, int, int, int, float, float]] = []
     t_start = time.perf_counter()
     for ci, (case, body, n) in enumerate(cases):
         rng = np.random.default_rng([args.seed, ci])
@@ -167,10 +206,24 @@ def main(argv: list[str] | None = None) -> int:
         r_prod = run_tracked(prod, body, poses, frames, args.predictor, "production (warm)")
         r_paper = run_tracked(PaperSolver(body, max_iterations=100, step_tol_rad=1e-6), body,
                               poses, frames, args.predictor, "paper (warm, cap 100)")
-        sq_ml = run_ml(MlSolver(body, global_search=False), body, poses, frames,
-                       "ml (refined from truth)", True)
-        sq_mlg = run_ml(MlSolver(body, seed=args.seed), body, poses, frames,
-                        "ml (global search)", False)
+        ml_truth = run_ml(MlSolver(body, global_search=False), body, poses, frames, poses,
+                          "ml (refined from truth)")
+        ml_glob = run_ml(MlSolver(body, seed=args.seed), body, poses, frames, None,
+                         "ml (global search)")
+        ml_prod = run_ml(MlSolver(body, global_search=False), body, poses, frames,
+                         r_prod.estimates, "ml (refined from production)")
+        sq_ml, best = lowest_cost([ml_truth, ml_glob, ml_prod])
+        sq_mlt, sq_mlg = ml_truth.sq_err, ml_glob.sq_err
+        # production's own cost against the ML minimum: > 0 means it is not at the minimum
+        w = 1.0 / body.sigma_matrix**2
+        c_prod = np.array([ml_cost(body, m.ranges_m, w, e.azimuth, e.polar)
+                           for m, e in zip(frames, r_prod.estimates, strict=True)])
+        c_ml = np.stack([ml_truth.cost, ml_glob.cost, ml_prod.cost]).min(axis=0)
+        # > 0: production stopped short of the minimum of its own basin
+        short = int(np.sum(c_prod > ml_prod.cost + 1e-6))
+        winners.append((case, np.bincount(best, minlength=3), int(np.sum(c_prod > c_ml + 1e-6)),
+                        short, n, float(np.median(angular_speed(poses))),
+                        float(np.percentile(angular_speed(poses), 99))))
         far = int(np.sum(np.any(sq_mlg > 0.1**2, axis=1)))
         ambiguous.append((case, far, n))
         bound = np.array([crlb(body, p).rmse_bound_m ** 2 for p in poses])
@@ -186,13 +239,15 @@ def main(argv: list[str] | None = None) -> int:
             p, m = r_prod.sq_err[:, idx].mean(), sq_ml[:, idx].mean()
             q = r_paper.sq_err[:, idx].mean()
             g = sq_mlg[:, idx].mean()
-            acc_rows.append((case, label, b, p, m, g, q, p / b, p / m))
+            t = sq_mlt[:, idx].mean()
+            acc_rows.append((case, label, b, p, m, t, g, q, p / b, p / m))
         if body.n_agents > 2:
             ratio = r_prod.sq_err.mean(axis=0) / bound.mean(axis=0)
             j = int(np.argmax(ratio))
             acc_rows.append((case, f"worst: {names[j]}", bound[:, j].mean(),
                              r_prod.sq_err[:, j].mean(), sq_ml[:, j].mean(),
-                             sq_mlg[:, j].mean(), r_paper.sq_err[:, j].mean(), ratio[j],
+                             sq_mlt[:, j].mean(), sq_mlg[:, j].mean(),
+                             r_paper.sq_err[:, j].mean(), ratio[j],
                              r_prod.sq_err[:, j].mean() / sq_ml[:, j].mean()))
         warm = slice(1, None)  # the first frame is a cold start
         conv_rows.append((case, r_prod.iterations[warm], r_prod.converged[warm],
@@ -202,14 +257,22 @@ def main(argv: list[str] | None = None) -> int:
     print()
     print(f"Accuracy: mean squared position error, cm² (predictor {args.predictor!r}, "
           f"seed {args.seed}); baselines CRLB and ML measured in this run")
-    hdr = (f"{'case':<22s} {'agent':<20s} {'CRLB':>8s} {'prod':>8s} {'ml':>8s} {'ml glob':>9s}"
+    hdr = (f"{'case':<22s} {'agent':<20s} {'CRLB':>8s} {'prod':>8s} {'ml':>8s} {'ml@truth':>9s}"
+           f" {'ml glob':>9s}"
            f" {'paper':>9s} {'prod/CRLB':>10s} {'prod/ml':>8s}")
     print(hdr)
     print("-" * len(hdr))
-    for case, label, b, p, m, g, q, rb, rm in acc_rows:
+    for case, label, b, p, m, t, g, q, rb, rm in acc_rows:
         print(f"{case:<22s} {label:<20s} {b * 1e4:8.3f} {p * 1e4:8.3f} {m * 1e4:8.3f} "
-              f"{g * 1e4:9.3f} {q * 1e4:9.3f} {rb:10.3f} {rm:8.3f}")
+              f"{t * 1e4:9.3f} {g * 1e4:9.3f} {q * 1e4:9.3f} {rb:10.3f} {rm:8.3f}")
     print("targets: prod/CRLB <= 1.10, prod/ml <= 1.02")
+    print("ml = per frame the lowest-cost of: ML refined from truth / ML global search / "
+          "ML refined from production")
+    for case, cnt, worse, short, n, vmed, v99 in winners:
+        print(f"  {case}: lowest from truth/global/production {cnt[0]}/{cnt[1]}/{cnt[2]}; "
+              f"production cost above the ML minimum (> 1e-6) in {worse}/{n} frames, above "
+              f"the minimum of its own basin in {short}/{n}; "
+              f"limb angular speed median {vmed:.2f} rad/s, p99 {v99:.2f} rad/s")
     for case, far, n in ambiguous:
         print(f"  global ML > 10 cm from the truth (another basin) in {far}/{n} frames: {case}")
     print()
