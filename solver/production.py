@@ -21,6 +21,7 @@ every kernel. The method is described in ``docs/solver.md``.
 
 from __future__ import annotations
 
+import functools
 import math
 import time
 from dataclasses import dataclass
@@ -264,6 +265,7 @@ class ProductionSolver:
         self._nc = len(pb.comp_ptr) - 1
         self._mmax = 2 * pb.max_comp_agents
         self._kern: Any = None
+        self._entry: Any = None  # solve_frame's compiled overload for the common frame
 
     # ------------------------------------------------------------------------------
     def _kernels(self) -> Any:
@@ -340,12 +342,24 @@ class ProductionSolver:
         cstats = np.zeros((self._nc, k.N_CS))
         summary = np.empty(7)
         if deadline is None:
-            k.solve_frame(*self._args, self._dirs, self._chi2, ranges, sigma, quality,
-                          use_quality, qpow, U, cold, mi, self._tol, self._robust_code,
-                          self.huber_k, self.rank_rtol, self.init_beam, self.init_seeds,
-                          self._nms_cos, self.init_iterations, self.reinitialise,
-                          self.covariance, out_az, out_po, out_pos, out_cov, out_valid,
-                          out_off, cstats, summary)
+            args = (*self._args, self._dirs, self._chi2, ranges, sigma, quality, use_quality,
+                    qpow, U, cold, mi, self._tol, self._robust_code, self.huber_k,
+                    self.rank_rtol, self.init_beam, self.init_seeds, self._nms_cos,
+                    self.init_iterations, self.reinitialise, self.covariance, out_az, out_po,
+                    out_pos, out_cov, out_valid, out_off, cstats, summary)
+            # The common frame (body σ, no quality bytes, a plain float64 array, as the
+            # gateway sends) always has the same argument types, so after the first call
+            # the compiled overload is called directly: numba's dispatcher would otherwise
+            # type all 40 arguments every call (≈ 1.5 µs). Anything else (σ or quality
+            # given, a read-only or unaligned ranges array) goes through the dispatcher.
+            common = (sigma is self._sigma and not use_quality and type(ranges) is np.ndarray
+                      and ranges.flags.writeable and ranges.flags.aligned)
+            if common and self._entry is not None:
+                self._entry(*args)
+            else:
+                k.solve_frame(*args)
+                if common:
+                    self._entry = _compiled_entry(k.solve_frame, args)
         else:
             self._solve_deadline(k, self._workspace(), ranges, sigma, quality, use_quality,
                                  qpow, U, cold, mi, deadline, out_az, out_po, out_pos,
@@ -395,11 +409,18 @@ class ProductionSolver:
                 out_cov: FloatArray, out_valid: NDArray[np.bool_], out_off: FloatArray,
                 summary: FloatArray) -> SolveResult:
         iters, conv, cost, dof, sumw, st, _nvalid = summary.tolist()
-        offs = out_off.tolist()
-        return SolveResult(
-            angles=Angles(azimuth=out_az, polar=out_po),
+        # Frozen dataclasses set every field through object.__setattr__ (≈ 3 µs for the
+        # ten fields here, 15 % of a warm solve); filling __dict__ directly builds the same
+        # complete object. Valid because neither class has __post_init__ or __slots__
+        # (checked at import below, and by a test).
+        angles = _new_angles()
+        angles.__dict__.update(azimuth=out_az, polar=out_po)
+        res = _new_result()
+        res.__dict__.update(
+            angles=angles,
             positions_m=out_pos,
-            offsets_m={g: offs[i] for i, g in enumerate(self._groups)},
+            # out_off has one slot even without groups: zip stops at the names
+            offsets_m=dict(zip(self._groups, out_off.tolist(), strict=False)),
             iterations=int(iters),
             converged=conv > 0.0,
             residual_rms_m=math.sqrt(cost / sumw) if sumw > 0.0 else math.nan,
@@ -408,6 +429,30 @@ class ProductionSolver:
             chi2_per_dof=cost / dof if dof > 0.0 else math.nan,
             status=STATUS_NAMES[int(st)],
         )
+        return res
+
+
+def _compiled_entry(dispatcher: Any, args: tuple[Any, ...]) -> Any:
+    """The compiled entry point of ``dispatcher`` for exactly these argument types.
+
+    Only for arguments whose numba types never change between calls (the caller checks
+    dtype, layout, writeability and alignment of the arrays; Python scalars keep their
+    type): calling it bypasses the dispatcher's per-call typing of every argument.
+    """
+    sig = tuple(dispatcher.typeof_pyval(a) for a in args)
+    cres = dispatcher.overloads.get(sig)
+    return None if cres is None else cres.entry_point
+
+
+def _fast_constructor(cls: type[Any]) -> Any:
+    """``cls.__new__`` bound to cls, for filling ``__dict__`` of a plain frozen dataclass."""
+    if hasattr(cls, "__post_init__") or hasattr(cls, "__slots__"):
+        raise TypeError(f"{cls.__name__} validates or uses slots: build it with __init__")
+    return functools.partial(object.__new__, cls)
+
+
+_new_angles = _fast_constructor(Angles)
+_new_result = _fast_constructor(SolveResult)
 
 
 def _check_int(name: str, v: object, lo: int) -> None:
