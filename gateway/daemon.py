@@ -151,8 +151,10 @@ class Reader:
                     _log.warning("closing the serial port: %s", exc)
             self.state = "closed"
 
-    def feed(self, chunk: bytes, received_ns: int, received_unix_s: float) -> None:
-        """Record, decode and convert one chunk; rounds go to the hand-off."""
+    def feed(self, chunk: bytes, received_ns: int, received_unix_s: float) -> int:
+        """Record, decode and convert one chunk; rounds go to the hand-off. Returns the
+        number of rounds handed off."""
+        handed = 0
         if self.recorder is not None:
             self.recorder.write(chunk)
         for d in self.decoder.feed(chunk):
@@ -173,6 +175,7 @@ class Reader:
                     self.handoff.max_wait_ns = int(period * self.cfg.handoff_max_wait * 1e9)
                 self.handoff.put(RoundItem(rr, received_ns, received_unix_s, self.epoch, period),
                                  received_ns)
+                handed += 1
             else:
                 if d.reboot:
                     self.epoch += 1
@@ -182,6 +185,7 @@ class Reader:
                     self.hub_status_unix_s = received_unix_s
                 elif isinstance(frame, Hello):
                     self.hello = frame
+        return handed
 
 
 class Daemon:
@@ -326,6 +330,7 @@ class Daemon:
         budget = self.pipeline.deadline_budget_s(item.period_s)
         received = item.received_ns / 1e9
         now = time.perf_counter()
+        wait_us = (now - received) * 1e6
         # The deadline counts from receipt, so time spent waiting is part of the budget;
         # but a solve always gets at least the minimum budget.
         deadline = max(received + budget, now + self.cfg.solver.deadline_min_s)
@@ -339,6 +344,7 @@ class Daemon:
             self.not_converged += 1
         self.invalid_agents += sum(1 for a in pose["agents"] if not a["valid"])
         pose["skipped"] = self.handoff.skipped
+        pose["wait_us"] = round(wait_us, 1)
         latency_us = (time.perf_counter_ns() - item.received_ns) / 1e3
         pose["latency_us"] = round(latency_us, 1)
         text = dumps(pose)
