@@ -104,6 +104,7 @@ class Run:
     converged: np.ndarray  # (n_frames,)
     statuses: dict[str, int]
     estimates: list[Angles]
+    start_rad: np.ndarray  # (warm frames,) start-to-estimate rotation, largest limb
 
 
 def run_tracked(solver: Solver, body: Body, poses: list[Angles], frames: list[Measurements],
@@ -111,12 +112,17 @@ def run_tracked(solver: Solver, body: Body, poses: list[Angles], frames: list[Me
     """Solve every frame, warm-started from the predictor (cold on the first frame)."""
     pred = make_predictor(predictor, body)
     sq, its, conv = [], [], []
+    dist: list[float] = []
     est: list[Angles] = []
     statuses: dict[str, int] = {}
     for k, (p, m) in enumerate(zip(poses, frames, strict=True)):
         t = k / RATE_HZ
-        res: SolveResult = solver.solve(m, pred.predict(t))
+        start = pred.predict(t)
+        res: SolveResult = solver.solve(m, start)
         pred.update(t, res)
+        if start is not None:  # largest limb rotation from the warm start to the estimate
+            u0, u1 = unit(start), unit(res.angles)
+            dist.append(float(np.max(np.arccos(np.clip(np.sum(u0 * u1, axis=-1), -1, 1)))))
         truth = kinematics.positions(body, p.azimuth, p.polar)
         sq.append(np.sum((res.positions_m - truth) ** 2, axis=1))
         its.append(res.iterations)
@@ -124,7 +130,7 @@ def run_tracked(solver: Solver, body: Body, poses: list[Angles], frames: list[Me
         est.append(res.angles)
         statuses[res.status] = statuses.get(res.status, 0) + 1
         progress(label, k + 1, len(frames))
-    return Run(np.array(sq), np.array(its), np.array(conv), statuses, est)
+    return Run(np.array(sq), np.array(its), np.array(conv), statuses, est, np.array(dist))
 
 
 @dataclass
@@ -155,11 +161,15 @@ def lowest_cost(runs: list[MlRun]) -> tuple[np.ndarray, np.ndarray]:
     return sq, best
 
 
+def unit(a: Angles) -> np.ndarray:
+    """Limb unit vectors (..., n_agents, 3) of ``a``."""
+    az, po = np.asarray(a.azimuth), np.asarray(a.polar)
+    return np.stack([np.sin(po) * np.cos(az), np.sin(po) * np.sin(az), np.cos(po)], axis=-1)
+
+
 def angular_speed(poses: list[Angles]) -> np.ndarray:
     """Per frame and agent, the limb direction's angular speed (rad/s)."""
-    az = np.array([p.azimuth for p in poses])
-    po = np.array([p.polar for p in poses])
-    u = np.stack([np.sin(po) * np.cos(az), np.sin(po) * np.sin(az), np.cos(po)], axis=-1)
+    u = unit(Angles(np.array([p.azimuth for p in poses]), np.array([p.polar for p in poses])))
     cosang = np.clip(np.sum(u[1:] * u[:-1], axis=-1), -1.0, 1.0)
     return np.arccos(cosang) * RATE_HZ
 
@@ -195,6 +205,8 @@ def main(argv: list[str] | None = None) -> int:
     acc_rows, conv_rows = [], []
     ambiguous: list[tuple[str, int, int]] = []
     winners: list[tuple[str, np.ndarray, int, int, int, float, float]] = []
+    tails: list[tuple[str, list[tuple[str, int, float, float]]]] = []
+    starts: list[tuple[str, np.ndarray, np.ndarray]] = []
     t_start = time.perf_counter()
     for ci, (case, body, n) in enumerate(cases):
         rng = np.random.default_rng([args.seed, ci])
@@ -224,6 +236,13 @@ def main(argv: list[str] | None = None) -> int:
         winners.append((case, np.bincount(best, minlength=3), int(np.sum(c_prod > c_ml + 1e-6)),
                         short, n, float(np.median(angular_speed(poses))),
                         float(np.percentile(angular_speed(poses), 99))))
+        # where the excess over the bound comes from: frames with a production error > 5 cm
+        big = r_prod.sq_err > 0.05**2
+        tails.append((case, [(names_j, int(big[:, j].sum()),
+                              float(r_prod.sq_err[big[:, j], j].sum() / r_prod.sq_err[:, j].sum()),
+                              float(sq_ml[big[:, j], j].sum() / sq_ml[:, j].sum()))
+                             for j, names_j in enumerate(body.agent_names)
+                             if body.n_agents <= 2]))
         far = int(np.sum(np.any(sq_mlg > 0.1**2, axis=1)))
         ambiguous.append((case, far, n))
         bound = np.array([crlb(body, p).rmse_bound_m ** 2 for p in poses])
@@ -250,6 +269,7 @@ def main(argv: list[str] | None = None) -> int:
                              r_paper.sq_err[:, j].mean(), ratio[j],
                              r_prod.sq_err[:, j].mean() / sq_ml[:, j].mean()))
         warm = slice(1, None)  # the first frame is a cold start
+        starts.append((case, r_prod.start_rad, r_prod.iterations[warm]))
         conv_rows.append((case, r_prod.iterations[warm], r_prod.converged[warm],
                           r_paper.iterations[warm], r_paper.converged[warm],
                           r_prod.statuses, r_paper.statuses))
@@ -273,6 +293,11 @@ def main(argv: list[str] | None = None) -> int:
               f"production cost above the ML minimum (> 1e-6) in {worse}/{n} frames, above "
               f"the minimum of its own basin in {short}/{n}; "
               f"limb angular speed median {vmed:.2f} rad/s, p99 {v99:.2f} rad/s")
+    for case, rows in tails:
+        for nm, nbig, share, share_ml in rows:
+            print(f"  {case} {nm}: production error > 5 cm in {nbig} frames, holding "
+                  f"{100 * share:.0f} % of its squared error (the same frames: {100 * share_ml:.0f}"
+                  " % of ml's)")
     for case, far, n in ambiguous:
         print(f"  global ML > 10 cm from the truth (another basin) in {far}/{n} frames: {case}")
     print()
@@ -286,6 +311,11 @@ def main(argv: list[str] | None = None) -> int:
               f"{100 * pc.mean():6.1f}   {np.median(qi):9.1f} {np.percentile(qi, 99):5.1f} "
               f"{qi.max():5d} {100 * qc.mean():6.1f}")
     print("targets: production median <= 3, p99 <= 6")
+    for case, d, its in starts:
+        print(f"  {case}: warm start {np.median(d):.3f} rad (median; p90 "
+              f"{np.percentile(d, 90):.3f}) from the estimate (largest limb); frames within "
+              f"3 iterations {100 * np.mean(its <= 3):.0f} %, "
+              f"within 4 {100 * np.mean(its <= 4):.0f} %")
     for case, *_, ps, qs in conv_rows:
         print(f"  statuses {case}: production {ps}; paper {qs}")
     print(f"\ntotal {time.perf_counter() - t_start:.0f} s")
