@@ -240,8 +240,14 @@ def main() -> int:
         f"{np.median(d_np):.1e} m, p95 {np.percentile(d_np, 95):.1e} m")
 
     for analytic in (False, True):
-        t_sp, d_sp, nfev = [], [], []
+        t_sp, d_sp, nfev, t_pair = [], [], [], []
         for i in range(n_scipy):
+            # production re-timed on the same frame right before scipy: on a shared machine
+            # the load then hits both sides of this interleaved ratio alike
+            m_i = Measurements(frames[i])
+            t0 = time.perf_counter()
+            prod.solve(m_i, starts[i])
+            t_pair.append(time.perf_counter() - t0)
             t0 = time.perf_counter()
             p, nf = scipy_lm(arm, frames[i], starts[i], analytic=analytic)
             t_sp.append(time.perf_counter() - t0)
@@ -258,6 +264,10 @@ def main() -> int:
         ratio = np.median(t_sp_us[same]) / np.median(t_prod[:n_scipy][same])
         say(f"  ratio {name.strip()} / production (medians, frames with the same solution): "
             f"{ratio:.0f}×")
+        t_pair_us = np.array(t_pair) * 1e6
+        pair = np.median(t_sp_us[same]) / np.median(t_pair_us[same])
+        say(f"  the same, production timed interleaved with scipy (median "
+            f"{np.median(t_pair_us):.1f} µs): {pair:.0f}×")
     say(f"  ratio numpy GN / production: {np.median(t_np_us) / np.median(t_prod[:n_scipy]):.0f}×")
     err = np.array([np.linalg.norm(r.positions_m - t, axis=1)
                     for r, t in zip(res_prod, truths, strict=True)])
