@@ -11,7 +11,7 @@ reconnect loop with bounded exponential backoff. Backends only open, read and cl
 * :class:`SerialUrlTransport`: any pyserial URL (``socket://``, ``rfc2217://``,
   ``loop://``, ``spy://``...).
 
-Reading never busy-waits: a connected read blocks in ``select`` (inside pyserial) up to
+Reading never busy-waits: a connected read blocks in ``poll`` on the descriptor up to
 the timeout, and an absent device is retried from an ``Event.wait`` sleep. When the
 device goes away (unplugged, pty closed, EIO, path removed, a read that keeps
 returning nothing) the transport closes it, reports ``absent`` and retries after
@@ -23,6 +23,7 @@ from __future__ import annotations
 import contextlib
 import logging
 import os
+import select
 import termios
 import threading
 import time
@@ -312,39 +313,58 @@ class SerialDeviceTransport(_PyserialTransport):
         backoff_max_s: float = 2.0,
     ) -> None:
         self._exclusive = exclusive
-        self._timeout: float | None = None
+        self._fd = -1
+        self._abort: int | None = None
+        self._poller = select.poll()
         super().__init__(port, baudrate, on_state=on_state,
                          backoff_min_s=backoff_min_s, backoff_max_s=backoff_max_s)
 
     def _open(self) -> None:
         try:
-            self._ser = serial.Serial(
+            self._ser = ser = serial.Serial(
                 self.port, self.baudrate, timeout=0.1, exclusive=self._exclusive
             )
-            self._timeout = 0.1
         except (ValueError, OverflowError) as exc:  # a baud rate the port cannot express
             raise _PermanentOpenError(f"bad serial settings for {self.port}: {exc}") from exc
         except _PORT_ERRORS as exc:
             raise TransportError(f"cannot open {self.port}: {exc}") from exc
+        # Reads wait on the descriptor ourselves instead of through ``Serial.read``: its
+        # timeout is a termios setting, so a timeout that changes per call (the remaining
+        # time) cost a tcsetattr on almost every read. pyserial's abort pipe stays the
+        # wake-up of ``cancel_read`` (close() from another thread).
+        fd = ser.fileno()
+        abort = getattr(ser, "pipe_abort_read_r", None)
+        poller = select.poll()
+        poller.register(fd, select.POLLIN)
+        if abort is not None:
+            poller.register(abort, select.POLLIN)
+        self._fd, self._abort, self._poller = fd, abort, poller
 
     def _recv(self, timeout_s: float) -> bytes:
-        ser = self._port()
+        self._port()
+        fd = self._fd
         try:
-            waiting = ser.in_waiting
-            if waiting:
-                # data is there: no timeout change (a tcsetattr per call) is needed
-                return bytes(ser.read(min(waiting, MAX_READ)))
-            if self._timeout != timeout_s:
-                ser.timeout = timeout_s
-                self._timeout = timeout_s
-            data = bytes(ser.read(1))
-            if data:
-                more = ser.in_waiting
-                if more:
-                    data += ser.read(min(more, MAX_READ - 1))
-            return data
+            # poll takes milliseconds and rounds up, so a short timeout still waits
+            ready = self._poller.poll(timeout_s * 1e3)
+            if not ready:
+                return b""
+            for rfd, _ in ready:
+                if rfd == self._abort:
+                    os.read(rfd, 1000)  # drain the wake-up: close() follows
+                    return b""
+            # everything available in one call (the descriptor is non-blocking)
+            data = os.read(fd, MAX_READ)
+        except BlockingIOError:
+            return b""
+        except InterruptedError:
+            return b""
         except _PORT_ERRORS as exc:
             raise TransportError(f"{self.port}: read failed: {exc}") from exc
+        if not data:
+            # Readable but empty: a disconnected device (as pyserial reports it).
+            raise TransportError(f"{self.port}: device reports readiness to read but "
+                                 "returned no data (disconnected?)")
+        return data
 
     def _gone(self) -> TransportError | None:
         # A removed USB adapter (or a removed by-id link) may not error on a quiet line.
