@@ -39,6 +39,7 @@ Common behaviour:
 
 from __future__ import annotations
 
+import math
 from typing import Protocol
 
 import numpy as np
@@ -177,27 +178,139 @@ class _Base:
         return self._to_angles(self._u, live) if np.any(live) else None
 
 
-class PreviousPredictor(_Base):
+Vec = tuple[float, float, float]
+_FIXED_AZ, _FIXED_PO = FIXED_GUESS_RAD
+_PI, _TWO_PI = math.pi, 2.0 * math.pi
+
+
+def _unit(az: float, po: float) -> Vec:
+    """u(θ, φ) of one agent (as :func:`solver.kinematics.unit_vectors`)."""
+    sp = math.sin(po)
+    return (math.cos(az) * sp, math.sin(az) * sp, math.cos(po))
+
+
+def _angles(v: Vec) -> tuple[float, float]:
+    """θ in (−π, π], φ in [0, π] of one direction (as ``kinematics.angles_from_vectors``)."""
+    x, y, z = v
+    r = math.sqrt(x * x + y * y + z * z)
+    c = z / r if r > 0 else z
+    return math.atan2(y, x), math.acos(-1.0 if c < -1.0 else 1.0 if c > 1.0 else c)
+
+
+def _cross(a: Vec, b: Vec) -> Vec:
+    return (a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0])
+
+
+def _circle_step(u0: Vec, u1: Vec, ratio: float) -> Vec:
+    """u1 rotated on the great circle from u0 through u1 by ``ratio`` × the angle u0→u1
+    (scalar :func:`_rotation_between` then :func:`_rotate`)."""
+    ax = _cross(u0, u1)
+    s = math.sqrt(ax[0] * ax[0] + ax[1] * ax[1] + ax[2] * ax[2])
+    if not s > 1e-15:
+        return u1
+    c = u0[0] * u1[0] + u0[1] * u1[1] + u0[2] * u1[2]
+    angle = math.atan2(s, c) * ratio
+    if angle == 0.0:
+        return u1
+    k = (ax[0] / s, ax[1] / s, ax[2] / s)
+    if angle < 0.0:  # rotation vector axis·angle with a negative angle: flip the axis
+        k, angle = (-k[0], -k[1], -k[2]), -angle
+    ca, sa = math.cos(angle), math.sin(angle)
+    kv = _cross(k, u1)
+    kd = (k[0] * u1[0] + k[1] * u1[1] + k[2] * u1[2]) * (1.0 - ca)
+    return (u1[0] * ca + kv[0] * sa + k[0] * kd, u1[1] * ca + kv[1] * sa + k[1] * kd,
+            u1[2] * ca + kv[2] * sa + k[2] * kd)
+
+
+class _ScalarBase(_Base):
+    """Per-agent state in plain Python lists: for 2–16 agents a loop over floats costs a
+    few µs where the equivalent numpy expressions cost ~100 µs of call overhead per round.
+    Same behaviour (gating, gaps, forgetting, fill) as :class:`_Base`."""
+
+    def reset(self) -> None:
+        """Forget everything."""
+        n = self.body.n_agents
+        self._n = n
+        self._t_update: float | None = None
+        self._tl: list[float | None] = [None] * n  # time of each agent's last estimate, s
+        self._az = [_FIXED_AZ] * n  # its canonical angles (from the unit vector)
+        self._po = [_FIXED_PO] * n
+        self._reset_model()
+
+    def _forget(self, k: int) -> None:
+        self._tl[k] = None
+
+    def _accept_list(self, t_s: float, result: SolveResult
+                     ) -> tuple[list[int], list[float], list[float]] | None:
+        """Gap handling and gating; (agents to use, azimuths, polars) or None."""
+        if not math.isfinite(t_s):
+            return None
+        tu = self._t_update
+        if tu is not None and (t_s < tu or t_s - tu > self.max_gap_s):
+            self.reset()
+        self._t_update = t_s
+        gap = self.max_gap_s
+        tl = self._tl
+        for k in range(self._n):
+            tk = tl[k]
+            if tk is not None and t_s - tk > gap:
+                self._forget(k)
+        status = result.status
+        if status not in ACCEPTED_STATUSES or (
+            status in _UNCONVERGED and not self.accept_unconverged
+        ):
+            return None
+        az_a = np.asarray(result.angles.azimuth, dtype=np.float64)
+        po_a = np.asarray(result.angles.polar, dtype=np.float64)
+        valid_a = np.asarray(result.valid)
+        n = self._n
+        if az_a.shape != (n,) or po_a.shape != (n,) or valid_a.shape != (n,):
+            raise SolverError(f"result: angles/valid must have shape ({n},) for {self.body.name!r}")
+        az, po, valid = az_a.tolist(), po_a.tolist(), valid_a.tolist()
+        isfinite = math.isfinite
+        use = [k for k in range(n) if valid[k] and isfinite(az[k]) and isfinite(po[k])]
+        return use, az, po
+
+    def _live_list(self, t_s: float) -> list[bool] | None:
+        tu = self._t_update
+        if tu is None or not math.isfinite(t_s) or t_s < tu or t_s - tu > self.max_gap_s:
+            return None
+        gap = self.max_gap_s
+        live = [tk is not None and t_s - tk <= gap for tk in self._tl]
+        return live if any(live) else None
+
+    def _out(self, az: list[float], po: list[float], live: list[bool]) -> Angles:
+        return Angles(np.array([a if ok else _FIXED_AZ for a, ok in zip(az, live, strict=True)]),
+                      np.array([p if ok else _FIXED_PO for p, ok in zip(po, live, strict=True)]))
+
+    def smoothed(self) -> Angles | None:
+        """The last accepted estimate per agent (rest direction for agents without one)."""
+        live = [tk is not None for tk in self._tl]
+        return self._out(self._az, self._po, live) if any(live) else None
+
+
+class PreviousPredictor(_ScalarBase):
     """Predicts the last accepted estimate (the paper's "previous time step" start)."""
 
     name = "previous"
 
     def update(self, t_s: float, result: SolveResult) -> None:
         """Store the valid agents of ``result`` (see module docstring for gating)."""
-        use = self._accept(t_s, result)
-        if use is None:
+        acc = self._accept_list(t_s, result)
+        if acc is None:
             return
-        u = kinematics.unit_vectors(result.angles.azimuth, result.angles.polar)
-        self._u[use] = u[use]
-        self._t[use] = t_s
+        use, az, po = acc
+        for k in use:
+            self._az[k], self._po[k] = _angles(_unit(az[k], po[k]))
+            self._tl[k] = t_s
 
     def predict(self, t_s: float) -> Angles | None:
         """The last accepted estimate, or None (no state / gap)."""
-        live = self._live(t_s)
-        return None if live is None else self._to_angles(self._u, live)
+        live = self._live_list(t_s)
+        return None if live is None else self._out(self._az, self._po, live)
 
 
-class ConstantVelocityPredictor(_Base):
+class ConstantVelocityPredictor(_ScalarBase):
     """Extrapolates the last two accepted estimates (angle space, great circle near poles)."""
 
     name = "constant_velocity"
@@ -207,60 +320,66 @@ class ConstantVelocityPredictor(_Base):
         if not (np.isfinite(pole_margin_rad) and 0 <= pole_margin_rad < np.pi / 2):
             raise SolverError(f"pole_margin_rad: {pole_margin_rad!r} must be in [0, π/2)")
         self.pole_margin_rad = float(pole_margin_rad)
+        self._margin = math.sin(self.pole_margin_rad)
         super().__init__(body, max_gap_s=max_gap_s, accept_unconverged=accept_unconverged)
 
     def _reset_model(self) -> None:
-        n = self.body.n_agents
-        self._t0 = np.full(n, np.nan)
-        self._u0 = np.zeros((n, 3))
-        self._ang0 = np.zeros((n, 2))
-        self._ang = np.zeros((n, 2))
+        n = self._n
+        zero: Vec = (0.0, 0.0, 0.0)
+        self._t0: list[float | None] = [None] * n  # time of the sample before the last
+        self._u0: list[Vec] = [zero] * n
+        self._u1: list[Vec] = [zero] * n
+        self._raw0 = [(0.0, 0.0)] * n  # raw (θ, φ) as the solver returned them
+        self._raw1 = [(0.0, 0.0)] * n
 
-    def _forget_stale(self, t_s: float) -> None:
-        super()._forget_stale(t_s)
-        self._t0[~np.isfinite(self._t)] = np.nan
+    def _forget(self, k: int) -> None:
+        self._tl[k] = None
+        self._t0[k] = None
 
     def update(self, t_s: float, result: SolveResult) -> None:
         """Shift the valid agents' last sample to "previous" and store the new one."""
-        use = self._accept(t_s, result)
-        if use is None:
+        acc = self._accept_list(t_s, result)
+        if acc is None:
             return
-        az = np.asarray(result.angles.azimuth, dtype=np.float64)
-        po = np.asarray(result.angles.polar, dtype=np.float64)
-        u = kinematics.unit_vectors(az, po)
-        newer = use & np.isfinite(self._t) & (self._t < t_s)
-        self._t0[newer] = self._t[newer]
-        self._u0[newer] = self._u[newer]
-        self._ang0[newer] = self._ang[newer]
-        self._u[use] = u[use]
-        self._ang[use, 0] = az[use]
-        self._ang[use, 1] = po[use]
-        self._t[use] = t_s
+        use, az, po = acc
+        for k in use:
+            tk = self._tl[k]
+            if tk is not None and tk < t_s:
+                self._t0[k] = tk
+                self._u0[k] = self._u1[k]
+                self._raw0[k] = self._raw1[k]
+            u = _unit(az[k], po[k])
+            self._u1[k] = u
+            self._raw1[k] = (az[k], po[k])
+            self._az[k], self._po[k] = _angles(u)
+            self._tl[k] = t_s
 
     def predict(self, t_s: float) -> Angles | None:
         """Extrapolated orientations at ``t_s``, or None (no state / gap)."""
-        live = self._live(t_s)
+        live = self._live_list(t_s)
         if live is None:
             return None
-        out = self._u.copy()
-        two = live & np.isfinite(self._t0)
-        if np.any(two):
-            dt = self._t[two] - self._t0[two]
-            h = np.minimum(t_s - self._t[two], self.max_gap_s)
-            ratio = (h / dt)[:, None]
-            po0, po1 = self._ang0[two, 1], self._ang[two, 1]
-            margin = np.sin(self.pole_margin_rad)
-            polar_ok = (np.abs(np.sin(po0)) > margin) & (np.abs(np.sin(po1)) > margin)
-            # Angle space (wrapped azimuth difference), valid away from the poles.
-            d_az = _wrap(self._ang[two, 0] - self._ang0[two, 0])
-            az_p = self._ang[two, 0] + d_az * ratio[:, 0]
-            po_p = po1 + (po1 - po0) * ratio[:, 0]
-            u_angle = kinematics.unit_vectors(az_p, po_p)
-            # Great circle at the same angular rate, used near the poles.
-            rot = _rotation_between(self._u0[two], self._u[two])
-            u_circle = _rotate(self._u[two], rot * ratio)
-            out[two] = np.where(polar_ok[:, None], u_angle, u_circle)
-        return self._to_angles(out, live)
+        az_out = list(self._az)
+        po_out = list(self._po)
+        margin = self._margin
+        gap = self.max_gap_s
+        for k in range(self._n):
+            t0 = self._t0[k]
+            t1 = self._tl[k]
+            if not live[k] or t0 is None or t1 is None:
+                continue
+            ratio = min(t_s - t1, gap) / (t1 - t0)
+            az0, po0 = self._raw0[k]
+            az1, po1 = self._raw1[k]
+            if abs(math.sin(po0)) > margin and abs(math.sin(po1)) > margin:
+                # Angle space (wrapped azimuth difference), valid away from the poles.
+                d_az = _PI - (_PI - (az1 - az0)) % _TWO_PI
+                u = _unit(az1 + d_az * ratio, po1 + (po1 - po0) * ratio)
+            else:
+                # Great circle at the same angular rate, used near the poles.
+                u = _circle_step(self._u0[k], self._u1[k], ratio)
+            az_out[k], po_out[k] = _angles(u)
+        return self._out(az_out, po_out, live)
 
 
 class AlphaBetaPredictor(_Base):
