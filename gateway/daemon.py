@@ -349,10 +349,10 @@ class Daemon:
         pose["latency_us"] = round(latency_us, 1)
         text = dumps(pose)
         zn = self.zenoh
-        agents = {a["name"]: dumps(Pipeline.agent_message(pose, a)) for a in pose["agents"]
-                  if zn is not None and zn.agent_wanted(a["name"])}
-        if self.zenoh is not None:
-            self.zenoh.publish_pose(text, agents)
+        if zn is not None:
+            agents = {a["name"]: dumps(Pipeline.agent_message(pose, a)) for a in pose["agents"]
+                      if zn.agent_wanted(a["name"])} if zn.any_agent_wanted else {}
+            zn.publish_pose(text, agents)
         self.published += 1
         self.latency_us.add((time.perf_counter_ns() - item.received_ns) / 1e3)
         self.solve_us.add(out.solve_s * 1e6)

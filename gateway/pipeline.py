@@ -96,6 +96,13 @@ def _num(x: float) -> float | None:
     return float(x) if math.isfinite(x) else None
 
 
+def _std(trace_m2: float) -> float | None:
+    """sqrt of a covariance trace (negative round-off → 0), null when not finite."""
+    if not math.isfinite(trace_m2):
+        return None
+    return math.sqrt(trace_m2) if trace_m2 > 0.0 else 0.0
+
+
 class Pipeline:
     """Solver, predictor and body-order mapping for one gateway.
 
@@ -228,15 +235,14 @@ class Pipeline:
         result = self.solver.solve(meas, initial, max_iterations=self.cfg.solver.max_iterations,
                                    deadline=deadline)
         solve_s = time.perf_counter() - t0
-        valid = np.asarray(result.valid, dtype=bool)
-        if valid.any():
+        pose = self.pose_message(rr, result, solve_s, gateway_id=gateway_id,
+                                 received_unix_s=received_unix_s, warm=initial is not None)
+        if any(a["valid"] for a in pose["agents"]):
             self.predictor.update(t, result)
             self._invalid_run = 0
         else:
             self._invalid_run += 1
         self._last_t = t
-        pose = self.pose_message(rr, result, solve_s, gateway_id=gateway_id,
-                                 received_unix_s=received_unix_s, warm=initial is not None)
         return Processed(pose=pose, result=result, solve_s=solve_s, warm=initial is not None,
                          predictor_reset=reset)
 
@@ -244,28 +250,32 @@ class Pipeline:
                      gateway_id: str | None, received_unix_s: float | None,
                      warm: bool) -> dict[str, Any]:
         """The ``uwb/<id>/pose`` sample as plain data (see docs/zenoh-api.md)."""
-        # One conversion to Python floats per array, not per element (this runs per round).
+        # This runs per round: one conversion to Python floats per array (not per element),
+        # then plain loops; numpy calls on 2-16 agents cost more in overhead than work.
+        n = len(self._names)
         pos = np.asarray(result.positions_m, dtype=np.float64).tolist()
         az = np.asarray(result.angles.azimuth, dtype=np.float64).tolist()
         po = np.asarray(result.angles.polar, dtype=np.float64).tolist()
         valid = np.asarray(result.valid, dtype=bool).tolist()
         cov = np.asarray(result.covariance_m2, dtype=np.float64)
-        if cov.ndim == 3 and cov.shape[0] == len(self._names):
-            with np.errstate(invalid="ignore"):
-                std = np.sqrt(np.clip(np.trace(cov, axis1=1, axis2=2), 0.0, None)).tolist()
+        if cov.ndim == 3 and cov.shape[0] == n and cov.shape[1] >= 3 and cov.shape[2] >= 3:
+            std = [_std(x) for x in (cov[:, 0, 0] + cov[:, 1, 1] + cov[:, 2, 2]).tolist()]
         else:
-            std = [math.nan] * len(self._names)
-        agents = []
-        for k, name in enumerate(self._names):
-            agents.append({
-                "id": self._ids[k],
+            std = [None] * n
+        isfinite = math.isfinite
+        agents = [
+            {
+                "id": rid,
                 "name": name,
-                "position": [x if math.isfinite(x) else None for x in pos[k]],
-                "azimuth": _num(az[k]),
-                "polar": _num(po[k]),
-                "valid": valid[k],
-                "position_std": _num(std[k]),
-            })
+                "position": [x if isfinite(x) else None for x in pk],
+                "azimuth": a if isfinite(a) else None,
+                "polar": b if isfinite(b) else None,
+                "valid": v,
+                "position_std": sd,
+            }
+            for rid, name, pk, a, b, v, sd in zip(self._ids, self._names, pos, az, po, valid,
+                                                   std, strict=True)
+        ]
         offsets: Mapping[str, float] = result.offsets_m
         return {
             "gateway": gateway_id or self.cfg.gateway_id,

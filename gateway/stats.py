@@ -1,7 +1,8 @@
 """Running statistics for the status messages: percentiles over a sliding window.
 
-Values are appended from the real-time loop (O(1), a preallocated ring); percentiles are
-computed only when a status message is built, about once a second.
+Values are appended from the real-time loop (O(1), a preallocated ring of Python floats:
+storing into a list costs a fraction of storing into a numpy array element); percentiles
+are computed only when a status message is built, about once a second.
 """
 
 from __future__ import annotations
@@ -25,14 +26,15 @@ class SlidingWindow:
     def __init__(self, size: int) -> None:
         if size < 1:
             raise ValueError(f"window size must be at least 1, got {size}")
-        self._buf = np.zeros(size, dtype=np.float64)
+        self._buf = [0.0] * size
+        self._size = size
         self._n = 0  # values ever added
         self._lock = threading.Lock()
         self.total = 0.0
         self.maximum = float("-inf")
 
     def __len__(self) -> int:
-        return min(self._n, self._buf.size)
+        return min(self._n, self._size)
 
     @property
     def count(self) -> int:
@@ -42,7 +44,7 @@ class SlidingWindow:
     def add(self, value: float) -> None:
         """Append one value, evicting the oldest when the window is full."""
         with self._lock:
-            self._buf[self._n % self._buf.size] = value
+            self._buf[self._n % self._size] = value
             self._n += 1
             self.total += value
             if value > self.maximum:
@@ -51,7 +53,7 @@ class SlidingWindow:
     def values(self) -> np.ndarray:
         """A copy of the values in the window (order not guaranteed)."""
         with self._lock:
-            return self._buf[: len(self)].copy()
+            return np.array(self._buf[: len(self)], dtype=np.float64)
 
     def percentiles(self, qs: tuple[float, ...] = PERCENTILES) -> dict[str, float | None]:
         """``{"p50": ..., "p99": ..., "max": ..., "mean": ...}`` over the window; None if empty."""

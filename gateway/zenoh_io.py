@@ -149,6 +149,8 @@ class GatewayZenoh:
             # Per-agent samples cost a JSON encoding and a put each: only made while someone
             # subscribes (Zenoh tells us through matching listeners; callbacks set a flag).
             self._agent_wanted = dict.fromkeys(self._agents, False)
+            #: True while any per-agent key has a subscriber (the loop's cheap check).
+            self.any_agent_wanted = False
             self._listeners = [
                 pub.declare_matching_listener(self._matching(name))
                 for name, pub in self._agents.items()
@@ -165,6 +167,7 @@ class GatewayZenoh:
     def _matching(self, name: str) -> Callable[[Any], None]:
         def cb(status: Any) -> None:
             self._agent_wanted[name] = bool(status.matching)
+            self.any_agent_wanted = any(self._agent_wanted.values())
         return cb
 
     def agent_wanted(self, name: str) -> bool:
@@ -222,6 +225,15 @@ class GatewayZenoh:
             self.publish_errors += 1
 
 
+#: One encoder for every message: ``json.dumps`` with options builds a new one per call.
+_ENCODE = json.JSONEncoder(separators=(",", ":"), ensure_ascii=False, allow_nan=False).encode
+
+
 def dumps(obj: Any) -> str:
-    """Compact JSON for the wire (UTF-8 text; NaN is not JSON, callers map it to null)."""
-    return json.dumps(obj, separators=(",", ":"), ensure_ascii=False, allow_nan=False)
+    """Compact JSON for the wire (UTF-8 text; NaN is not JSON, callers map it to null).
+
+    Raises:
+        ValueError: ``obj`` holds a NaN or an infinity.
+        TypeError: ``obj`` holds something JSON cannot express.
+    """
+    return _ENCODE(obj)
