@@ -224,6 +224,10 @@ class Daemon:
         self._started = time.monotonic()
         self._info_text = dumps({"version": __version__, "gateway": cfg.gateway_id,
                                  "config": cfg.to_dict(), "status": None})
+        # The info reply is this text with the latest status in place of the null: built by
+        # concatenation once a second instead of re-encoding the configuration each time.
+        assert self._info_text.endswith('"status":null}')
+        self._info_prefix = self._info_text[: -len("null}")]
         self._last_status: dict[str, Any] | None = None
         self._last_seq: int | None = None
 
@@ -319,8 +323,7 @@ class Daemon:
         st = self.status()
         self._last_status = st
         text = dumps(st)
-        self._info_text = dumps({"version": __version__, "gateway": self.cfg.gateway_id,
-                                 "config": self.cfg.to_dict(), "status": st})
+        self._info_text = self._info_prefix + text + "}"
         if self.zenoh is not None:
             self.zenoh.publish_status(text)
         self.notifier.status(self.summary_line(st))

@@ -152,10 +152,14 @@ class Pipeline:
         self.solver.solve(meas, None, max_iterations=self.cfg.solver.max_iterations)
         self.solver.solve(meas, Angles(az + 0.01, po - 0.01),
                           max_iterations=self.cfg.solver.max_iterations)
-        # The live loop always passes a deadline, which may take its own code path.
-        self.solver.solve(meas, Angles(az - 0.01, po + 0.01),
-                          max_iterations=self.cfg.solver.max_iterations,
-                          deadline=time.perf_counter() + 10.0)
+        # The live loop always passes a deadline, which may take its own code path: warm
+        # and cold, met and cut short (the first live round is cold, and a cold start under
+        # a deadline not warmed up here cost a 20 ms stall, i.e. skipped rounds, at start).
+        cap = self.cfg.solver.max_iterations
+        for initial in (Angles(az - 0.01, po + 0.01), None):
+            for budget in (10.0, 1e-5):
+                self.solver.solve(meas, initial, max_iterations=cap,
+                                  deadline=time.perf_counter() + budget)
         # Missing ranges and low-quality ones take other paths (masking, re-weighting).
         holes = np.array(meas.ranges_m, copy=True)
         holes[0, 0] = np.nan

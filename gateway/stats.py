@@ -1,13 +1,15 @@
 """Running statistics for the status messages: percentiles over a sliding window.
 
-Values are appended from the real-time loop (O(1), a preallocated ring of Python floats:
-storing into a list costs a fraction of storing into a numpy array element); percentiles
-are computed only when a status message is built, about once a second.
+Values are appended from the real-time loop (O(1), a preallocated ``array('d')`` ring:
+storing a float into it costs a fraction of storing into a numpy array element, and numpy
+views it without a copy); percentiles are computed only when a status message is built,
+about once a second.
 """
 
 from __future__ import annotations
 
 import threading
+from array import array
 from typing import Any
 
 import numpy as np
@@ -26,7 +28,7 @@ class SlidingWindow:
     def __init__(self, size: int) -> None:
         if size < 1:
             raise ValueError(f"window size must be at least 1, got {size}")
-        self._buf = [0.0] * size
+        self._buf = array("d", bytes(8 * size))
         self._size = size
         self._n = 0  # values ever added
         self._lock = threading.Lock()
@@ -53,16 +55,26 @@ class SlidingWindow:
     def values(self) -> np.ndarray:
         """A copy of the values in the window (order not guaranteed)."""
         with self._lock:
-            return np.array(self._buf[: len(self)], dtype=np.float64)
+            return np.frombuffer(self._buf, dtype=np.float64, count=len(self)).copy()
 
     def percentiles(self, qs: tuple[float, ...] = PERCENTILES) -> dict[str, float | None]:
         """``{"p50": ..., "p99": ..., "max": ..., "mean": ...}`` over the window; None if empty."""
         v = self.values()
         if v.size == 0:
             return {**{f"p{q:g}": None for q in qs}, "max": None, "mean": None}
-        pv = np.percentile(v, qs)
-        out: dict[str, float | None] = {f"p{q:g}": float(p) for q, p in zip(qs, pv, strict=True)}
-        out["max"] = float(v.max())
+        # One sort and numpy's default ("linear") interpolation by hand: np.percentile's
+        # generality costs ~100 µs per call, and this runs in the real-time loop.
+        v.sort()
+        vals = v.tolist()
+        last = len(vals) - 1
+        out: dict[str, float | None] = {}
+        for q in qs:
+            pos = q / 100.0 * last
+            lo = int(pos)
+            hi = min(lo + 1, last)
+            frac = pos - lo
+            out[f"p{q:g}"] = vals[lo] + (vals[hi] - vals[lo]) * frac if frac else vals[lo]
+        out["max"] = vals[-1]
         out["mean"] = float(v.mean())
         return out
 
