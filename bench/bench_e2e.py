@@ -94,7 +94,8 @@ def _wait_ready(session: Any, key: str, timeout_s: float) -> None:
 
 
 def run_scenario(name: str, body: str, rate_hz: float, duration_s: float, *,
-                 relay: bool = False, seed: int = 1, predictor: str | None = None) -> Result:
+                 relay: bool = False, seed: int = 1, predictor: str | None = None,
+                 handoff_max_wait: float | None = None) -> Result:
     """One timed run; ``relay`` runs the bare baseline instead of the daemon."""
     import zenoh
 
@@ -112,7 +113,8 @@ def run_scenario(name: str, body: str, rate_hz: float, duration_s: float, *,
         argv = [sys.executable, __file__, "--relay", path, ep]
     else:
         cfg = Path(tmp.name) / "gw.toml"
-        cfg.write_text(f'[gateway]\nid = "{gid}"\n[body]\nbuiltin = "{body}"\n'
+        wait = f"handoff_max_wait = {handoff_max_wait}\n" if handoff_max_wait else ""
+        cfg.write_text(f'[gateway]\nid = "{gid}"\n{wait}[body]\nbuiltin = "{body}"\n'
                        + (f'[predictor]\nname = "{predictor}"\n' if predictor else ""))
         argv = [sys.executable, "-m", "gateway.cli", "run", "--config", str(cfg),
                 "--port", path, "--listen", ep, "--log-level", "WARNING"]
@@ -224,6 +226,8 @@ def main() -> int:
     ap.add_argument("--only", help="run only scenarios whose name contains this")
     ap.add_argument("--json", metavar="FILE", help="also write the results as JSON")
     ap.add_argument("--predictor", help="override the configuration's predictor")
+    ap.add_argument("--handoff-max-wait", type=float, metavar="PERIODS",
+                    help="override [gateway] handoff_max_wait (periods a round may wait)")
     args = ap.parse_args()
     if args.relay:
         return relay_main(*args.relay)
@@ -240,7 +244,8 @@ def main() -> int:
             continue
         print(f"running: {name}, {dur:g} s ...", flush=True)
         results.append(run_scenario(name, body, rate, dur, relay=relay,
-                                    predictor=args.predictor))
+                                    predictor=args.predictor,
+                                    handoff_max_wait=args.handoff_max_wait))
     base = next((r for r in results if r.name.startswith("baseline")), None)
     print()
     print(f"{'scenario':<34} {'rounds':>7} {'poses':>7} {'skip':>5} {'p50 us':>8} "
