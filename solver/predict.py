@@ -43,16 +43,11 @@ import math
 from typing import Protocol
 
 import numpy as np
-from numpy.typing import NDArray
 
-from solver import kinematics
 from solver.api import Angles, SolveResult
 from solver.body import Body
 from solver.errors import SolverError, UnknownSolverError
 from solver.paper import FIXED_GUESS_RAD
-
-FloatArray = NDArray[np.float64]
-BoolArray = NDArray[np.bool_]
 
 #: Names accepted by :func:`make_predictor`.
 PREDICTORS = ("previous", "constant_velocity", "alpha_beta", "kalman")
@@ -87,31 +82,9 @@ class Predictor(Protocol):
         ...
 
 
-def _rotate(v: FloatArray, rotvec: FloatArray) -> FloatArray:
-    """Rodrigues: rotate vectors v (n, 3) by rotation vectors (n, 3) (axis·angle, rad)."""
-    angle = np.linalg.norm(rotvec, axis=-1, keepdims=True)
-    safe = np.where(angle > 0, angle, 1.0)
-    k = rotvec / safe
-    c, s = np.cos(angle), np.sin(angle)
-    out = v * c + np.cross(k, v) * s + k * np.sum(k * v, axis=-1, keepdims=True) * (1 - c)
-    return np.asarray(np.where(angle > 0, out, v))
-
-
-def _rotation_between(a: FloatArray, b: FloatArray) -> FloatArray:
-    """Rotation vectors (n, 3) of the shortest rotation taking unit vectors a to b."""
-    axis = np.cross(a, b)
-    s = np.linalg.norm(axis, axis=-1, keepdims=True)
-    c = np.sum(a * b, axis=-1, keepdims=True)
-    angle = np.arctan2(s, c)
-    return np.asarray(np.where(s > 1e-15, axis / np.where(s > 0, s, 1.0) * angle, 0.0))
-
-
-def _wrap(x: FloatArray) -> FloatArray:
-    """Angles wrapped to (−π, π]."""
-    return np.asarray(np.pi - np.mod(np.pi - x, 2 * np.pi))
-
-
 class _Base:
+    """Option checks shared by every predictor; the state lives in :class:`_ScalarBase`."""
+
     name = "base"
 
     def __init__(self, body: Body, *, max_gap_s: float = 0.25,
@@ -125,57 +98,10 @@ class _Base:
 
     def reset(self) -> None:
         """Forget everything."""
-        n = self.body.n_agents
-        self._t_update: float | None = None
-        self._t = np.full(n, np.nan)  # time of each agent's last accepted estimate, s
-        self._u = np.zeros((n, 3))  # its direction
-        self._reset_model()
+        raise NotImplementedError
 
     def _reset_model(self) -> None:
         pass
-
-    def _accept(self, t_s: float, result: SolveResult) -> BoolArray | None:
-        """Gap handling and gating; the agents to use, or None to ignore the result."""
-        if not np.isfinite(t_s):
-            return None
-        if self._t_update is not None and (
-            t_s < self._t_update or t_s - self._t_update > self.max_gap_s
-        ):
-            self.reset()
-        self._t_update = t_s
-        self._forget_stale(t_s)
-        if result.status not in ACCEPTED_STATUSES:
-            return None
-        if result.status in _UNCONVERGED and not self.accept_unconverged:
-            return None
-        az = np.asarray(result.angles.azimuth, dtype=np.float64)
-        po = np.asarray(result.angles.polar, dtype=np.float64)
-        n = self.body.n_agents
-        if az.shape != (n,) or po.shape != (n,) or np.shape(result.valid) != (n,):
-            raise SolverError(f"result: angles/valid must have shape ({n},) for {self.body.name!r}")
-        return np.asarray(result.valid, dtype=bool) & np.isfinite(az) & np.isfinite(po)
-
-    def _forget_stale(self, t_s: float) -> None:
-        stale = np.isfinite(self._t) & (t_s - self._t > self.max_gap_s)
-        self._t[stale] = np.nan
-
-    def _live(self, t_s: float) -> BoolArray | None:
-        if self._t_update is None or not np.isfinite(t_s) or t_s < self._t_update or (
-            t_s - self._t_update > self.max_gap_s
-        ):
-            return None
-        live = np.isfinite(self._t) & (t_s - self._t <= self.max_gap_s)
-        return live if np.any(live) else None
-
-    def _to_angles(self, u: FloatArray, live: BoolArray) -> Angles:
-        az, po = kinematics.angles_from_vectors(u)
-        return Angles(np.where(live, az, FIXED_GUESS_RAD[0]),
-                      np.where(live, po, FIXED_GUESS_RAD[1]))
-
-    def smoothed(self) -> Angles | None:
-        """The last accepted estimate per agent (rest direction for agents without one)."""
-        live = np.isfinite(self._t)
-        return self._to_angles(self._u, live) if np.any(live) else None
 
 
 Vec = tuple[float, float, float]
@@ -382,7 +308,31 @@ class ConstantVelocityPredictor(_ScalarBase):
         return self._out(az_out, po_out, live)
 
 
-class AlphaBetaPredictor(_Base):
+def _rotate1(v: Vec, r: Vec) -> Vec:
+    """Rodrigues for one vector (scalar :func:`_rotate`): v rotated by rotation vector r."""
+    angle = math.sqrt(r[0] * r[0] + r[1] * r[1] + r[2] * r[2])
+    if not angle > 0.0:
+        return v
+    k = (r[0] / angle, r[1] / angle, r[2] / angle)
+    c, s = math.cos(angle), math.sin(angle)
+    kv = _cross(k, v)
+    kd = (k[0] * v[0] + k[1] * v[1] + k[2] * v[2]) * (1.0 - c)
+    return (v[0] * c + kv[0] * s + k[0] * kd, v[1] * c + kv[1] * s + k[1] * kd,
+            v[2] * c + kv[2] * s + k[2] * kd)
+
+
+def _between1(a: Vec, b: Vec) -> Vec:
+    """Rotation vector of the shortest rotation from unit a to unit b (scalar
+    :func:`_rotation_between`)."""
+    ax = _cross(a, b)
+    s = math.sqrt(ax[0] * ax[0] + ax[1] * ax[1] + ax[2] * ax[2])
+    if not s > 1e-15:
+        return (0.0, 0.0, 0.0)
+    f = math.atan2(s, a[0] * b[0] + a[1] * b[1] + a[2] * b[2]) / s
+    return (ax[0] * f, ax[1] * f, ax[2] * f)
+
+
+class AlphaBetaPredictor(_ScalarBase):
     """α-β filter per limb on the unit sphere; ``smoothed()`` is the filtered direction.
 
     Args:
@@ -404,51 +354,77 @@ class AlphaBetaPredictor(_Base):
         super().__init__(body, max_gap_s=max_gap_s, accept_unconverged=accept_unconverged)
 
     def _reset_model(self) -> None:
-        self._w = np.zeros((self.body.n_agents, 3))  # angular velocity, rad/s
+        zero: Vec = (0.0, 0.0, 0.0)
+        self._uv: list[Vec] = [zero] * self._n  # filtered direction
+        self._w: list[Vec] = [zero] * self._n  # angular velocity, rad/s
 
-    def _forget_stale(self, t_s: float) -> None:
-        super()._forget_stale(t_s)
-        self._w[~np.isfinite(self._t)] = 0.0
+    def _forget(self, k: int) -> None:
+        self._tl[k] = None
+        self._w[k] = (0.0, 0.0, 0.0)
 
     def update(self, t_s: float, result: SolveResult) -> None:
         """One α-β correction with the valid agents of ``result``."""
-        use = self._accept(t_s, result)
-        if use is None:
+        acc = self._accept_list(t_s, result)
+        if acc is None:
             return
-        meas = kinematics.unit_vectors(result.angles.azimuth, result.angles.polar)
-        first = use & ~np.isfinite(self._t)
-        self._u[first] = meas[first]
-        self._w[first] = 0.0
-        self._t[first] = t_s
-        self._start(first)
-        rest = use & ~first
-        if np.any(rest):
-            h = (t_s - self._t[rest])[:, None]
-            u_pred = _rotate(self._u[rest], self._w[rest] * h)
-            innov = _rotation_between(u_pred, meas[rest])
-            g_pos, g_rate = self._gains(rest, h[:, 0])
-            u_new = _rotate(u_pred, g_pos[:, None] * innov)
-            w = self._w[rest] + g_rate[:, None] * innov
-            w -= np.sum(w * u_new, axis=1, keepdims=True) * u_new  # spin about u does nothing
-            self._u[rest] = u_new / np.linalg.norm(u_new, axis=1, keepdims=True)
-            self._w[rest] = w
-            self._t[rest] = t_s
+        use, az, po = acc
+        for k in use:
+            meas = _unit(az[k], po[k])
+            tk = self._tl[k]
+            if tk is None:
+                self._uv[k] = meas
+                self._w[k] = (0.0, 0.0, 0.0)
+                self._tl[k] = t_s
+                self._start(k)
+                continue
+            h = t_s - tk
+            w = self._w[k]
+            u_pred = _rotate1(self._uv[k], (w[0] * h, w[1] * h, w[2] * h))
+            innov = _between1(u_pred, meas)
+            g_pos, g_rate = self._gains(k, h)
+            u_new = _rotate1(u_pred, (g_pos * innov[0], g_pos * innov[1], g_pos * innov[2]))
+            w = (w[0] + g_rate * innov[0], w[1] + g_rate * innov[1], w[2] + g_rate * innov[2])
+            d = w[0] * u_new[0] + w[1] * u_new[1] + w[2] * u_new[2]  # spin about u does nothing
+            self._w[k] = (w[0] - d * u_new[0], w[1] - d * u_new[1], w[2] - d * u_new[2])
+            norm = math.sqrt(u_new[0] ** 2 + u_new[1] ** 2 + u_new[2] ** 2)
+            self._uv[k] = (u_new[0] / norm, u_new[1] / norm, u_new[2] / norm)
+            self._tl[k] = t_s
 
-    def _start(self, first: BoolArray) -> None:
-        """Hook: agents starting a track at this update."""
+    def _start(self, k: int) -> None:
+        """Hook: agent ``k`` starts a track at this update."""
 
-    def _gains(self, rows: BoolArray, h: FloatArray) -> tuple[FloatArray, FloatArray]:
-        """Direction gain (1) and rate gain (1/s) for the agents in ``rows``, Δt ``h`` (s)."""
-        g_rate = np.where(h > 0, self.beta / np.where(h > 0, h, 1.0), 0.0)
-        return np.full(h.shape, self.alpha), g_rate
+    def _gains(self, k: int, h: float) -> tuple[float, float]:
+        """Direction gain (1) and rate gain (1/s) for agent ``k``, Δt ``h`` (s)."""
+        return self.alpha, (self.beta / h if h > 0 else 0.0)
 
     def predict(self, t_s: float) -> Angles | None:
         """The filtered direction rotated forward to ``t_s``, or None (no state / gap)."""
-        live = self._live(t_s)
+        live = self._live_list(t_s)
         if live is None:
             return None
-        h = np.minimum(np.where(live, t_s - self._t, 0.0), self.max_gap_s)[:, None]
-        return self._to_angles(_rotate(self._u, self._w * h), live)
+        az_out = [_FIXED_AZ] * self._n
+        po_out = [_FIXED_PO] * self._n
+        gap = self.max_gap_s
+        for k in range(self._n):
+            tk = self._tl[k]
+            if live[k] and tk is not None:
+                h = min(t_s - tk, gap)
+                w = self._w[k]
+                az_out[k], po_out[k] = _angles(_rotate1(self._uv[k],
+                                                        (w[0] * h, w[1] * h, w[2] * h)))
+        return self._out(az_out, po_out, live)
+
+    def smoothed(self) -> Angles | None:
+        """The filtered direction per agent at the last update (rest direction without)."""
+        live = [tk is not None for tk in self._tl]
+        if not any(live):
+            return None
+        az_out = [_FIXED_AZ] * self._n
+        po_out = [_FIXED_PO] * self._n
+        for k in range(self._n):
+            if live[k]:
+                az_out[k], po_out[k] = _angles(self._uv[k])
+        return self._out(az_out, po_out, live)
 
 
 class KalmanPredictor(AlphaBetaPredictor):
@@ -479,27 +455,25 @@ class KalmanPredictor(AlphaBetaPredictor):
 
     def _reset_model(self) -> None:
         super()._reset_model()
-        self._p = np.zeros((self.body.n_agents, 2, 2))
+        # per agent (p00, p01, p10, p11): covariance of (direction, rate) errors
+        self._p = [(0.0, 0.0, 0.0, 0.0)] * self._n
 
-    def _start(self, first: BoolArray) -> None:
-        self._p[first] = np.diag([self.r, self.p_rate0])
+    def _start(self, k: int) -> None:
+        self._p[k] = (self.r, 0.0, 0.0, self.p_rate0)
 
-    def _gains(self, rows: BoolArray, h: FloatArray) -> tuple[FloatArray, FloatArray]:
-        p = self._p[rows]
-        f = np.zeros((len(h), 2, 2))
-        f[:, 0, 0] = f[:, 1, 1] = 1.0
-        f[:, 0, 1] = h
-        q = self.q * np.stack([np.stack([h**3 / 3, h**2 / 2], -1),
-                               np.stack([h**2 / 2, h], -1)], -2)
-        p = f @ p @ np.transpose(f, (0, 2, 1)) + q
-        s = p[:, 0, 0] + self.r
-        k = p[:, :, 0] / s[:, None]  # (m, 2)
-        ikh = np.zeros_like(p)
-        ikh[:, 0, 0] = 1.0 - k[:, 0]
-        ikh[:, 1, 0] = -k[:, 1]
-        ikh[:, 1, 1] = 1.0
-        self._p[rows] = ikh @ p
-        return k[:, 0], k[:, 1]
+    def _gains(self, k: int, h: float) -> tuple[float, float]:
+        a, b, c, d = self._p[k]
+        q = self.q
+        # P = F P Fᵀ + Q with F = [[1, h], [0, 1]], Q = q [[h³/3, h²/2], [h²/2, h]]
+        p00 = a + h * (b + c) + h * h * d + q * h ** 3 / 3
+        p01 = b + h * d + q * h * h / 2
+        p10 = c + h * d + q * h * h / 2
+        p11 = d + q * h
+        s = p00 + self.r
+        k0, k1 = p00 / s, p10 / s
+        # P = (I − K H) P with H = [1, 0]
+        self._p[k] = ((1.0 - k0) * p00, (1.0 - k0) * p01, p10 - k1 * p00, p11 - k1 * p01)
+        return k0, k1
 
 
 def make_predictor(name: str, body: Body, **options: float | bool) -> Predictor:
