@@ -126,8 +126,16 @@ def test_live_pipeline_health_record_replay_shutdown(tmp_path: Path) -> None:
     assert not seen & corrupted
     assert seen <= intact
     missing = intact - seen
-    skipped = status["rounds"]["skipped"]
-    assert len(missing) <= skipped, (len(missing), skipped)
+    rounds = status["rounds"]
+    skipped = rounds["skipped"]
+    # The daemon accounts for every round it decoded: published or counted as skipped.
+    assert rounds["received"] == rounds["published"] + skipped, rounds
+    # Publishing never blocks the loop (congestion control DROP), so a sample can be
+    # lost between the daemon and this subscriber when the machine is starved; that loss
+    # is measured separately from the daemon's own and must stay rare.
+    network_lost = rounds["published"] - len(poses)
+    assert 0 <= network_lost <= 0.02 * rounds["published"], (network_lost, rounds)
+    assert len(missing) <= skipped + network_lost, (len(missing), skipped, network_lost)
     # On a loaded machine the solver loop may fall behind now and then; it must stay rare.
     assert skipped <= 0.1 * len(intact), (f"{skipped} of {len(intact)} rounds skipped",
                                            status["solve_us"], status["latency_us"])
