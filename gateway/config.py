@@ -49,7 +49,7 @@ class SerialConfig:
 
     port: str = "/dev/uwb-hub0"
     baudrate: int = 921600
-    read_timeout_s: float = 0.02
+    read_timeout_s: float = 0.5
 
 
 @dataclass(frozen=True)
@@ -116,8 +116,8 @@ class GatewayConfig:
     gateway_id: str = "hub0"
     status_period_s: float = 1.0
     stats_window: int = 2000
-    handoff_depth: int = 4
-    handoff_max_wait: float = 1.0
+    handoff_depth: int = 8
+    handoff_max_wait: float = 3.0
     serial: SerialConfig = field(default_factory=SerialConfig)
     solver: SolverConfig = field(default_factory=SolverConfig)
     predictor: PredictorConfig = field(default_factory=PredictorConfig)
@@ -307,8 +307,8 @@ def _build(data: Mapping[str, Any], base: Path, where: str) -> GatewayConfig:
         gateway_id=gateway_id,
         status_period_s=_float(g, "status_period_s", "gateway", 1.0, lo=0.05, hi=3600.0),
         stats_window=_int(g, "stats_window", "gateway", 2000, lo=10, hi=10_000_000),
-        handoff_depth=_int(g, "handoff_depth", "gateway", 4, lo=1, hi=1000),
-        handoff_max_wait=_float(g, "handoff_max_wait", "gateway", 1.0, lo=0.0, hi=1000.0),
+        handoff_depth=_int(g, "handoff_depth", "gateway", 8, lo=1, hi=1000),
+        handoff_max_wait=_float(g, "handoff_max_wait", "gateway", 3.0, lo=0.0, hi=1000.0),
         serial=serial,
         solver=solver,
         predictor=predictor,

@@ -116,6 +116,16 @@ class Reader:
         """Start the reader thread."""
         self.thread.start()
 
+    def wake(self) -> None:
+        """Close the transport so a read blocked in it returns now (call after setting
+        the stop event): shutdown does not wait for the read timeout."""
+        t = self._transport
+        if t is not None:
+            try:
+                t.close()
+            except Exception as exc:  # shutdown must go on
+                _log.warning("closing the serial port: %s", exc)
+
     def _run(self) -> None:
         try:
             self._transport = self._open()
@@ -126,6 +136,8 @@ class Reader:
                 try:
                     chunk = self._transport.read(timeout)
                 except (DriverError, OSError) as exc:
+                    if self.stop.is_set():
+                        break  # closed by :meth:`wake` at shutdown
                     # The transport reconnects by itself; a raise here means a hard error.
                     self.last_error = str(exc)
                     self._on_state("absent")
@@ -444,6 +456,7 @@ class Daemon:
         self.stop_event.set()
         self.handoff.close()
         if self.reader is not None and self.reader.thread.is_alive():
+            self.reader.wake()
             self.reader.thread.join(2.0)
         if self.recorder is not None:
             self.recorder.close()
