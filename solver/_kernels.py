@@ -524,6 +524,35 @@ def make_workspace(na: int, nr: int, ng: int, mmax: int, depth: int, nc: int) ->
 # Levenberg–Marquardt on one component
 # --------------------------------------------------------------------------------------
 @njit(cache=True, nogil=True, fastmath=False, error_model="numpy")
+def accept_trial(c: int, p0: int, p1: int, nr: int, comp_ptr: np.ndarray,
+                 comp_agents: np.ndarray, comp_gptr: np.ndarray, comp_groups: np.ndarray,
+                 group: np.ndarray, U: np.ndarray, A: np.ndarray, r: np.ndarray,
+                 Ut: np.ndarray, At: np.ndarray, rt: np.ndarray, Sw: np.ndarray,
+                 Swr: np.ndarray, Swt: np.ndarray, Swrt: np.ndarray, robust: int,
+                 w_base: np.ndarray, w: np.ndarray, huber_k: float, cost_trial: float) -> float:
+    """Make component c's trial state (Ut, At, rt, Swt, Swrt) the current one.
+
+    Returns the cost of the new state: ``cost_trial`` as evaluated, or re-evaluated
+    after the Huber weights were refreshed for the new residuals.
+    """
+    for q in range(p0, p1):
+        a = comp_agents[q]
+        for x in range(3):
+            U[a, x] = Ut[a, x]
+            A[a, x] = At[a, x]
+        for i in range(nr):
+            r[a, i] = rt[a, i]
+    for t in range(comp_gptr[c], comp_gptr[c + 1]):
+        k = comp_groups[t]
+        Sw[k] = Swt[k]
+        Swr[k] = Swrt[k]
+    if robust == ROBUST_HUBER:
+        huber_reweight(c, r, w_base, w, group, comp_ptr, comp_agents, Sw, Swr, huber_k)
+        return cost_comp(c, r, w, group, comp_ptr, comp_agents, Sw, Swr)
+    return cost_trial
+
+
+@njit(cache=True, nogil=True, fastmath=False, error_model="numpy")
 def lm_comp(c: int, U: np.ndarray, anchors: np.ndarray, lengths: np.ndarray, base: np.ndarray,
             parent: np.ndarray, group: np.ndarray, comp_ptr: np.ndarray, comp_agents: np.ndarray,
             comp_gptr: np.ndarray, comp_groups: np.ndarray, loc: np.ndarray,
@@ -655,22 +684,9 @@ def lm_comp(c: int, U: np.ndarray, anchors: np.ndarray, lengths: np.ndarray, bas
             if lam < 1e-12:
                 lam = 1e-12
             nu = 2.0
-            for q in range(p0, p1):
-                a = comp_agents[q]
-                for x in range(3):
-                    U[a, x] = Ut[a, x]
-                    A[a, x] = At[a, x]
-                for i in range(nr):
-                    r[a, i] = rt[a, i]
-            for t in range(comp_gptr[c], comp_gptr[c + 1]):
-                k = comp_groups[t]
-                Sw[k] = Swt[k]
-                Swr[k] = Swrt[k]
-            if robust == ROBUST_HUBER:
-                huber_reweight(c, r, w_base, w, group, comp_ptr, comp_agents, Sw, Swr, huber_k)
-                cost = cost_comp(c, r, w, group, comp_ptr, comp_agents, Sw, Swr)
-            else:
-                cost = cost_t
+            cost = accept_trial(c, p0, p1, nr, comp_ptr, comp_agents, comp_gptr, comp_groups,
+                                group, U, A, r, Ut, At, rt, Sw, Swr, Swt, Swrt, robust,
+                                w_base, w, huber_k, cost_t)
             if it - 1 < trace.shape[0]:
                 trace[it - 1] = cost
             # Only a (nearly) undamped step measures the distance to the minimum: after
@@ -711,23 +727,9 @@ def lm_comp(c: int, U: np.ndarray, anchors: np.ndarray, lengths: np.ndarray, bas
                 cost_a = cost_comp(c, rt, w, group, comp_ptr, comp_agents, Swt, Swrt)
                 if math.isfinite(cost_a) and cost_a < cost:
                     accepted = True
-                    for q in range(p0, p1):
-                        a = comp_agents[q]
-                        for x in range(3):
-                            U[a, x] = Ut[a, x]
-                            A[a, x] = At[a, x]
-                        for i in range(nr):
-                            r[a, i] = rt[a, i]
-                    for t in range(comp_gptr[c], comp_gptr[c + 1]):
-                        k = comp_groups[t]
-                        Sw[k] = Swt[k]
-                        Swr[k] = Swrt[k]
-                    if robust == ROBUST_HUBER:
-                        huber_reweight(c, r, w_base, w, group, comp_ptr, comp_agents, Sw, Swr,
-                                       huber_k)
-                        cost = cost_comp(c, r, w, group, comp_ptr, comp_agents, Sw, Swr)
-                    else:
-                        cost = cost_a
+                    cost = accept_trial(c, p0, p1, nr, comp_ptr, comp_agents, comp_gptr,
+                                        comp_groups, group, U, A, r, Ut, At, rt, Sw, Swr, Swt,
+                                        Swrt, robust, w_base, w, huber_k, cost_a)
             # λ grows either way: the undamped model was not trusted over the full step.
             lam *= nu
             nu *= 2.0
