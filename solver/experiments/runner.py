@@ -17,7 +17,8 @@ cold start, used for ML), ``random`` (the trial's random guess), ``true``, ``pre
 
 from __future__ import annotations
 
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Callable, Iterable, Iterator, Sequence
+from contextlib import contextmanager
 from dataclasses import dataclass
 from typing import Any
 
@@ -344,8 +345,14 @@ def run_figures(
         )
     sizes = plan_sizes(chosen, settings)
 
-    def bar(name: str) -> Progress | None:
-        return progress(name, sizes[name]) if progress is not None else None
+    @contextmanager
+    def bar(name: str) -> Iterator[Progress | None]:
+        p = progress(name, sizes[name]) if progress is not None else None
+        try:
+            yield p
+        finally:
+            if p is not None:
+                p.close()
 
     rows: list[Row] = []
     arm = builtin_body("paper_arm")
@@ -355,41 +362,25 @@ def run_figures(
         for fig in ("fig2", "fig3"):
             if fig in chosen:
                 labels += [r for r in ARM_RUNS[fig] if r not in labels]
-        p = bar("arm")
-        try:
+        with bar("arm") as p:
             rows += run_monte_carlo("arm", arm, arm_cases, [parse_run(r) for r in labels],
                                     settings.sizes.arm_trials, settings, p)
-        finally:
-            if p is not None:
-                p.close()
     if "fig2" in chosen:
         full = builtin_body("full_body")
-        p = bar("full_body")
-        try:
+        with bar("full_body") as p:
             rows += run_monte_carlo("full_body", full, (config.FULL_BODY_CASE,),
                                     [parse_run(r) for r in FULL_BODY_RUNS],
                                     settings.sizes.full_body_trials, settings, p)
-        finally:
-            if p is not None:
-                p.close()
     if "fig4" in chosen:
-        p = bar("trajectory")
-        try:
+        with bar("trajectory") as p:
             rows += run_trajectory("trajectory", arm, ("asynchronous",),
                                    [parse_run(r) for r in TRAJECTORY_RUNS],
                                    settings.sizes.trajectory_steps, settings.sizes.trajectory_runs,
                                    settings.paper_max_iterations, settings, p)
-        finally:
-            if p is not None:
-                p.close()
     if "iterations" in chosen:
-        p = bar("iterations")
-        try:
+        with bar("iterations") as p:
             rows += run_trajectory("iterations", arm, config.ARM_CASES,
                                    [parse_run(r) for r in TRAJECTORY_RUNS],
                                    settings.sizes.iteration_steps, settings.sizes.iteration_runs,
                                    settings.iterations_cap, settings, p)
-        finally:
-            if p is not None:
-                p.close()
     return rows
