@@ -13,14 +13,14 @@ import argparse
 import os
 import signal
 import socket
-import subprocess
 import sys
 import tempfile
-import threading
 import time
 from pathlib import Path
 from types import FrameType
 from typing import Any
+
+from gateway.child import ChildProcess
 
 
 def configure(p: argparse.ArgumentParser) -> None:
@@ -41,49 +41,6 @@ def _free_port() -> int:
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
         s.bind(("127.0.0.1", 0))
         return int(s.getsockname()[1])
-
-
-class _Child:
-    """A subprocess whose output lines are kept (and optionally echoed)."""
-
-    def __init__(self, argv: list[str], name: str, env: dict[str, str]) -> None:
-        self.name = name
-        self.p = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-                                  stdin=subprocess.DEVNULL, env=env)
-        self.lines: list[str] = []
-        self._t = threading.Thread(target=self._pump, name=f"demo-{name}", daemon=True)
-        self._t.start()
-
-    def _pump(self) -> None:
-        assert self.p.stdout is not None
-        for raw in self.p.stdout:
-            self.lines.append(raw.decode("utf-8", "replace").rstrip())
-
-    def wait_line(self, needle: str, timeout_s: float) -> bool:
-        end = time.monotonic() + timeout_s
-        while time.monotonic() < end:
-            if any(needle in line for line in list(self.lines)):
-                return True
-            if self.p.poll() is not None:
-                return False
-            time.sleep(0.05)
-        return False
-
-    def stop(self, timeout_s: float = 10.0) -> int:
-        if self.p.poll() is None:
-            self.p.send_signal(signal.SIGTERM)
-        try:
-            rc = self.p.wait(timeout_s)
-        except subprocess.TimeoutExpired:
-            self.p.kill()
-            rc = self.p.wait()
-        self._t.join(2)
-        if self.p.stdout is not None:
-            self.p.stdout.close()
-        return rc
-
-    def tail(self, n: int = 15) -> str:
-        return "\n".join(self.lines[-n:])
 
 
 def _crlb_reference(body: Any, truth_file: Path, every: int = 10) -> dict[str, float]:
@@ -148,8 +105,8 @@ def main(args: argparse.Namespace) -> int:
             sim_argv += ["--clock-case", args.clock_case]
         print(f"demo: simulated hub ({args.body}, {args.motion}, {args.rate:g} Hz) on a pty, "
               f"gateway on it, Zenoh on {ep}")
-        sim = _Child(sim_argv, "sim", env)
-        gw: _Child | None = None
+        sim = ChildProcess(sim_argv, env, "sim")
+        gw: ChildProcess | None = None
         watcher: Watcher | None = None
         summary: dict[str, Any] = {}
         ok = False
@@ -157,8 +114,8 @@ def main(args: argparse.Namespace) -> int:
             if not sim.wait_line("ready", 60):
                 print(f"demo: the simulator did not start:\n{sim.tail()}", file=sys.stderr)
                 return 1
-            gw = _Child([sys.executable, "-m", "gateway.cli", "run", "--config", str(cfg),
-                         "--port", str(link), "--listen", ep], "gateway", env)
+            gw = ChildProcess([sys.executable, "-m", "gateway.cli", "run", "--config", str(cfg),
+                               "--port", str(link), "--listen", ep], env, "gateway")
             watcher = Watcher("demo", connect=[ep], truth=truth)
             print("demo: waiting for the first pose (the very first start compiles the "
                   "solver, which can take a minute)...")

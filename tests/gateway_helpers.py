@@ -6,7 +6,6 @@ from __future__ import annotations
 import json
 import os
 import queue
-import signal
 import socket
 import subprocess
 import sys
@@ -18,6 +17,8 @@ from pathlib import Path
 from typing import Any
 
 import pytest
+
+from gateway.child import ChildProcess
 
 REPO = Path(__file__).resolve().parent.parent
 VENV_BIN = Path(sys.executable).parent
@@ -198,56 +199,23 @@ def subprocess_env(extra: dict[str, str] | None = None) -> dict[str, str]:
     return env
 
 
-class Proc:
-    """A subprocess whose output is collected by a thread (so pipes never fill up)."""
+class Proc(ChildProcess):
+    """The product's :class:`~gateway.child.ChildProcess`, run from the repository, whose
+    waits fail the test (with the child's output) instead of returning None."""
 
     def __init__(self, argv: list[str], env: dict[str, str], name: str) -> None:
-        self.name = name
-        self.argv = argv
-        self.p = subprocess.Popen(argv, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-                                  stdin=subprocess.DEVNULL, cwd=str(REPO))
-        self.lines: list[str] = []
-        self._t = threading.Thread(target=self._pump, name=f"pump-{name}", daemon=True)
-        self._t.start()
-
-    def _pump(self) -> None:
-        assert self.p.stdout is not None
-        for raw in self.p.stdout:
-            self.lines.append(raw.decode("utf-8", "replace").rstrip("\n"))
-
-    def output(self) -> str:
-        """Output so far."""
-        return "\n".join(self.lines)
+        super().__init__(argv, env, name, cwd=REPO)
 
     def wait_line(self, needle: str, timeout_s: float = EVENT_TIMEOUT_S) -> str:
         """The first output line containing ``needle``."""
-        deadline = time.monotonic() + timeout_s
-        while time.monotonic() < deadline:
-            for line in list(self.lines):
-                if needle in line:
-                    return line
-            if self.p.poll() is not None and not self._t.is_alive():
-                break
-            time.sleep(0.05)
-        pytest.fail(f"{self.name}: no line with {needle!r}; output:\n{self.output()[-3000:]}")
-
-    def signal(self, sig: int = signal.SIGTERM) -> None:
-        """Send a signal if still running."""
-        if self.p.poll() is None:
-            self.p.send_signal(sig)
+        line = super().wait_line(needle, timeout_s)
+        if line is None:
+            pytest.fail(f"{self.name}: no line with {needle!r}; output:\n{self.output()[-3000:]}")
+        return line
 
     def stop(self, timeout_s: float = 20.0) -> int:
         """SIGTERM, wait, SIGKILL as a last resort; returns the exit status."""
-        self.signal(signal.SIGTERM)
-        try:
-            rc = self.p.wait(timeout_s)
-        except subprocess.TimeoutExpired:
-            self.p.kill()
-            rc = self.p.wait()
-        self._t.join(5)
-        if self.p.stdout is not None:
-            self.p.stdout.close()
-        return rc
+        return super().stop(timeout_s)
 
 
 def gateway_argv(*args: str) -> list[str]:
