@@ -66,17 +66,19 @@ def test_publish_liveliness_and_info() -> None:
             key, _ = alive.wait_for(lambda k, v: True)
             assert key == "uwb/t1"
             # The subscriber may need a moment to be known to the gateway's session.
+            # Both keys are collected in the same loop: a drain may take the pose and the
+            # agent sample of one publish together.
             deadline = time.monotonic() + 30
-            got = None
-            while got is None and time.monotonic() < deadline:
+            got: dict[str, object] = {}
+            wanted = {pose_key("t1"), agent_key("t1", "elbow")}
+            while set(got) != wanted and time.monotonic() < deadline:
                 gz.publish_pose('{"seq":1}', {"elbow": '{"seq":1,"name":"elbow"}'})
                 for k, v, _ in samples.drain():
-                    if k == pose_key("t1"):
-                        got = v
+                    if k in wanted:
+                        got.setdefault(k, v)
                 time.sleep(0.1)
-            assert got == {"seq": 1}
-            k, v = samples.wait_for(lambda k, v: k == agent_key("t1", "elbow"))
-            assert v["name"] == "elbow"
+            assert got == {pose_key("t1"): {"seq": 1},
+                           agent_key("t1", "elbow"): {"seq": 1, "name": "elbow"}}
             replies = list(watcher.get(info_key("t1"), timeout=10.0))
             assert [json.loads(r.ok.payload.to_string()) for r in replies] == [{"version": "x"}]
             assert replies[0].ok.encoding == __import__("zenoh").Encoding.APPLICATION_JSON
