@@ -226,6 +226,15 @@ def main() -> int:
     say(f"production   : median {np.median(t_prod):7.1f} µs  p99 {np.percentile(t_prod, 99):7.1f}"
         f" µs  iterations median {np.median(it_prod):.0f} p99 {np.percentile(it_prod, 99):.0f}")
     say(cpu_line(prod))
+    # The solver stops when the next step is predicted below 1e-6 rad (see
+    # solver._kernels.CONTRACTION_MAX); check that against fully converged solves.
+    tight = ProductionSolver(arm, step_tol_rad=1e-12, decrement_tol=1e-16, max_iterations=50)
+    lim = float(arm.lengths.min())
+    dist = np.array([np.abs(r.positions_m - tight.solve(Measurements(f), st).positions_m).max()
+                     for r, f, st in zip(res_prod, frames, starts, strict=True)]) / lim
+    say(f"               distance to the fully converged minimum (|Δpos| / limb length): "
+        f"median {np.median(dist):.1e} rad, p99 {np.percentile(dist, 99):.1e}, max "
+        f"{dist.max():.1e}; within 1e-6 rad in {(dist <= 1e-6).mean() * 100:.1f} % of frames")
 
     t_np, d_np, it_np = [], [], []
     for i in range(n_scipy):

@@ -45,18 +45,31 @@ ST_NO_DATA = 5
 ST_DEADLINE = 6
 
 # LM iterations of plain Gauss-Newton before the exact Hessian is tried (newton=True).
-# From a warm start 0.03-0.2 rad away, GN's first steps are the safer ones, and on
-# (near) zero-residual frames GN alone is quadratic while a Newton matrix with a weak
-# direction can overshoot; after two GN steps the exact Hessian takes over, because on
-# this weakly observable geometry GN is otherwise only linear (rate 0.1-0.4 per step).
-# Measured on the accuracy bench's frames: 2 gives the fewest iterations (p99) of 0..3.
-NEWTON_AFTER = 2
+# From a warm start 0.03-0.2 rad away, GN's first step is the safer one, and on (near)
+# zero-residual frames GN alone is quadratic while a Newton matrix with a weak direction
+# can overshoot; after that the exact Hessian takes over, because on this weakly
+# observable geometry GN is otherwise only linear (rate 0.1-0.4 per step). Measured on
+# the accuracy bench's tracked frames: 2 gives the lowest p99 (5/4/7 iterations sync/
+# group/async), 1 the lowest median (4/3/4 against 4/4/4, p99 6/5/8) because two
+# consecutive Newton steps by the third iteration let the contraction test stop there.
+NEWTON_AFTER = 1
 
 # On a rejected LM step, try the 1-D quadratic minimiser along it before raising λ.
 LINE_SEARCH = True
 
 # Largest Marquardt λ at which an accepted step's size may declare convergence.
 LAM_CONVERGED = 1e-2
+
+# Convergence from the contraction of two consecutive accepted, nearly undamped exact-
+# Hessian steps s₁ > s₂: Newton converges quadratically, eₖ₊₁ ≈ C eₖ², and with C
+# estimated from the pair (C ≈ s₂/s₁²) the iterate's remaining distance to the minimum
+# is ≈ s₂·q² (q = s₂/s₁). Once ten times that is below the step tolerance the next step
+# — which would only confirm convergence — is not taken. Only trusted while the steps
+# clearly contract (q below this) and only between two Newton steps: after a Gauss-
+# Newton step the ratio says nothing about GN's linear rate, and stopping there left
+# errors of 1e-5 rad (measured). Measured against fully converged solves from ±0.05 rad
+# starts (bench/bench_solver_speed.py): ≥ 99.7 % within 1e-6 rad, all within 3e-6 rad.
+CONTRACTION_MAX = 0.5
 
 # Robust modes.
 ROBUST_NONE = 0
@@ -618,6 +631,8 @@ def lm_comp(c: int, U: np.ndarray, anchors: np.ndarray, lengths: np.ndarray, bas
         nu = 2.0
     it = 0
     conv = False
+    prev_step = 0.0  # the last accepted, nearly undamped step (0: none yet)
+    prev_newton = False  # ... and whether it was an exact-Hessian step
     while it < budget:
         dmax = 0.0
         for p in range(m):
@@ -691,13 +706,24 @@ def lm_comp(c: int, U: np.ndarray, anchors: np.ndarray, lengths: np.ndarray, bas
                 trace[it - 1] = cost
             # Only a (nearly) undamped step measures the distance to the minimum: after
             # rejections λ is large and an accepted step can be tiny far from it.
-            if (step < tol[0] or pred < tol[1]) and lam <= LAM_CONVERGED:
-                conv = True
-                break
+            if lam <= LAM_CONVERGED:
+                if step < tol[0] or pred < tol[1]:
+                    conv = True
+                    break
+                if used_newton and prev_newton and prev_step > 0.0:
+                    q = step / prev_step
+                    if q < CONTRACTION_MAX and step * q * q * 10.0 < tol[0]:
+                        conv = True
+                        break
+                prev_step = step
+                prev_newton = used_newton
+            else:
+                prev_step = 0.0
             build_comp(c, U, A, anchors, lengths, group, comp_ptr, comp_agents, comp_gptr,
                        comp_groups, loc, anc_ptr, anc_idx, r, w, Sw, Swr, E, H, g, S, jr, jc)
             sn_valid = False
         else:
+            prev_step = 0.0
             if step < tol[0]:
                 lam *= nu
                 nu *= 2.0

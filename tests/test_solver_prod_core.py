@@ -168,7 +168,8 @@ def test_chain_jacobian_matches_finite_differences_on_the_sphere(arm: Body) -> N
 def test_noise_free_frames_recover_pose_and_offsets_exactly(name: str, case: str) -> None:
     body = builtin_body(name).with_clock_case(case)
     rng = np.random.default_rng(zlib.crc32(f"{name}-{case}".encode()))
-    s = ProductionSolver(body, decrement_tol=1e-20)
+    # Exactness needs tight tolerances: the defaults stop within ~1e-7 rad of the minimum.
+    s = ProductionSolver(body, step_tol_rad=1e-10, decrement_tol=1e-20)
     for _ in range(3):
         az, po = random_pose(body, rng)
         ranges, offs = frame(body, az, po, rng, noise=False)
@@ -200,7 +201,8 @@ def test_poles_are_not_singular(arm: Body, polar: float, case: str) -> None:
     az = np.array([0.7, -2.0])
     po = np.array([polar, 1.0])
     ranges, _ = frame(body, az, po, noise=False)
-    s = ProductionSolver(body, decrement_tol=1e-20)
+    # Exactness needs tight tolerances: the defaults stop within ~1e-7 rad of the minimum.
+    s = ProductionSolver(body, step_tol_rad=1e-10, decrement_tol=1e-20)
     # start exactly at the pole, and truth at the pole from elsewhere
     for start in (Angles(np.array([0.0, -1.9]), np.array([polar, 1.05])),
                   Angles(np.array([2.5, -2.1]), np.array([abs(polar - 0.3), 0.9]))):
