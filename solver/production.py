@@ -266,6 +266,10 @@ class ProductionSolver:
         self._mmax = 2 * pb.max_comp_agents
         self._kern: Any = None
         self._entry: Any = None  # solve_frame's compiled overload for the common frame
+        # Slowest solve and slowest global search measured so far, CPU seconds (0: none
+        # yet); see solve() for how a deadline uses them.
+        self._worst_s = 0.0
+        self._search_s = 0.0
 
     # ------------------------------------------------------------------------------
     def _kernels(self) -> Any:
@@ -341,7 +345,16 @@ class ProductionSolver:
         out_off = np.full(self._ng, np.nan)
         cstats = np.zeros((self._nc, k.N_CS))
         summary = np.empty(7)
-        if deadline is None:
+        # With a deadline, a warm solve still goes through the one-call path when the time
+        # left is at least twice the slowest solve this solver has measured, global search
+        # included (a warm solve runs one when the track is lost), and a global search has
+        # been measured at all: the chunked path checks the clock between compiled calls
+        # but costs ≈ 25 µs more per frame in crossings.
+        one_call = deadline is None or (
+            not cold and self._search_s > 0.0
+            and deadline - time.perf_counter() >= 2.0 * self._worst_s)
+        if one_call:
+            c0 = time.thread_time()
             args = (*self._args, self._dirs, self._chi2, ranges, sigma, quality, use_quality,
                     qpow, U, cold, mi, self._tol, self._robust_code, self.huber_k,
                     self.rank_rtol, self.init_beam, self.init_seeds, self._nms_cos,
@@ -360,6 +373,7 @@ class ProductionSolver:
                 k.solve_frame(*args)
                 if common:
                     self._entry = _compiled_entry(k.solve_frame, args)
+            self._note_cost(time.thread_time() - c0, search=cold)
         else:
             self._solve_deadline(k, self._workspace(), ranges, sigma, quality, use_quality,
                                  qpow, U, cold, mi, deadline, out_az, out_po, out_pos,
@@ -381,8 +395,11 @@ class ProductionSolver:
         tol = self._tol
         rc = self._robust_code
         if cold:
+            c0 = time.thread_time()
             k.init_all(*args, ranges, ws, self._dirs, self._chi2, self.init_beam, self.init_seeds,
                        self._nms_cos, self.init_iterations, tol, rc, self.huber_k, U, lam, cstats)
+            # the global search is what a one-call warm solve may have to run (reinit)
+            self._note_cost(time.thread_time() - c0, search=True)
         used = 0
         hit = False
         while used < mi:
@@ -404,6 +421,14 @@ class ProductionSolver:
                          self.huber_k, U, lam, cstats)
         k.finalize_all(*args, ranges, ws, rc, self.huber_k, self.rank_rtol, self.covariance, U,
                        out_az, out_po, out_pos, out_cov, out_valid, out_off, cstats, summary)
+
+    def _note_cost(self, cpu_s: float, *, search: bool) -> None:
+        """Remember the slowest solve and whether a global search was among those measured
+        (CPU seconds: being preempted is not the solver's cost)."""
+        if search and cpu_s > self._search_s:
+            self._search_s = cpu_s
+        if cpu_s > self._worst_s:
+            self._worst_s = cpu_s
 
     def _result(self, out_az: FloatArray, out_po: FloatArray, out_pos: FloatArray,
                 out_cov: FloatArray, out_valid: NDArray[np.bool_], out_off: FloatArray,
