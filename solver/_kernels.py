@@ -711,8 +711,8 @@ def lm_comp(c: int, U: np.ndarray, anchors: np.ndarray, lengths: np.ndarray, bas
                     conv = True
                     break
                 if used_newton and prev_newton and prev_step > 0.0:
-                    q = step / prev_step
-                    if q < CONTRACTION_MAX and step * q * q * 10.0 < tol[0]:
+                    ratio = step / prev_step
+                    if ratio < CONTRACTION_MAX and step * ratio * ratio * 10.0 < tol[0]:
                         conv = True
                         break
                 prev_step = step

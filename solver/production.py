@@ -375,6 +375,7 @@ class ProductionSolver:
                     self._entry = _compiled_entry(k.solve_frame, args)
             self._note_cost(time.thread_time() - c0, search=cold)
         else:
+            assert deadline is not None  # one_call is True without a deadline
             self._solve_deadline(k, self._workspace(), ranges, sigma, quality, use_quality,
                                  qpow, U, cold, mi, deadline, out_az, out_po, out_pos,
                                  out_cov, out_valid, out_off, cstats, summary)
