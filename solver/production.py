@@ -346,14 +346,17 @@ class ProductionSolver:
         cstats = np.zeros((self._nc, k.N_CS))
         summary = np.empty(7)
         # With a deadline, a warm solve still goes through the one-call path when the time
-        # left is at least twice the slowest solve this solver has measured, global search
-        # included (a warm solve runs one when the track is lost), and a global search has
-        # been measured at all: the chunked path checks the clock between compiled calls
-        # but costs ≈ 25 µs more per frame in crossings.
+        # left covers the slowest solve this solver has measured, global search included
+        # (a warm solve runs one when the track is lost; the cold start's search, which may
+        # escalate, is the larger), and a global search has been measured at all: the
+        # chunked path checks the clock between compiled calls but costs ≈ 25 µs more per
+        # frame in crossings.
         one_call = deadline is None or (
             not cold and self._search_s > 0.0
-            and deadline - time.perf_counter() >= 2.0 * self._worst_s)
+            and deadline - time.perf_counter() >= self._worst_s)
         if one_call:
+            # a call that compiled or loaded code from the cache says nothing about solving
+            n_compiled = len(k.solve_frame.overloads)
             c0 = time.thread_time()
             args = (*self._args, self._dirs, self._chi2, ranges, sigma, quality, use_quality,
                     qpow, U, cold, mi, self._tol, self._robust_code, self.huber_k,
@@ -373,7 +376,8 @@ class ProductionSolver:
                 k.solve_frame(*args)
                 if common:
                     self._entry = _compiled_entry(k.solve_frame, args)
-            self._note_cost(time.thread_time() - c0, search=cold)
+            if len(k.solve_frame.overloads) == n_compiled:
+                self._note_cost(time.thread_time() - c0, search=cold)
         else:
             assert deadline is not None  # one_call is True without a deadline
             self._solve_deadline(k, self._workspace(), ranges, sigma, quality, use_quality,
@@ -396,11 +400,13 @@ class ProductionSolver:
         tol = self._tol
         rc = self._robust_code
         if cold:
+            n_compiled = len(k.init_all.overloads)
             c0 = time.thread_time()
             k.init_all(*args, ranges, ws, self._dirs, self._chi2, self.init_beam, self.init_seeds,
                        self._nms_cos, self.init_iterations, tol, rc, self.huber_k, U, lam, cstats)
             # the global search is what a one-call warm solve may have to run (reinit)
-            self._note_cost(time.thread_time() - c0, search=True)
+            if len(k.init_all.overloads) == n_compiled:
+                self._note_cost(time.thread_time() - c0, search=True)
         used = 0
         hit = False
         while used < mi:
