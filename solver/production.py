@@ -266,10 +266,10 @@ class ProductionSolver:
         self._mmax = 2 * pb.max_comp_agents
         self._kern: Any = None
         self._entry: Any = None  # solve_frame's compiled overload for the common frame
-        # Slowest solve and slowest global search measured so far, CPU seconds (0: none
-        # yet); see solve() for how a deadline uses them.
-        self._worst_s = 0.0
+        # Slowest cold solve (global search) measured so far, CPU seconds (0: none yet);
+        # see solve() for how a deadline uses it.
         self._search_s = 0.0
+        self._nan_offsets = np.full(self._ng, np.nan)
 
     # ------------------------------------------------------------------------------
     def _kernels(self) -> Any:
@@ -327,7 +327,11 @@ class ProductionSolver:
         if initial is not None:
             az = initial.azimuth
             po = initial.polar
-            if np.shape(az) != (na,) or np.shape(po) != (na,):
+            try:
+                bad = az.shape != (na,) or po.shape != (na,)
+            except AttributeError:  # sequences, not arrays
+                bad = np.shape(az) != (na,) or np.shape(po) != (na,)
+            if bad:
                 raise ValueError(f"initial: azimuth/polar shapes {np.shape(az)}/{np.shape(po)}, "
                                  f"expected ({na},)")
             # contiguous float64 always: another layout would make numba compile a new
@@ -342,22 +346,23 @@ class ProductionSolver:
         out_pos = np.empty((na, 3))
         out_cov = np.zeros((na, 3, 3))
         out_valid = np.empty(na, dtype=np.bool_)
-        out_off = np.full(self._ng, np.nan)
+        out_off = self._nan_offsets.copy()
         cstats = np.zeros((self._nc, k.N_CS))
         summary = np.empty(7)
         # With a deadline, a warm solve still goes through the one-call path when the time
-        # left covers the slowest solve this solver has measured, global search included
-        # (a warm solve runs one when the track is lost; the cold start's search, which may
-        # escalate, is the larger), and a global search has been measured at all: the
-        # chunked path checks the clock between compiled calls but costs ≈ 25 µs more per
-        # frame in crossings.
+        # left covers the slowest cold solve this solver has measured: a warm solve is at
+        # most its iterations plus one global search without escalation (when the track is
+        # lost), a cold one the escalating search. The chunked path checks the clock
+        # between compiled calls but costs ≈ 25 µs more per frame in crossings.
         one_call = deadline is None or (
             not cold and self._search_s > 0.0
-            and deadline - time.perf_counter() >= self._worst_s)
+            and deadline - time.perf_counter() >= self._search_s)
         if one_call:
             # a call that compiled or loaded code from the cache says nothing about solving
             n_compiled = len(k.solve_frame.overloads)
-            c0 = time.thread_time()
+            # CPU time (being preempted is not the solver's cost), only for cold solves: it
+            # is a system call, 0.5 µs
+            c0 = time.thread_time() if cold else 0.0
             args = (*self._args, self._dirs, self._chi2, ranges, sigma, quality, use_quality,
                     qpow, U, cold, mi, self._tol, self._robust_code, self.huber_k,
                     self.rank_rtol, self.init_beam, self.init_seeds, self._nms_cos,
@@ -376,8 +381,8 @@ class ProductionSolver:
                 k.solve_frame(*args)
                 if common:
                     self._entry = _compiled_entry(k.solve_frame, args)
-            if len(k.solve_frame.overloads) == n_compiled:
-                self._note_cost(time.thread_time() - c0, search=cold)
+            if cold and len(k.solve_frame.overloads) == n_compiled:
+                self._note_search(time.thread_time() - c0)
         else:
             assert deadline is not None  # one_call is True without a deadline
             self._solve_deadline(k, self._workspace(), ranges, sigma, quality, use_quality,
@@ -406,7 +411,7 @@ class ProductionSolver:
                        self._nms_cos, self.init_iterations, tol, rc, self.huber_k, U, lam, cstats)
             # the global search is what a one-call warm solve may have to run (reinit)
             if len(k.init_all.overloads) == n_compiled:
-                self._note_cost(time.thread_time() - c0, search=True)
+                self._note_search(time.thread_time() - c0)
         used = 0
         hit = False
         while used < mi:
@@ -429,13 +434,10 @@ class ProductionSolver:
         k.finalize_all(*args, ranges, ws, rc, self.huber_k, self.rank_rtol, self.covariance, U,
                        out_az, out_po, out_pos, out_cov, out_valid, out_off, cstats, summary)
 
-    def _note_cost(self, cpu_s: float, *, search: bool) -> None:
-        """Remember the slowest solve and whether a global search was among those measured
-        (CPU seconds: being preempted is not the solver's cost)."""
-        if search and cpu_s > self._search_s:
+    def _note_search(self, cpu_s: float) -> None:
+        """Remember the slowest cold solve (global search), CPU seconds."""
+        if cpu_s > self._search_s:
             self._search_s = cpu_s
-        if cpu_s > self._worst_s:
-            self._worst_s = cpu_s
 
     def _result(self, out_az: FloatArray, out_po: FloatArray, out_pos: FloatArray,
                 out_cov: FloatArray, out_valid: NDArray[np.bool_], out_off: FloatArray,
