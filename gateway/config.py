@@ -2,7 +2,8 @@
 
 The schema (documented in ``docs/config.md``)::
 
-    [gateway]    id, status_period_s, stats_window, handoff_depth, handoff_max_wait
+    [gateway]    id, status_period_s, stats_window, handoff_depth, handoff_max_wait,
+                 handoff_min_wait_s
     [body]       builtin = "paper_arm" (the default) | file = "arm.toml" | the body
                  schema inline; clock_case (optional)
     [clock_groups]   agent name -> clock group (overrides the body's grouping)
@@ -118,6 +119,7 @@ class GatewayConfig:
     stats_window: int = 2000
     handoff_depth: int = 8
     handoff_max_wait: float = 3.0
+    handoff_min_wait_s: float = 0.01
     serial: SerialConfig = field(default_factory=SerialConfig)
     solver: SolverConfig = field(default_factory=SolverConfig)
     predictor: PredictorConfig = field(default_factory=PredictorConfig)
@@ -131,7 +133,8 @@ class GatewayConfig:
             "source": self.source,
             "gateway": {"id": self.gateway_id, "status_period_s": self.status_period_s,
                         "stats_window": self.stats_window, "handoff_depth": self.handoff_depth,
-                        "handoff_max_wait": self.handoff_max_wait},
+                        "handoff_max_wait": self.handoff_max_wait,
+                        "handoff_min_wait_s": self.handoff_min_wait_s},
             "body": self.body.to_dict(),
             "serial": {"port": self.serial.port, "baudrate": self.serial.baudrate,
                        "read_timeout_s": self.serial.read_timeout_s},
@@ -155,7 +158,8 @@ class GatewayConfig:
 # --- loading ----------------------------------------------------------------------------
 
 _SECTIONS: dict[str, set[str]] = {
-    "gateway": {"id", "status_period_s", "stats_window", "handoff_depth", "handoff_max_wait"},
+    "gateway": {"id", "status_period_s", "stats_window", "handoff_depth", "handoff_max_wait",
+                "handoff_min_wait_s"},
     "body": set(),  # checked by the body loader
     "clock_groups": set(),
     "serial": {"port", "baudrate", "read_timeout_s"},
@@ -309,6 +313,7 @@ def _build(data: Mapping[str, Any], base: Path, where: str) -> GatewayConfig:
         stats_window=_int(g, "stats_window", "gateway", 2000, lo=10, hi=10_000_000),
         handoff_depth=_int(g, "handoff_depth", "gateway", 8, lo=1, hi=1000),
         handoff_max_wait=_float(g, "handoff_max_wait", "gateway", 3.0, lo=0.0, hi=1000.0),
+        handoff_min_wait_s=_float(g, "handoff_min_wait_s", "gateway", 0.01, lo=0.0, hi=10.0),
         serial=serial,
         solver=solver,
         predictor=predictor,

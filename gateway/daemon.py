@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import gc
 import logging
+import math
 import signal
 import sys
 import threading
@@ -45,6 +46,22 @@ from gateway.zenoh_io import GatewayZenoh, dumps
 
 _log = logging.getLogger(__name__)
 
+def handoff_limits(cfg: GatewayConfig, period_s: float) -> tuple[int, int]:
+    """(max wait in ns, capacity) of the hand-off for rounds every ``period_s`` seconds.
+
+    A queued round may wait ``handoff_max_wait`` periods, but at least
+    ``handoff_min_wait_s`` (at 1 kHz three periods are shorter than the OS scheduling
+    stalls of a busy machine); the queue holds at least ``handoff_depth`` rounds and
+    always every round still within that wait, so a stall does not drop fresh rounds by
+    capacity.
+    """
+    wait_s = max(period_s * cfg.handoff_max_wait, cfg.handoff_min_wait_s)
+    capacity = max(cfg.handoff_depth, min(math.ceil(wait_s / period_s) + 1, 10_000))
+    if cfg.handoff_depth == 1:
+        capacity = 1  # pure newest-wins, as configured
+    return int(wait_s * 1e9), capacity
+
+
 #: Back-off between attempts to open an absent device, seconds.
 REOPEN_BACKOFF_S = (0.1, 0.2, 0.5, 1.0, 2.0)
 
@@ -67,6 +84,7 @@ class Reader:
         self.decoder = StreamDecoder()
         self.converter = RangeConverter(RangeConfig.from_body(cfg.body))
         self.period = PeriodEstimator(max_step_s=max(cfg.predictor.reset_gap_s, 0.05))
+        self._limits_period: float | None = None  # the period the hand-off limits are for
         self.epoch = 0
         self.state = "starting"
         self.state_changes = 0
@@ -183,8 +201,10 @@ class Reader:
                 self.rounds += 1
                 self.last_round_unix_s = received_unix_s
                 period = self.period.update(rr.hub_time_s)
-                if period is not None:
-                    self.handoff.max_wait_ns = int(period * self.cfg.handoff_max_wait * 1e9)
+                if period is not None and period != self._limits_period:
+                    self._limits_period = period
+                    self.handoff.max_wait_ns, self.handoff.capacity = handoff_limits(
+                        self.cfg, period)
                 self.handoff.put(RoundItem(rr, received_ns, received_unix_s, self.epoch, period),
                                  received_ns)
                 handed += 1
@@ -216,9 +236,8 @@ class Daemon:
         self.cfg = cfg
         self.notifier = notifier or Notifier()
         self.stop_event = threading.Event()
-        self.handoff: NewestWins[RoundItem] = NewestWins(
-            cfg.handoff_depth,
-            int(cfg.solver.initial_period_s * cfg.handoff_max_wait * 1e9))
+        wait_ns, capacity = handoff_limits(cfg, cfg.solver.initial_period_s)
+        self.handoff: NewestWins[RoundItem] = NewestWins(capacity, wait_ns)
         self.pipeline = pipeline or Pipeline(cfg)
         self._transport_factory = transport_factory
         self.recorder: Recorder | None = None

@@ -29,7 +29,8 @@ class NewestWins(Generic[T]):
     Args:
         capacity: most items held (>= 1).
         max_wait_ns: an item older than this is dropped at ``get`` when a newer one
-            waits (None: never, only capacity drops). Can be changed at run time.
+            waits (None: never, only capacity drops). Can be changed at run time, as
+            can ``capacity`` (keep it ≥ 1).
 
     Raises:
         ValueError: capacity < 1.
@@ -40,7 +41,7 @@ class NewestWins(Generic[T]):
             raise ValueError(f"capacity must be at least 1, got {capacity}")
         self._cond = threading.Condition(threading.Lock())
         self._items: deque[tuple[int, T]] = deque()
-        self._capacity = capacity
+        self.capacity = capacity
         self.max_wait_ns = max_wait_ns
         self._closed = False
         self.put_count = 0
@@ -52,10 +53,11 @@ class NewestWins(Generic[T]):
         True when an older item had to be dropped. Never blocks beyond the lock."""
         t = time.perf_counter_ns() if t_ns is None else t_ns
         with self._cond:
-            dropped = len(self._items) >= self._capacity
-            if dropped:
+            dropped = False
+            while len(self._items) >= self.capacity:  # the capacity may have been lowered
                 self._items.popleft()
                 self.skipped += 1
+                dropped = True
             self._items.append((t, item))
             self.put_count += 1
             self._cond.notify()

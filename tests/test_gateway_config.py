@@ -53,6 +53,7 @@ def test_default_config_is_the_paper_arm() -> None:
         ({"body": {"builtin": "paper_arm", "clock_case": "sometimes"}}, "body.clock_case"),
         ({"body": {"builtin": "octopus"}}, "body"),
         ({"record": {"max_file_bytes": 10}}, "record.max_file_bytes"),
+        ({"gateway": {"handoff_min_wait_s": -0.1}}, "gateway.handoff_min_wait_s"),
         ({"surprise": {}}, "surprise"),
     ],
 )

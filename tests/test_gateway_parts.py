@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import threading
 from pathlib import Path
@@ -12,6 +13,8 @@ from gateway_helpers import NotifySocket
 from hypothesis import given
 from hypothesis import strategies as st
 
+from gateway.config import default_config
+from gateway.daemon import handoff_limits
 from gateway.errors import CaptureError
 from gateway.handoff import NewestWins
 from gateway.recorder import Recorder, capture_files, read_capture
@@ -110,6 +113,23 @@ def test_handoff_accounting_property(ops: list[int], capacity: int,
             h.put(i, t_ns=clock)
         assert h.pending <= capacity
     assert h.put_count == h.taken + h.skipped + h.pending
+
+
+def test_handoff_limits_cover_a_stall_at_any_rate() -> None:
+    cfg = default_config()  # wait 3 periods, at least 10 ms; depth 8
+    # 1 kHz: three periods are 3 ms, the floor makes it 10 ms and the queue 11 rounds
+    assert handoff_limits(cfg, 0.001) == (10_000_000, 11)
+    # 100 Hz: three periods (30 ms) exceed the floor; 4 rounds fit in depth 8
+    assert handoff_limits(cfg, 0.01) == (30_000_000, 8)
+    newest = dataclasses.replace(cfg, handoff_depth=1)
+    assert handoff_limits(newest, 0.001) == (10_000_000, 1)
+    h: NewestWins[int] = NewestWins(capacity=4)
+    for k in range(4):
+        h.put(k, t_ns=k)
+    h.capacity = 2  # lowered at run time: the next put trims to the new size
+    h.put(9, t_ns=9)
+    assert h.pending == 2 and h.skipped == 3
+    assert [h.get(0.0), h.get(0.0)] == [3, 9]
 
 
 def test_handoff_queue_absorbs_a_hiccup_then_jumps_to_newest() -> None:

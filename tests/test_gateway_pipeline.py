@@ -121,7 +121,8 @@ def test_reader_on_simulated_bytes_epochs_and_skips() -> None:
     reaches the hand-off, the reboot bumps the epoch, a busy solver means skips."""
     from sim_device.faults import FaultConfig
 
-    cfg = default_config()
+    # newest-wins only: the reader sizes the hand-off from the configuration
+    cfg = replace(default_config(), handoff_depth=1)
     hub = SimulatedHub(SimConfig(seed=2, rate_hz=100, faults=FaultConfig(reboot_at=(0.5,))))
     data = b"".join(hub.flush() + [w for w, _ in hub.rounds(100)])
     h: NewestWins[RoundItem] = NewestWins()
