@@ -46,6 +46,7 @@ from gateway.zenoh_io import GatewayZenoh, dumps
 
 _log = logging.getLogger(__name__)
 
+
 def handoff_limits(cfg: GatewayConfig, period_s: float) -> tuple[int, int]:
     """(max wait in ns, capacity) of the hand-off for rounds every ``period_s`` seconds.
 

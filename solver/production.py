@@ -21,9 +21,11 @@ every kernel. The method is described in ``docs/solver.md``.
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import math
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass
 from typing import Any
 
@@ -358,11 +360,6 @@ class ProductionSolver:
             not cold and self._search_s > 0.0
             and deadline - time.perf_counter() >= self._search_s)
         if one_call:
-            # a call that compiled or loaded code from the cache says nothing about solving
-            n_compiled = len(k.solve_frame.overloads)
-            # CPU time (being preempted is not the solver's cost), only for cold solves: it
-            # is a system call, 0.5 µs
-            c0 = time.thread_time() if cold else 0.0
             args = (*self._args, self._dirs, self._chi2, ranges, sigma, quality, use_quality,
                     qpow, U, cold, mi, self._tol, self._robust_code, self.huber_k,
                     self.rank_rtol, self.init_beam, self.init_seeds, self._nms_cos,
@@ -375,14 +372,11 @@ class ProductionSolver:
             # given, a read-only or unaligned ranges array) goes through the dispatcher.
             common = (sigma is self._sigma and not use_quality and type(ranges) is np.ndarray
                       and ranges.flags.writeable and ranges.flags.aligned)
-            if common and self._entry is not None:
-                self._entry(*args)
+            if cold:
+                with self._measured_search(k.solve_frame):
+                    self._solve_one_call(k, args, common)
             else:
-                k.solve_frame(*args)
-                if common:
-                    self._entry = _compiled_entry(k.solve_frame, args)
-            if cold and len(k.solve_frame.overloads) == n_compiled:
-                self._note_search(time.thread_time() - c0)
+                self._solve_one_call(k, args, common)
         else:
             assert deadline is not None  # one_call is True without a deadline
             self._solve_deadline(k, self._workspace(), ranges, sigma, quality, use_quality,
@@ -405,13 +399,10 @@ class ProductionSolver:
         tol = self._tol
         rc = self._robust_code
         if cold:
-            n_compiled = len(k.init_all.overloads)
-            c0 = time.thread_time()
-            k.init_all(*args, ranges, ws, self._dirs, self._chi2, self.init_beam, self.init_seeds,
-                       self._nms_cos, self.init_iterations, tol, rc, self.huber_k, U, lam, cstats)
-            # the global search is what a one-call warm solve may have to run (reinit)
-            if len(k.init_all.overloads) == n_compiled:
-                self._note_search(time.thread_time() - c0)
+            with self._measured_search(k.init_all):
+                k.init_all(*args, ranges, ws, self._dirs, self._chi2, self.init_beam,
+                           self.init_seeds, self._nms_cos, self.init_iterations, tol, rc,
+                           self.huber_k, U, lam, cstats)
         used = 0
         hit = False
         while used < mi:
@@ -434,9 +425,26 @@ class ProductionSolver:
         k.finalize_all(*args, ranges, ws, rc, self.huber_k, self.rank_rtol, self.covariance, U,
                        out_az, out_po, out_pos, out_cov, out_valid, out_off, cstats, summary)
 
-    def _note_search(self, cpu_s: float) -> None:
-        """Remember the slowest cold solve (global search), CPU seconds."""
-        if cpu_s > self._search_s:
+    def _solve_one_call(self, k: Any, args: tuple[Any, ...], common: bool) -> None:
+        """``solve_frame`` on ``args``: through its compiled overload for the common frame
+        (see :meth:`solve`), else through numba's dispatcher."""
+        if common and self._entry is not None:
+            self._entry(*args)
+        else:
+            k.solve_frame(*args)
+            if common:
+                self._entry = _compiled_entry(k.solve_frame, args)
+
+    @contextlib.contextmanager
+    def _measured_search(self, dispatcher: Any) -> Iterator[None]:
+        """Time a cold solve (the global search) in CPU seconds — being preempted is not
+        the solver's cost — and keep the slowest; a call that compiled or loaded code from
+        the cache says nothing about solving and is not kept."""
+        n_compiled = len(dispatcher.overloads)
+        c0 = time.thread_time()
+        yield
+        cpu_s = time.thread_time() - c0
+        if len(dispatcher.overloads) == n_compiled and cpu_s > self._search_s:
             self._search_s = cpu_s
 
     def _result(self, out_az: FloatArray, out_po: FloatArray, out_pos: FloatArray,
