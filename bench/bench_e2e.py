@@ -8,7 +8,9 @@ round's pose arrives. Reported per scenario:
 
 * latency from the write of a round to the arrival of its pose: p50 / p99 / max;
 * rounds written, poses received, rounds the daemon skipped (newest-wins hand-off);
-* CPU of the daemon process per round (user + system, from /proc) and in % of one core.
+* CPU of the daemon process per round (user + system, from /proc) and in % of one core,
+  and per round for its busiest threads by name (``main``: the loop; ``uwb-reader``;
+  Zenoh's ``tx-0`` …).
 
 Baseline, measured in the same run: a bare relay (read the pty, publish each chunk on
 Zenoh; no decoding, no solving) over the same path, so ``ratio`` = daemon latency over
@@ -59,6 +61,22 @@ def cpu_s(pid: int) -> float:
     return (int(fields[11]) + int(fields[12])) / CLK_TCK
 
 
+def thread_cpu_s(pid: int) -> dict[str, float]:
+    """User + system CPU seconds per thread name of a process ("main" for the main
+    thread; threads of one name, such as Zenoh's workers, summed)."""
+    out: dict[str, float] = {}
+    for tid in os.listdir(f"/proc/{pid}/task"):
+        try:
+            with open(f"/proc/{pid}/task/{tid}/stat") as fh:
+                text = fh.read()
+        except OSError:
+            continue  # the thread ended while we looked
+        name = "main" if tid == str(pid) else text[text.index("(") + 1:text.rindex(")")]
+        fields = text.rsplit(")", 1)[1].split()
+        out[name] = out.get(name, 0.0) + (int(fields[11]) + int(fields[12])) / CLK_TCK
+    return out
+
+
 @dataclass
 class Result:
     name: str
@@ -72,6 +90,8 @@ class Result:
     cpu_us_per_round: float
     cpu_pct: float
     daemon_p99_us: float | None = None
+    #: CPU µs per round of the daemon's busiest threads, by thread name
+    threads_us_per_round: dict[str, float] | None = None
 
 
 def generate(body: str, rate_hz: float, n_rounds: int, seed: int) -> list[tuple[int, bytes]]:
@@ -130,6 +150,7 @@ def run_scenario(name: str, body: str, rate_hz: float, duration_s: float, *,
         written: dict[int, float] = {}
         period = 1.0 / rate_hz
         c0 = cpu_s(proc.pid)
+        th0 = thread_cpu_s(proc.pid)
         t0 = time.perf_counter()
         for k, (seq, data) in enumerate(rounds):
             target = t0 + k * period
@@ -141,6 +162,7 @@ def run_scenario(name: str, body: str, rate_hz: float, duration_s: float, *,
         wall = time.perf_counter() - t0
         time.sleep(1.0)
         c1 = cpu_s(proc.pid)
+        th1 = thread_cpu_s(proc.pid)
         sub.undeclare()
     finally:
         session.close()
@@ -178,6 +200,8 @@ def run_scenario(name: str, body: str, rate_hz: float, duration_s: float, *,
         max_us=float(np.max(a)), cpu_us_per_round=cpu / max(1, len(rounds)) * 1e6,
         cpu_pct=100.0 * cpu / wall,
         daemon_p99_us=float(np.percentile(daemon_lat, 99)) if daemon_lat else None,
+        threads_us_per_round={k: (v - th0.get(k, 0.0)) / max(1, len(rounds)) * 1e6
+                              for k, v in th1.items() if v - th0.get(k, 0.0) > 0},
     )
 
 
@@ -255,6 +279,12 @@ def main() -> int:
         print(f"{r.name:<34} {r.written:7d} {r.received:7d} {r.skipped:5d} {r.p50_us:8.0f} "
               f"{r.p99_us:8.0f} {r.max_us:8.0f} {r.cpu_us_per_round:9.0f} {r.cpu_pct:6.1f} "
               f"{ratio}")
+    print()
+    for r in results:
+        if r.threads_us_per_round:
+            top = sorted(r.threads_us_per_round.items(), key=lambda kv: -kv[1])[:4]
+            print(f"{r.name}: CPU per round by thread: "
+                  + ", ".join(f"{k} {v:.0f} us" for k, v in top))
     print()
     for r in results:
         if r.name == "gateway, paper arm 1 kHz":

@@ -42,6 +42,7 @@ from gateway.pipeline import PeriodEstimator, Pipeline, RoundItem
 from gateway.recorder import Recorder
 from gateway.sd_notify import Notifier
 from gateway.stats import SlidingWindow
+from gateway.threadname import name_native_thread
 from gateway.zenoh_io import GatewayZenoh, dumps
 
 _log = logging.getLogger(__name__)
@@ -146,6 +147,7 @@ class Reader:
                 _log.warning("closing the serial port: %s", exc)
 
     def _run(self) -> None:
+        name_native_thread("uwb-reader")
         try:
             self._transport = self._open()
             if self._transport is None:

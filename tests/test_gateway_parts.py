@@ -193,3 +193,19 @@ def test_capture_errors(tmp_path: Path) -> None:
         capture_files(tmp_path / "nope.bin")
     with pytest.raises(CaptureError, match=r"no \.bin record files"):
         capture_files(tmp_path)
+
+
+def test_native_thread_name_shows_in_proc() -> None:
+    from gateway.threadname import name_native_thread
+
+    seen: list[str] = []
+
+    def body() -> None:
+        name_native_thread("uwb-test-thread-long-name")
+        with open(f"/proc/self/task/{threading.get_native_id()}/comm") as fh:
+            seen.append(fh.read().strip())
+
+    t = threading.Thread(target=body)
+    t.start()
+    t.join()
+    assert seen == ["uwb-test-thread"]  # cut to the kernel's 15 bytes
