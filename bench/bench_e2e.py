@@ -12,9 +12,10 @@ round's pose arrives. Reported per scenario:
   and per round for its busiest threads by name (``main``: the loop; ``uwb-reader``;
   Zenoh's ``tx-0`` …).
 
-Baseline, measured in the same run: a bare relay (read the pty, publish each chunk on
-Zenoh; no decoding, no solving) over the same path, so ``ratio`` = daemon latency over
-the floor of pty + Zenoh on this machine.
+Baselines, measured in the same run: a bare relay (read the pty, publish each chunk on
+Zenoh; no decoding, no solving) over the same path at 1 kHz and at 100 Hz, so
+``p50/base`` and ``cpu/base`` = the daemon's latency and CPU per round over that floor
+of pty + Zenoh on this machine, at the same rate where there is a relay run for it.
 
 Goals (issue 5): paper's arm at 1 kHz for 60 s with no skipped round and p99 ≤ 2 ms;
 CPU ≤ 5 % of a core at 100 Hz. ``--quick`` shortens every scenario (not the goal run).
@@ -258,6 +259,7 @@ def main() -> int:
     q = args.quick
     scenarios = [
         ("baseline relay, paper arm 1 kHz", "paper_arm", 1000.0, 5.0 if q else 20.0, True),
+        ("baseline relay, paper arm 100 Hz", "paper_arm", 100.0, 5.0 if q else 20.0, True),
         ("gateway, paper arm 100 Hz", "paper_arm", 100.0, 5.0 if q else 20.0, False),
         ("gateway, paper arm 1 kHz", "paper_arm", 1000.0, 5.0 if q else 60.0, False),
         ("gateway, full body 200 Hz", "full_body", 200.0, 5.0 if q else 20.0, False),
@@ -270,15 +272,21 @@ def main() -> int:
         results.append(run_scenario(name, body, rate, dur, relay=relay,
                                     predictor=args.predictor,
                                     handoff_max_wait=args.handoff_max_wait))
-    base = next((r for r in results if r.name.startswith("baseline")), None)
+    # the baseline of a scenario: the bare relay at the same rate, else the first one
+    bases = {r.rate_hz: r for r in results if r.name.startswith("baseline")}
+    first = next(iter(bases.values()), None)
     print()
     print(f"{'scenario':<34} {'rounds':>7} {'poses':>7} {'skip':>5} {'p50 us':>8} "
-          f"{'p99 us':>8} {'max us':>8} {'cpu us/r':>9} {'cpu %':>6} {'p50/base':>9}")
+          f"{'p99 us':>8} {'max us':>8} {'cpu us/r':>9} {'cpu %':>6} {'p50/base':>9} "
+          f"{'cpu/base':>9}")
     for r in results:
-        ratio = f"{r.p50_us / base.p50_us:9.2f}" if base and r is not base else f"{'-':>9}"
+        base = bases.get(r.rate_hz, first)
+        own = base is None or r.name.startswith("baseline")
+        ratio = f"{'-':>9}" if own else f"{r.p50_us / base.p50_us:9.2f}"
+        cpu_ratio = f"{'-':>9}" if own else f"{r.cpu_us_per_round / base.cpu_us_per_round:9.2f}"
         print(f"{r.name:<34} {r.written:7d} {r.received:7d} {r.skipped:5d} {r.p50_us:8.0f} "
               f"{r.p99_us:8.0f} {r.max_us:8.0f} {r.cpu_us_per_round:9.0f} {r.cpu_pct:6.1f} "
-              f"{ratio}")
+              f"{ratio} {cpu_ratio}")
     print()
     for r in results:
         if r.threads_us_per_round:
