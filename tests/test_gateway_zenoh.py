@@ -101,3 +101,17 @@ def test_listen_port_in_use_is_reported() -> None:
             GatewayZenoh(cfg, info=lambda: "{}")
     finally:
         holder.close()
+
+
+def test_dumps_is_compact_json_with_null_for_non_finite() -> None:
+    import math
+
+    import numpy as np
+
+    from gateway.zenoh_io import dumps
+
+    text = dumps({"a": [1.5, np.float64(2.25)], 3: True, "s": "µ"})
+    assert text == '{"a":[1.5,2.25],"3":true,"s":"µ"}'
+    assert json.loads(dumps({"x": math.nan, "y": math.inf})) == {"x": None, "y": None}
+    with pytest.raises(TypeError, match="cannot encode as JSON"):
+        dumps({"x": object()})
