@@ -23,12 +23,14 @@ SETTINGS = settings(max_examples=60, deadline=None,
 angle = st.floats(-math.pi, math.pi, allow_nan=False)
 polar = st.floats(0.25, math.pi - 0.25, allow_nan=False)
 small = st.floats(-0.15, 0.15, allow_nan=False)
+# a clock case, a pose, a start within 0.15 rad of it and a noise seed
+NEAR_TRUTH = given(case=st.sampled_from(sorted(SOLVERS)), az=st.tuples(angle, angle),
+                   po=st.tuples(polar, polar), daz=st.tuples(small, small),
+                   dpo=st.tuples(small, small), seed=st.integers(0, 2**32 - 1))
 
 
 @SETTINGS
-@given(case=st.sampled_from(sorted(SOLVERS)), az=st.tuples(angle, angle),
-       po=st.tuples(polar, polar), daz=st.tuples(small, small), dpo=st.tuples(small, small),
-       seed=st.integers(0, 2**32 - 1))
+@NEAR_TRUTH
 def test_starts_near_the_truth_converge_to_the_local_ml_solution(
         case: str, az: tuple[float, float], po: tuple[float, float],
         daz: tuple[float, float], dpo: tuple[float, float], seed: int) -> None:
@@ -105,13 +107,11 @@ def test_any_start_and_missing_data_give_finite_flagged_results(
 
 TIGHT = {case: ProductionSolver(ARM.with_clock_case(case), step_tol_rad=1e-12,
                                 decrement_tol=1e-16, max_iterations=60)
-         for case in ("synchronous", "group", "asynchronous")}
+         for case in SOLVERS}
 
 
 @SETTINGS
-@given(case=st.sampled_from(sorted(SOLVERS)), az=st.tuples(angle, angle),
-       po=st.tuples(polar, polar), daz=st.tuples(small, small), dpo=st.tuples(small, small),
-       seed=st.integers(0, 2**32 - 1))
+@NEAR_TRUTH
 def test_default_stop_is_close_to_the_fully_converged_minimum(
         case: str, az: tuple[float, float], po: tuple[float, float],
         daz: tuple[float, float], dpo: tuple[float, float], seed: int) -> None:
