@@ -68,7 +68,7 @@ LAM_CONVERGED = 1e-2
 # clearly contract (q below this) and only between two Newton steps: after a Gauss-
 # Newton step the ratio says nothing about GN's linear rate, and stopping there left
 # errors of 1e-5 rad (measured). Measured against fully converged solves from ±0.05 rad
-# starts (bench/bench_solver_speed.py): ≥ 99.7 % within 1e-6 rad, all within 3e-6 rad.
+# starts (bench/bench_solver_speed.py): 99.7 % within 1e-6 rad, all within 5e-6 rad.
 CONTRACTION_MAX = 0.5
 
 # Robust modes.
