@@ -28,7 +28,9 @@ group (N(0, 0.3 m)). For each clock case:
 * the CRLB (solver.crlb) at the true pose of each frame.
 
 Printed per case and agent: mean squared position error (cm²) of each solver, the mean
-CRLB trace, production/CRLB (target ≤ 1.10) and production/ML (target ≤ 1.02); and the
+CRLB trace, production/CRLB (target ≤ 1.10) and production/ML (target ≤ 1.02) — with a
+filtering predictor (``--predictor alpha_beta`` or ``kalman``) also that of the filter's
+estimate the gateway publishes as ``agents[].smoothed``; and the
 warm-started iteration counts to a 1e-6 rad step (target median ≤ 3, p99 ≤ 6), with the
 paper method's beside them.
 
@@ -55,6 +57,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from gateway.config import PredictorConfig
+from gateway.pipeline import SMOOTHING_PREDICTORS
 from solver import kinematics
 from solver.api import Angles, Measurements, Solver, SolveResult
 from solver.body import Body, builtin_body
@@ -105,13 +108,15 @@ class Run:
     statuses: dict[str, int]
     estimates: list[Angles]
     start_rad: np.ndarray  # (warm frames,) start-to-estimate rotation, largest limb
+    smoothed_sq_err: np.ndarray | None  # (n_frames, n_agents) m², of a filter's estimate
 
 
 def run_tracked(solver: Solver, body: Body, poses: list[Angles], frames: list[Measurements],
                 predictor: str, label: str) -> Run:
     """Solve every frame, warm-started from the predictor (cold on the first frame)."""
     pred = make_predictor(predictor, body)
-    sq, its, conv = [], [], []
+    filtering = predictor in SMOOTHING_PREDICTORS
+    sq, its, conv, sm = [], [], [], []
     dist: list[float] = []
     est: list[Angles] = []
     statuses: dict[str, int] = {}
@@ -125,12 +130,17 @@ def run_tracked(solver: Solver, body: Body, poses: list[Angles], frames: list[Me
             dist.append(float(np.max(np.arccos(np.clip(np.sum(u0 * u1, axis=-1), -1, 1)))))
         truth = kinematics.positions(body, p.azimuth, p.polar)
         sq.append(np.sum((res.positions_m - truth) ** 2, axis=1))
+        est_s = pred.smoothed() if filtering else None
+        if est_s is not None:
+            pos_s = kinematics.positions(body, est_s.azimuth, est_s.polar)
+            sm.append(np.sum((pos_s - truth) ** 2, axis=1))
         its.append(res.iterations)
         conv.append(res.converged)
         est.append(res.angles)
         statuses[res.status] = statuses.get(res.status, 0) + 1
         progress(label, k + 1, len(frames))
-    return Run(np.array(sq), np.array(its), np.array(conv), statuses, est, np.array(dist))
+    return Run(np.array(sq), np.array(its), np.array(conv), statuses, est, np.array(dist),
+               np.array(sm) if filtering and len(sm) == len(sq) else None)
 
 
 @dataclass
@@ -203,6 +213,7 @@ def main(argv: list[str] | None = None) -> int:
         cases.append(("partial (full_body)", builtin_body("full_body"), args.full_body_frames))
 
     acc_rows, conv_rows = [], []
+    smooth_rows: list[tuple[str, str, float, float]] = []
     ambiguous: list[tuple[str, int, int]] = []
     winners: list[tuple[str, np.ndarray, int, int, int, float, float]] = []
     tails: list[tuple[str, list[tuple[str, int, float, float]]]] = []
@@ -260,6 +271,8 @@ def main(argv: list[str] | None = None) -> int:
             g = sq_mlg[:, idx].mean()
             t = sq_mlt[:, idx].mean()
             acc_rows.append((case, label, b, p, m, t, g, q, p / b, p / m))
+            if r_prod.smoothed_sq_err is not None:
+                smooth_rows.append((case, label, b, r_prod.smoothed_sq_err[:, idx].mean()))
         if body.n_agents > 2:
             ratio = r_prod.sq_err.mean(axis=0) / bound.mean(axis=0)
             j = int(np.argmax(ratio))
@@ -286,6 +299,9 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{case:<22s} {label:<20s} {b * 1e4:8.3f} {p * 1e4:8.3f} {m * 1e4:8.3f} "
               f"{t * 1e4:9.3f} {g * 1e4:9.3f} {q * 1e4:9.3f} {rb:10.3f} {rm:8.3f}")
     print("targets: prod/CRLB <= 1.10, prod/ml <= 1.02")
+    for case, label, b, s_err in smooth_rows:
+        print(f"  smoothed ({args.predictor}'s estimate, published as agents[].smoothed) "
+              f"{case} {label}: {s_err * 1e4:.3f} cm², {s_err / b:.3f} × CRLB")
     print("ml = per frame the lowest-cost of: ML refined from truth / ML global search / "
           "ML refined from production")
     for case, cnt, worse, short, n, vmed, v99 in winners:

@@ -80,6 +80,8 @@ class PredictorConfig:
     name: str = "previous"
     reset_gap_s: float = 0.5
     reset_after_invalid: int = 5
+    #: with a filtering predictor (alpha_beta, kalman), publish its estimate per agent too
+    publish_smoothed: bool = True
 
 
 @dataclass(frozen=True)
@@ -145,7 +147,8 @@ class GatewayConfig:
                        "initial_period_s": self.solver.initial_period_s,
                        "options": dict(self.solver.options)},
             "predictor": {"name": self.predictor.name, "reset_gap_s": self.predictor.reset_gap_s,
-                          "reset_after_invalid": self.predictor.reset_after_invalid},
+                          "reset_after_invalid": self.predictor.reset_after_invalid,
+                          "publish_smoothed": self.predictor.publish_smoothed},
             "zenoh": {"config_file": self.zenoh.config_file, "mode": self.zenoh.mode,
                       "listen": None if self.zenoh.listen is None else list(self.zenoh.listen),
                       "connect": None if self.zenoh.connect is None else list(self.zenoh.connect),
@@ -166,7 +169,7 @@ _SECTIONS: dict[str, set[str]] = {
     "antenna_delays": {"rx_ticks", "tx_ticks"},
     "solver": {"name", "max_iterations", "deadline_fraction", "deadline_min_s",
                "deadline_max_s", "initial_period_s", "options"},
-    "predictor": {"name", "reset_gap_s", "reset_after_invalid"},
+    "predictor": {"name", "reset_gap_s", "reset_after_invalid", "publish_smoothed"},
     "zenoh": {"config_file", "mode", "listen", "connect", "multicast_scouting"},
     "record": {"dir", "max_file_bytes", "max_files"},
 }
@@ -282,6 +285,8 @@ def _build(data: Mapping[str, Any], base: Path, where: str) -> GatewayConfig:
                            lo=0.0, hi=3600.0),
         reset_after_invalid=_int(pr, "reset_after_invalid", "predictor",
                                  PredictorConfig.reset_after_invalid, lo=1, hi=1_000_000),
+        publish_smoothed=_bool(pr, "publish_smoothed", "predictor",
+                               PredictorConfig.publish_smoothed),
     )
 
     z = sec["zenoh"]

@@ -80,6 +80,10 @@ class PeriodEstimator:
         return self._value
 
 
+#: Predictors that filter (their ``smoothed()`` is an estimate of its own).
+SMOOTHING_PREDICTORS = frozenset({"alpha_beta", "kalman"})
+
+
 @dataclass(frozen=True)
 class Processed:
     """Result of one round: the pose as plain data plus what the loop's statistics need."""
@@ -128,6 +132,9 @@ class Pipeline:
             predictor = make_predictor(cfg.predictor.name, cfg.body)
         self.solver = solver
         self.predictor = predictor
+        # Only a filter has an estimate of its own; the others' would repeat the solve's.
+        self._smoothed = (cfg.predictor.publish_smoothed
+                          and getattr(predictor, "name", None) in SMOOTHING_PREDICTORS)
         self._row = {rid: k for k, rid in enumerate(self.body.radio_ids)}
         self._names = self.body.agent_names
         self._ids = self.body.radio_ids
@@ -244,6 +251,8 @@ class Pipeline:
         if any(a["valid"] for a in pose["agents"]):
             self.predictor.update(t, result)
             self._invalid_run = 0
+            if self._smoothed:
+                self._add_smoothed(pose)
         else:
             self._invalid_run += 1
         self._last_t = t
@@ -297,10 +306,29 @@ class Pipeline:
             "solve_us": round(solve_s * 1e6, 1),
         }
 
+    def _add_smoothed(self, pose: dict[str, Any]) -> None:
+        """The filter's estimate at this round (just updated with it) for every agent
+        valid in it: ``{"position": [x, y, z] (m), "azimuth", "polar" (rad)}``."""
+        from solver.kinematics import positions
+
+        est = self.predictor.smoothed()
+        if est is None:
+            return
+        pos = positions(self.body, est.azimuth, est.polar).tolist()
+        az = np.asarray(est.azimuth, dtype=np.float64).tolist()
+        po = np.asarray(est.polar, dtype=np.float64).tolist()
+        for agent, pk, a, b in zip(pose["agents"], pos, az, po, strict=True):
+            if agent["valid"]:
+                agent["smoothed"] = {"position": [_num(x) for x in pk], "azimuth": _num(a),
+                                     "polar": _num(b)}
+
     @staticmethod
     def agent_message(pose: Mapping[str, Any], agent: Mapping[str, Any]) -> dict[str, Any]:
         """The ``uwb/<id>/agent/<name>/position`` sample of one agent of a pose."""
-        return {"gateway": pose["gateway"], "seq": pose["seq"], "hub_time": pose["hub_time"],
-                "time": pose["time"], **{k: agent[k] for k in
-                                         ("id", "name", "position", "azimuth", "polar",
-                                          "valid")}}
+        msg = {"gateway": pose["gateway"], "seq": pose["seq"], "hub_time": pose["hub_time"],
+               "time": pose["time"], **{k: agent[k] for k in
+                                        ("id", "name", "position", "azimuth", "polar",
+                                         "valid")}}
+        if "smoothed" in agent:
+            msg["smoothed"] = agent["smoothed"]
+        return msg

@@ -133,3 +133,24 @@ def test_reader_on_simulated_bytes_epochs_and_skips() -> None:
     assert h.put_count == reader.rounds and h.skipped == reader.rounds - 1
     item = h.get(0)
     assert item is not None and item.epoch == 1 and item.period_s == pytest.approx(0.01)
+
+
+@pytest.mark.parametrize(("name", "publish", "expected"),
+                         [("kalman", True, True), ("alpha_beta", True, True),
+                          ("kalman", False, False), ("previous", True, False)])
+def test_filter_estimate_is_published_beside_the_solve(name: str, publish: bool,
+                                                       expected: bool) -> None:
+    base = default_config()
+    cfg = replace(base, predictor=replace(base.predictor, name=name, publish_smoothed=publish))
+    pipe = Pipeline(cfg)
+    want = positions(cfg.body, np.array([0.4, 0.9]), np.array([1.3, 1.0]))
+    for k in range(5):
+        out = pipe.process(_round(cfg.body, k, 0.01 * k, (1, 2)))
+    for j, a in enumerate(out.pose["agents"]):
+        assert ("smoothed" in a) is expected
+        if expected:
+            # noise-free, still pose: the filter has settled on the solve
+            np.testing.assert_allclose(a["smoothed"]["position"], want[j], atol=1e-6)
+            assert a["smoothed"]["polar"] == pytest.approx(a["polar"], abs=1e-6)
+    agent = Pipeline.agent_message(out.pose, out.pose["agents"][0])
+    assert ("smoothed" in agent) is expected
