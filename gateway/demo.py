@@ -21,6 +21,7 @@ from types import FrameType
 from typing import Any
 
 from gateway.child import ChildProcess
+from gateway.config import KNOWN_PREDICTORS
 
 
 def configure(p: argparse.ArgumentParser) -> None:
@@ -32,6 +33,10 @@ def configure(p: argparse.ArgumentParser) -> None:
     p.add_argument("--motion", default="walk", help="simulated motion (default walk)")
     p.add_argument("--clock-case", help="clock case of the simulation and the solver")
     p.add_argument("--seed", type=int, default=1, help="simulation seed")
+    p.add_argument("--predictor", choices=KNOWN_PREDICTORS,
+                   help="warm-start predictor of the gateway (default: the configuration's, "
+                        "previous); alpha_beta and kalman also publish and show their "
+                        "smoothed estimate")
     p.add_argument("--startup-timeout", type=float, default=300.0,
                    help="seconds to wait for the first pose (the first start compiles "
                         "the solver)")
@@ -95,7 +100,8 @@ def main(args: argparse.Namespace) -> int:
         cfg = Path(tmp) / "gateway.toml"
         cfg.write_text(
             f'[gateway]\nid = "demo"\n[body]\nbuiltin = "{args.body}"\n'
-            + (f'clock_case = "{args.clock_case}"\n' if args.clock_case else ""),
+            + (f'clock_case = "{args.clock_case}"\n' if args.clock_case else "")
+            + (f'[predictor]\nname = "{args.predictor}"\n' if args.predictor else ""),
             encoding="utf-8",
         )
         sim_argv = [sys.executable, "-m", "sim_device", "--link", f"pty:{link}",

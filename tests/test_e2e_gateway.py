@@ -318,9 +318,12 @@ def test_three_hubs_behind_one_router(tmp_path: Path) -> None:
         router.close()
 
 
-def test_demo_runs_and_summarises() -> None:
-    """The README's main command: simulator, daemon and watch, then a summary; exit 0."""
-    r = subprocess.run(gateway_argv("demo", "--duration", "3"), env=subprocess_env(),
+@pytest.mark.parametrize("predictor", [None, "kalman"])
+def test_demo_runs_and_summarises(predictor: str | None) -> None:
+    """The README's main command: simulator, daemon and watch, then a summary; exit 0.
+    With a filtering predictor the summary also rates the published smoothed estimate."""
+    extra = ["--predictor", predictor] if predictor else []
+    r = subprocess.run(gateway_argv("demo", "--duration", "3", *extra), env=subprocess_env(),
                        capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
     out = r.stdout
@@ -330,3 +333,5 @@ def test_demo_runs_and_summarises() -> None:
     assert "gateway exit 0" in summary
     rmse_lines = [line for line in summary.splitlines() if "RMSE" in line]
     assert all("n/a" not in line for line in rmse_lines), summary
+    smoothed = [line for line in rmse_lines if "smoothed estimate" in line]
+    assert len(smoothed) == (len(rmse_lines) if predictor else 0), summary
