@@ -28,6 +28,7 @@ import numpy as np
 from drivers.ranges import RoundRanges
 from gateway.config import GatewayConfig
 from solver.api import Angles, Measurements, Solver, SolveResult
+from solver.predict import ACCEPTED_STATUSES
 
 
 @dataclass(frozen=True)
@@ -251,7 +252,8 @@ class Pipeline:
         if any(a["valid"] for a in pose["agents"]):
             self.predictor.update(t, result)
             self._invalid_run = 0
-            if self._smoothed:
+            # a result the filter did not take (a lost track) must not carry its old state
+            if self._smoothed and result.status in ACCEPTED_STATUSES:
                 self._add_smoothed(pose)
         else:
             self._invalid_run += 1
