@@ -58,6 +58,19 @@ def _settle(col: Collector, got: list[tuple[str, Any, float]], quiet_s: float = 
         time.sleep(0.1)
 
 
+def _tear_down(sim: Any, gw: Any, subs: list[Any], session: Any) -> None:
+    """Stop the simulator and (if still running) the daemon, undeclare the test's
+    subscribers and close its session; any of them may not have been created."""
+    if sim is not None:
+        sim.stop()
+    if gw is not None and gw.proc.p.poll() is None:
+        gw.stop()
+    for sub in subs:
+        sub.undeclare()
+    if session is not None:
+        session.close()
+
+
 def test_live_pipeline_health_record_replay_shutdown(tmp_path: Path) -> None:
     """Poses for every intact round within 3× the CRLB, corrupted frames cost only
     themselves and show in status, notify protocol, liveliness, info, record → replay,
@@ -103,13 +116,7 @@ def test_live_pipeline_health_record_replay_shutdown(tmp_path: Path) -> None:
         alive.wait_delete(f"uwb/{gid}")
         got.extend(col.drain())
     finally:
-        if sim is not None:
-            sim.stop()
-        if gw is not None and gw.proc.p.poll() is None:
-            gw.stop()
-        for s in subs:
-            s.undeclare()
-        watcher.close()
+        _tear_down(sim, gw, subs, watcher)
 
     poses = _poses(got, gid)
     status = _statuses(got, gid)[-1]
@@ -215,14 +222,7 @@ def test_unplug_replug_and_hub_reboot_recover(tmp_path: Path) -> None:
         rc, _ = gw.stop()
         assert rc == 0
     finally:
-        if sim is not None:
-            sim.stop()
-        if gw is not None and gw.proc.p.poll() is None:
-            gw.stop()
-        for s in subs:
-            s.undeclare()
-        if watcher is not None:
-            watcher.close()
+        _tear_down(sim, gw, subs, watcher)
 
     poses = _poses(got, gid)
     status = _statuses(got, gid)[-1]
