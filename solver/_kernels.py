@@ -49,10 +49,24 @@ ST_DEADLINE = 6
 # zero-residual frames GN alone is quadratic while a Newton matrix with a weak direction
 # can overshoot; after that the exact Hessian takes over, because on this weakly
 # observable geometry GN is otherwise only linear (rate 0.1-0.4 per step). Measured on
-# the accuracy bench's tracked frames: 2 gives the lowest p99 (5/4/7 iterations sync/
+# the accuracy bench's tracked frames (before GEODESIC_ACCEL; with it, 0 is worse: 4/13
+# async against 3/7): 2 gives the lowest p99 (5/4/7 iterations sync/
 # group/async), 1 the lowest median (4/3/4 against 4/4/4, p99 6/5/8) because two
 # consecutive Newton steps by the third iteration let the contraction test stop there.
 NEWTON_AFTER = 1
+
+# Geodesic acceleration: every step δ is corrected by ½a, a = H⁻¹JᵀWPc with c the
+# residuals' second derivative along δ (:func:`accel_comp`), which cancels the step's
+# second-order error, so one linearisation goes further. Measured on the accuracy
+# bench's tracked frames (iterations median / p99, sync / group / async): 4/6, 3/5,
+# 4/8 without; 3/4, 3/4, 3/7 with it on every step; 3/5, -, 3/7 on GN steps only.
+GEODESIC_ACCEL = True
+# Largest |a|/(2|δ|) for which the correction is used (Transtrum & Sethna's 0.75): a
+# larger one means the quadratic model of the step's curve is not to be trusted.
+ACCEL_MAX = 0.75
+# Steps shorter than this (rad) skip it: their correction, ≈ C|δ|² with C ≈ 1-10 here,
+# is below the step tolerance, and it costs ≈ 0.4 µs on the arm.
+ACCEL_MIN_STEP = 1e-4
 
 # On a rejected LM step, try the 1-D quadratic minimiser along it before raising λ.
 LINE_SEARCH = True
@@ -464,6 +478,78 @@ def second_order_comp(c: int, U: np.ndarray, A: np.ndarray, anchors: np.ndarray,
 
 
 @njit(cache=True, nogil=True, fastmath=False, error_model="numpy")
+def accel_comp(c: int, U: np.ndarray, A: np.ndarray, anchors: np.ndarray, lengths: np.ndarray,
+               group: np.ndarray, comp_ptr: np.ndarray, comp_agents: np.ndarray,
+               comp_gptr: np.ndarray, comp_groups: np.ndarray, loc: np.ndarray,
+               anc_ptr: np.ndarray, anc_idx: np.ndarray, w: np.ndarray, Sw: np.ndarray,
+               E: np.ndarray, S: np.ndarray, dlt: np.ndarray, m: int, kv: np.ndarray,
+               kc: np.ndarray, Swc: np.ndarray, out: np.ndarray) -> None:
+    """out = Jᵀ W P c, c the second directional derivative of the residuals along δ = dlt.
+
+    Along the curve t ↦ exp(tδ), r(t) = r − tJδ + ½t²c + O(t³) with c_ai = −δᵀ∇²d_ai δ
+    (∇²d as in :func:`second_order_comp`: |(I − nnᵀ)Kδ|²/d − Σ_b l_b (n·u_b)|δ_b|²), so
+    a = H⁻¹ out is the geodesic acceleration (Transtrum & Sethna 2012) that cancels
+    the second-order term of the step. Uses E and S as left by :func:`build_comp`.
+    """
+    nr = anchors.shape[0]
+    for p in range(m):
+        out[p] = 0.0
+    for t in range(comp_gptr[c], comp_gptr[c + 1]):
+        Swc[comp_groups[t]] = 0.0
+    for q0 in range(comp_ptr[c], comp_ptr[c + 1]):
+        a = comp_agents[q0]
+        gk = group[a]
+        nn = 0
+        vx = 0.0
+        vy = 0.0
+        vz = 0.0
+        for t in range(anc_ptr[a], anc_ptr[a + 1]):
+            b = anc_idx[t]
+            lb = lengths[b]
+            for k in range(2):
+                col = 2 * loc[b] + k
+                for x in range(3):
+                    kv[nn, x] = lb * E[b, k, x]
+                kc[nn] = col
+                vx += kv[nn, 0] * dlt[col]
+                vy += kv[nn, 1] * dlt[col]
+                vz += kv[nn, 2] * dlt[col]
+                nn += 1
+        vv = vx * vx + vy * vy + vz * vz
+        for i in range(nr):
+            wi = w[a, i]
+            if wi <= 0.0:
+                continue
+            dx = A[a, 0] - anchors[i, 0]
+            dy = A[a, 1] - anchors[i, 1]
+            dz = A[a, 2] - anchors[i, 2]
+            dn = math.sqrt(dx * dx + dy * dy + dz * dz)
+            if not dn > 0.0:
+                continue
+            dx /= dn
+            dy /= dn
+            dz /= dn
+            vn = dx * vx + dy * vy + dz * vz
+            curv = (vv - vn * vn) / dn
+            for t in range(anc_ptr[a], anc_ptr[a + 1]):
+                b = anc_idx[t]
+                cb = 2 * loc[b]
+                nu = dx * U[b, 0] + dy * U[b, 1] + dz * U[b, 2]
+                curv -= lengths[b] * nu * (dlt[cb] * dlt[cb] + dlt[cb + 1] * dlt[cb + 1])
+            wc = -wi * curv
+            for p in range(nn):
+                out[kc[p]] += (dx * kv[p, 0] + dy * kv[p, 1] + dz * kv[p, 2]) * wc
+            if gk >= 0:
+                Swc[gk] += wc
+    for t in range(comp_gptr[c], comp_gptr[c + 1]):
+        k = comp_groups[t]
+        if Sw[k] > 0.0:
+            mean = Swc[k] / Sw[k]
+            for p in range(m):
+                out[p] -= S[k, p] * mean
+
+
+@njit(cache=True, nogil=True, fastmath=False, error_model="numpy")
 def cholesky_solve(M: np.ndarray, m: int, b: np.ndarray, x: np.ndarray) -> bool:
     """Solve M x = b for SPD M (m×m, overwritten by its Cholesky factor); False if not PD."""
     for j in range(m):
@@ -479,17 +565,23 @@ def cholesky_solve(M: np.ndarray, m: int, b: np.ndarray, x: np.ndarray) -> bool:
             for k in range(j):
                 s2 -= M[i, k] * M[j, k]
             M[i, j] = s2 / d
+    cholesky_resolve(M, m, b, x)
+    return True
+
+
+@njit(cache=True, nogil=True, fastmath=False, error_model="numpy")
+def cholesky_resolve(L: np.ndarray, m: int, b: np.ndarray, x: np.ndarray) -> None:
+    """Solve L Lᵀ x = b with the factor :func:`cholesky_solve` left in L's lower triangle."""
     for i in range(m):
         s = b[i]
         for k in range(i):
-            s -= M[i, k] * x[k]
-        x[i] = s / M[i, i]
+            s -= L[i, k] * x[k]
+        x[i] = s / L[i, i]
     for i in range(m - 1, -1, -1):
         s = x[i]
         for k in range(i + 1, m):
-            s -= M[k, i] * x[k]
-        x[i] = s / M[i, i]
-    return True
+            s -= L[k, i] * x[k]
+        x[i] = s / L[i, i]
 
 
 # --------------------------------------------------------------------------------------
@@ -530,6 +622,9 @@ def make_workspace(na: int, nr: int, ng: int, mmax: int, depth: int, nc: int) ->
         np.empty((64, 3)),  # 27 chain tangent vectors (a chain has ≤ 32 agents)
         np.empty(64, dtype=np.int64),  # 28 their columns
         np.empty(64),  # 29 their projections
+        np.empty(mmax),  # 30 geodesic acceleration (lm_comp)
+        np.zeros(ngs),  # 31 its per-group Σ w·c (projection)
+        np.empty(mmax),  # 32 its right-hand side Jᵀ W P c
     )
 
 
@@ -579,7 +674,8 @@ def lm_comp(c: int, U: np.ndarray, anchors: np.ndarray, lengths: np.ndarray, bas
     rotates no limb by more than ``tol[0]`` rad (no step that small lowers the cost), or
     when an accepted, nearly undamped (λ ≤ LAM_CONVERGED) step does, or its predicted
     cost decrease (the Gauss-Newton decrement δᵀHδ, in χ² units: the step
-    measured in standard deviations, squared) is below ``tol[1]``. A rejected step is
+    measured in standard deviations, squared) is below ``tol[1]``. Every step carries
+    its geodesic acceleration (``GEODESIC_ACCEL``). A rejected step is
     retried once, in the same iteration, at the minimiser of the 1-D quadratic along it
     (``LINE_SEARCH``); λ grows either way. ``lam_state[c, :]``
     holds (λ, ν) between chunked calls (λ ≤ 0: start afresh). ``trace`` (if longer than
@@ -674,6 +770,21 @@ def lm_comp(c: int, U: np.ndarray, anchors: np.ndarray, lengths: np.ndarray, bas
             if it - 1 < trace.shape[0]:
                 trace[it - 1] = cost
             continue
+        nd2 = 0.0
+        for p in range(m):
+            nd2 += dlt[p] * dlt[p]
+        if GEODESIC_ACCEL and nd2 > ACCEL_MIN_STEP * ACCEL_MIN_STEP:
+            accel_comp(c, U, A, anchors, lengths, group, comp_ptr, comp_agents, comp_gptr,
+                       comp_groups, loc, anc_ptr, anc_idx, w, Sw, E, S, dlt, m, ws[27],
+                       ws[28], ws[31], ws[32])
+            acc = ws[30]
+            cholesky_resolve(Hd, m, ws[32], acc)
+            na2 = 0.0
+            for p in range(m):
+                na2 += acc[p] * acc[p]
+            if na2 <= ACCEL_MAX * ACCEL_MAX * 4.0 * nd2:
+                for p in range(m):
+                    dlt[p] += 0.5 * acc[p]
         step = 0.0
         for q in range(p0, p1):
             a = comp_agents[q]
@@ -1738,9 +1849,12 @@ def normal_equations(anchors: np.ndarray, lengths: np.ndarray, base: np.ndarray,
                      parent: np.ndarray, group: np.ndarray, comp_ptr: np.ndarray,
                      comp_agents: np.ndarray, comp_gptr: np.ndarray, comp_groups: np.ndarray,
                      loc: np.ndarray, anc_ptr: np.ndarray, anc_idx: np.ndarray,
-                     ranges: np.ndarray, w: np.ndarray, U: np.ndarray,
-                     c: int) -> tuple[np.ndarray, np.ndarray, float, np.ndarray]:
-    """(H, g, cost, E) of component c at U with weights w, exactly as the LM loop builds them."""
+                     ranges: np.ndarray, w: np.ndarray, U: np.ndarray, c: int,
+                     dlt: np.ndarray) -> tuple[np.ndarray, np.ndarray, float, np.ndarray,
+                                               np.ndarray]:
+    """(H, g, cost, E, Jᵀ W P c) of component c at U with weights w, exactly as the LM
+    loop builds them; the last for the step ``dlt`` (component columns, see
+    :func:`accel_comp`)."""
     ws = workspace_for(anchors, lengths, group, comp_ptr, anc_ptr)
     A = ws[0]
     r = ws[1]
@@ -1753,7 +1867,10 @@ def normal_equations(anchors: np.ndarray, lengths: np.ndarray, base: np.ndarray,
     m = build_comp(c, U, A, anchors, lengths, group, comp_ptr, comp_agents, comp_gptr,
                    comp_groups, loc, anc_ptr, anc_idx, r, w, Sw, Swr, E, ws[6], ws[7], ws[8],
                    ws[16], ws[17])
-    return ws[6][:m, :m].copy(), ws[7][:m].copy(), cost, E.copy()
+    rhs = np.zeros(m)
+    accel_comp(c, U, A, anchors, lengths, group, comp_ptr, comp_agents, comp_gptr, comp_groups,
+               loc, anc_ptr, anc_idx, w, Sw, E, ws[8], dlt, m, ws[27], ws[28], ws[31], rhs)
+    return ws[6][:m, :m].copy(), ws[7][:m].copy(), cost, E.copy(), rhs
 
 
 @njit(cache=True, nogil=True, fastmath=False, error_model="numpy")

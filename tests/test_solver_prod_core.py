@@ -28,6 +28,7 @@ from solver.kinematics import (
 from solver.production import ProductionSolver
 
 CASES = ("synchronous", "group", "partial", "asynchronous")
+NO_STEP = np.zeros(64)  # a zero step for normal_equations' acceleration term
 
 
 @pytest.fixture(scope="module")
@@ -44,9 +45,10 @@ def _weights(body: Body, ranges: np.ndarray) -> np.ndarray:
     return np.where(np.isfinite(ranges), 1.0 / body.sigma_matrix ** 2, 0.0)
 
 
-def _tangent_reference(body: Body, ranges: np.ndarray, az: np.ndarray, po: np.ndarray,
-                       E: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """H = J_δᵀ W P J_δ and g = J_δᵀ W P r from solver.kinematics via the chain rule."""
+def _tangent_parts(body: Body, ranges: np.ndarray, az: np.ndarray, po: np.ndarray,
+                   E: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """(J_δ, W, P, r) from solver.kinematics: the range Jacobian in tangent coordinates
+    (chain rule through E), the weights, the offset projection and the residuals."""
     J = range_jacobian(body, az, po)
     st, ct, sp, cp = np.sin(az), np.cos(az), np.sin(po), np.cos(po)
     du_dt = np.stack([-st * sp, ct * sp, np.zeros_like(az)], axis=-1)
@@ -62,7 +64,25 @@ def _tangent_reference(body: Body, ranges: np.ndarray, az: np.ndarray, po: np.nd
     P = np.eye(len(w))
     if G.shape[1]:
         P = P - G @ np.linalg.pinv(G.T @ W @ G) @ G.T @ W
+    return Jd, W, P, r
+
+
+def _tangent_reference(body: Body, ranges: np.ndarray, az: np.ndarray, po: np.ndarray,
+                       E: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """H = J_δᵀ W P J_δ and g = J_δᵀ W P r from solver.kinematics via the chain rule."""
+    Jd, W, P, r = _tangent_parts(body, ranges, az, po, E)
     return Jd.T @ W @ P @ Jd, Jd.T @ W @ P @ r
+
+
+def _moved(U: np.ndarray, E: np.ndarray, d: np.ndarray) -> np.ndarray:
+    """U moved by the tangent step d (two columns per agent) through the exponential map."""
+    out = U.copy()
+    for b in range(U.shape[0]):
+        v = d[2 * b] * E[b, 0] + d[2 * b + 1] * E[b, 1]
+        t = np.linalg.norm(v)
+        if t > 0:
+            out[b] = np.cos(t) * U[b] + np.sin(t) * v / t
+    return out
 
 
 def _comp_params(solver: ProductionSolver, c: int) -> tuple[np.ndarray, np.ndarray]:
@@ -89,7 +109,8 @@ def test_compiled_normal_equations_match_kinematics_reference(name: str, case: s
     E_all = np.zeros((body.n_agents, 2, 3))
     parts = []
     for c in range(n_comp):
-        H, g, _cost, E = k.normal_equations(*pb.args(), ranges, _weights(body, ranges), U, c)
+        H, g, _cost, E, _ = k.normal_equations(*pb.args(), ranges, _weights(body, ranges), U, c,
+                                               NO_STEP)
         members = pb.comp_agents[pb.comp_ptr[c]:pb.comp_ptr[c + 1]]
         E_all[members] = E[members]
         parts.append((c, H, g))
@@ -107,7 +128,8 @@ def test_compiled_normal_equations_match_kinematics_reference(name: str, case: s
     # the projected cost of the whole body is the dense definition
     total = 0.0
     for c in range(len(s._packed.comp_ptr) - 1):
-        total += k.normal_equations(*s._packed.args(), ranges, _weights(body, ranges), U, c)[2]
+        total += k.normal_equations(*s._packed.args(), ranges, _weights(body, ranges), U, c,
+                                    NO_STEP)[2]
     assert total == pytest.approx(reference_cost(body, ranges, start.azimuth, start.polar),
                                   rel=1e-10)
 
@@ -126,29 +148,22 @@ def test_chain_jacobian_matches_finite_differences_on_the_sphere(arm: Body) -> N
         a, p = angles_from_vectors(U)
         return reference_cost(body, ranges, a, p)
 
-    def moved(U: np.ndarray, E: np.ndarray, d: np.ndarray) -> np.ndarray:
-        out = U.copy()
-        for b in range(body.n_agents):
-            v = d[2 * b] * E[b, 0] + d[2 * b + 1] * E[b, 1]
-            t = np.linalg.norm(v)
-            if t > 0:
-                out[b] = np.cos(t) * U[b] + np.sin(t) * v / t
-        return out
-
     start = perturb(az, po, rng, 0.3)
     U = unit_vectors(start.azimuth, start.polar)
-    H, g, _, E = k.normal_equations(*s._packed.args(), ranges, _weights(body, ranges), U, 0)
+    H, g, _, E, _ = k.normal_equations(*s._packed.args(), ranges, _weights(body, ranges), U, 0,
+                                        NO_STEP)
     h = 1e-6
     for p in range(4):
         e = np.zeros(4)
         e[p] = h
-        fd = (cost_at(moved(U, E, e)) - cost_at(moved(U, E, -e))) / (2 * h)
+        fd = (cost_at(_moved(U, E, e)) - cost_at(_moved(U, E, -e))) / (2 * h)
         assert fd == pytest.approx(-2.0 * g[p], rel=1e-5, abs=1e-3)
     # the elbow's columns of the wrist rows are non-zero: full chain, not block-diagonal
     assert abs(H[0:2, 2:4]).max() > 1e-3 * abs(H).max()
     # Hessian of the cost at the exact solution = 2 H (zero residual)
     U0 = unit_vectors(az, po)
-    H0, _, c0, E0 = k.normal_equations(*s._packed.args(), ranges, _weights(body, ranges), U0, 0)
+    H0, _, c0, E0, _ = k.normal_equations(*s._packed.args(), ranges, _weights(body, ranges), U0,
+                                           0, NO_STEP)
     assert c0 < 1e-16
     h = 1e-4
     for p in range(4):
@@ -157,10 +172,45 @@ def test_chain_jacobian_matches_finite_differences_on_the_sphere(arm: Body) -> N
             eq = np.zeros(4)
             ep[p] = h
             eq[q] = h
-            fd = (cost_at(moved(U0, E0, ep + eq)) - cost_at(moved(U0, E0, ep - eq))
-                  - cost_at(moved(U0, E0, eq - ep))
-                  + cost_at(moved(U0, E0, -ep - eq))) / (4 * h * h)
+            fd = (cost_at(_moved(U0, E0, ep + eq)) - cost_at(_moved(U0, E0, ep - eq))
+                  - cost_at(_moved(U0, E0, eq - ep))
+                  + cost_at(_moved(U0, E0, -ep - eq))) / (4 * h * h)
             assert fd == pytest.approx(2.0 * H0[p, q], rel=2e-3, abs=2e-3 * abs(H0).max())
+
+
+@pytest.mark.parametrize("name", ["paper_arm", "full_body"])
+@pytest.mark.parametrize("case", CASES)
+def test_geodesic_acceleration_is_the_residuals_second_derivative(name: str, case: str) -> None:
+    """accel_comp's Jᵀ W P c: c the second derivative of the residuals along the curve
+    t ↦ exp(tδ) (central differences of solver.kinematics), for every component."""
+    body = builtin_body(name).with_clock_case(case)
+    rng = np.random.default_rng(17)
+    az, po = random_pose(body, rng)
+    ranges, _ = frame(body, az, po, rng)
+    start = perturb(az, po, rng, 0.2)
+    s = ProductionSolver(body)
+    k = s._kernels()
+    U = unit_vectors(start.azimuth, start.polar)
+    pb = s._packed
+    for c in range(len(pb.comp_ptr) - 1):
+        glob, loc = _comp_params(s, c)
+        d_loc = np.zeros(64)
+        d_loc[loc] = rng.normal(0.0, 0.1, len(loc))
+        _H, _g, _cost, E, rhs = k.normal_equations(*pb.args(), ranges, _weights(body, ranges), U,
+                                                   c, d_loc)
+        d = np.zeros(2 * body.n_agents)
+        d[glob] = d_loc[loc]
+        Jd, W, P, _r = _tangent_parts(body, ranges, start.azimuth, start.polar, E)
+        h = 1e-4
+
+        def resid(t: float, d: np.ndarray = d, E: np.ndarray = E) -> np.ndarray:
+            a, p = angles_from_vectors(_moved(U, E, t * d))
+            return np.nan_to_num(ranges - distances(body, positions(body, a, p))).ravel()
+
+        c_fd = (resid(h) - 2.0 * resid(0.0) + resid(-h)) / h**2
+        ref = (Jd.T @ W @ P @ c_fd)[glob]
+        np.testing.assert_allclose(rhs[loc], ref, rtol=1e-4, atol=1e-4 * np.abs(ref).max())
+        assert np.abs(ref).max() > 0.0
 
 
 @pytest.mark.parametrize("name", ["paper_arm", "full_body"])
@@ -331,7 +381,7 @@ def test_lm_never_increases_the_cost_from_poor_starts(arm: Body, case: str) -> N
         ranges, _ = frame(body, az, po, rng)
         w = _weights(body, ranges)
         U = unit_vectors(rng.uniform(-np.pi, np.pi, 2), np.arccos(rng.uniform(-1, 1, 2)))
-        c0 = k.normal_equations(*s._packed.args(), ranges, w, U, 0)[2]
+        c0 = k.normal_equations(*s._packed.args(), ranges, w, U, 0, NO_STEP)[2]
         trace, it, _conv = k.lm_trace(*s._packed.args(), ranges, w, U, 0, 100, s._tol)
         t = np.concatenate([[c0], trace[:it]])
         assert np.all(np.diff(t) <= 1e-12 * t[:-1] + 1e-300), t
