@@ -661,6 +661,20 @@ def accept_trial(c: int, p0: int, p1: int, nr: int, comp_ptr: np.ndarray,
 
 
 @njit(cache=True, nogil=True, fastmath=False, error_model="numpy")
+def model_decrease(H: np.ndarray, Sn: np.ndarray, g: np.ndarray, dlt: np.ndarray, m: int,
+                   newton: bool) -> float:
+    """Decrease of the quadratic model over the step: 2δᵀg − δᵀMδ, M = H − Sn (Newton) or
+    H (Gauss-Newton); χ² units."""
+    pred = 0.0
+    for p in range(m):
+        hp = 0.0
+        for s in range(m):
+            hp += (H[p, s] - Sn[p, s]) * dlt[s] if newton else H[p, s] * dlt[s]
+        pred += dlt[p] * (2.0 * g[p] - hp)
+    return pred
+
+
+@njit(cache=True, nogil=True, fastmath=False, error_model="numpy")
 def lm_comp(c: int, U: np.ndarray, anchors: np.ndarray, lengths: np.ndarray, base: np.ndarray,
             parent: np.ndarray, group: np.ndarray, comp_ptr: np.ndarray, comp_agents: np.ndarray,
             comp_gptr: np.ndarray, comp_groups: np.ndarray, loc: np.ndarray,
@@ -770,9 +784,20 @@ def lm_comp(c: int, U: np.ndarray, anchors: np.ndarray, lengths: np.ndarray, bas
             if it - 1 < trace.shape[0]:
                 trace[it - 1] = cost
             continue
+        # Convergence is judged on the step δ itself (its size and its model decrease
+        # 2δᵀg − δᵀHδ, χ² units): it measures the distance to the minimum, while the
+        # acceleration's correction can shorten the move far from it.
+        step = 0.0
         nd2 = 0.0
-        for p in range(m):
-            nd2 += dlt[p] * dlt[p]
+        for q in range(p0, p1):
+            la = 2 * loc[comp_agents[q]]
+            sq = dlt[la] * dlt[la] + dlt[la + 1] * dlt[la + 1]
+            nd2 += sq
+            if sq > step:
+                step = sq
+        step = math.sqrt(step)
+        dec = model_decrease(H, Sn, g, dlt, m, used_newton)
+        pred = dec
         if GEODESIC_ACCEL and nd2 > ACCEL_MIN_STEP * ACCEL_MIN_STEP:
             accel_comp(c, U, A, anchors, lengths, group, comp_ptr, comp_agents, comp_gptr,
                        comp_groups, loc, anc_ptr, anc_idx, w, Sw, E, S, dlt, m, ws[27],
@@ -785,24 +810,14 @@ def lm_comp(c: int, U: np.ndarray, anchors: np.ndarray, lengths: np.ndarray, bas
             if na2 <= ACCEL_MAX * ACCEL_MAX * 4.0 * nd2:
                 for p in range(m):
                     dlt[p] += 0.5 * acc[p]
-        step = 0.0
+                pred = model_decrease(H, Sn, g, dlt, m, used_newton)  # of the move
         for q in range(p0, p1):
             a = comp_agents[q]
             la = 2 * loc[a]
-            sn = math.sqrt(dlt[la] * dlt[la] + dlt[la + 1] * dlt[la + 1])
-            if sn > step:
-                step = sn
             exp_step(U, a, E, dlt[la], dlt[la + 1], Ut)
         forward_comp(c, Ut, lengths, base, parent, comp_ptr, comp_agents, At)
         resid_comp(c, At, anchors, ranges, w, group, comp_ptr, comp_agents, rt, Swt, Swrt)
         cost_t = cost_comp(c, rt, w, group, comp_ptr, comp_agents, Swt, Swrt)
-        # Predicted decrease of the Gauss-Newton model: 2δᵀg − δᵀHδ.
-        pred = 0.0
-        for p in range(m):
-            hp = 0.0
-            for s in range(m):
-                hp += (H[p, s] - Sn[p, s]) * dlt[s] if used_newton else H[p, s] * dlt[s]
-            pred += dlt[p] * (2.0 * g[p] - hp)
         if math.isfinite(cost_t) and cost_t < cost:
             rho = (cost - cost_t) / pred if pred > 0.0 else 1.0
             f = 1.0 - (2.0 * rho - 1.0) ** 3
@@ -818,7 +833,7 @@ def lm_comp(c: int, U: np.ndarray, anchors: np.ndarray, lengths: np.ndarray, bas
             # Only a (nearly) undamped step measures the distance to the minimum: after
             # rejections λ is large and an accepted step can be tiny far from it.
             if lam <= LAM_CONVERGED:
-                if step < tol[0] or pred < tol[1]:
+                if step < tol[0] or dec < tol[1]:
                     conv = True
                     break
                 if used_newton and prev_newton and prev_step > 0.0:

@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import math
+import sys
 import zlib
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -25,6 +27,7 @@ from solver.kinematics import (
     range_jacobian,
     unit_vectors,
 )
+from solver.ml import MlSolver, ml_cost
 from solver.production import ProductionSolver
 
 CASES = ("synchronous", "group", "partial", "asynchronous")
@@ -405,6 +408,33 @@ def test_warm_start_converges_in_few_iterations(full: Body) -> None:
         assert again.iterations <= 2
         np.testing.assert_allclose(again.positions_m, tight.positions_m, atol=1e-5)
     assert np.median(its) <= 6
+
+
+def test_tracked_stop_is_at_the_minimum_on_long_chains(full: Body) -> None:
+    """The accuracy bench's tracked full body (its smooth 100 Hz motion and noisy frames,
+    each frame started from the previous estimate, 0.1-0.4 rad away; chains of three
+    limbs): every estimate is a minimum of the cost — the ML reference refined from it
+    (scipy, independent code) finds nothing lower. A convergence test judged on the
+    accelerated move instead of the step once settled up to 7 mm (χ² 5.7) short on the
+    right hand and wrist in frames 6, 38, 44 and 47, tight tolerances included."""
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bench"))
+    from bench_solver_accuracy import frames_for, smooth_motion
+
+    rng = np.random.default_rng([1, 3])
+    poses = smooth_motion(full, 50, rng)
+    frames = frames_for(full, poses, rng)
+    s = ProductionSolver(full)
+    ml = MlSolver(full, global_search=False)
+    w = 1.0 / full.sigma_matrix**2
+    start = None
+    for k, m in enumerate(frames):
+        res = s.solve(m, start)
+        a = res.angles
+        ref = ml.solve(m, a).angles
+        excess = (ml_cost(full, m.ranges_m, w, a.azimuth, a.polar)
+                  - ml_cost(full, m.ranges_m, w, ref.azimuth, ref.polar))
+        assert excess < 1e-6, (k, excess)
+        start = a
 
 
 def test_lost_track_is_reinitialised(arm: Body) -> None:
