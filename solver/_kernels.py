@@ -415,6 +415,38 @@ def build_comp(c: int, U: np.ndarray, A: np.ndarray, anchors: np.ndarray, length
 
 
 @njit(cache=True, nogil=True, fastmath=False, error_model="numpy")
+def chain_vectors(a: int, lengths: np.ndarray, E: np.ndarray, loc: np.ndarray,
+                  anc_ptr: np.ndarray, anc_idx: np.ndarray, kv: np.ndarray,
+                  kc: np.ndarray) -> int:
+    """Columns of K_a = ∂A_a/∂δ (m per rad): kv[p] = l_b E[b, k] for each ancestor b of
+    a (a included) and k = 0, 1, in component column kc[p]. Returns their number."""
+    nn = 0
+    for t in range(anc_ptr[a], anc_ptr[a + 1]):
+        b = anc_idx[t]
+        lb = lengths[b]
+        for k in range(2):
+            for x in range(3):
+                kv[nn, x] = lb * E[b, k, x]
+            kc[nn] = 2 * loc[b] + k
+            nn += 1
+    return nn
+
+
+@njit(cache=True, nogil=True, fastmath=False, error_model="numpy")
+def anchor_direction(A: np.ndarray, a: int, anchors: np.ndarray,
+                     i: int) -> tuple[float, float, float, float]:
+    """(n_x, n_y, n_z, d): unit vector from anchor i to agent a and their distance (m);
+    (0, 0, 0, 0) when they coincide."""
+    dx = A[a, 0] - anchors[i, 0]
+    dy = A[a, 1] - anchors[i, 1]
+    dz = A[a, 2] - anchors[i, 2]
+    dn = math.sqrt(dx * dx + dy * dy + dz * dz)
+    if not dn > 0.0:
+        return 0.0, 0.0, 0.0, 0.0
+    return dx / dn, dy / dn, dz / dn, dn
+
+
+@njit(cache=True, nogil=True, fastmath=False, error_model="numpy")
 def second_order_comp(c: int, U: np.ndarray, A: np.ndarray, anchors: np.ndarray,
                       lengths: np.ndarray, group: np.ndarray, comp_ptr: np.ndarray,
                       comp_agents: np.ndarray, loc: np.ndarray, anc_ptr: np.ndarray,
@@ -435,15 +467,7 @@ def second_order_comp(c: int, U: np.ndarray, A: np.ndarray, anchors: np.ndarray,
     for q0 in range(comp_ptr[c], comp_ptr[c + 1]):
         a = comp_agents[q0]
         rb = group_mean(group[a], Sw, Swr)
-        nn = 0
-        for t in range(anc_ptr[a], anc_ptr[a + 1]):
-            b = anc_idx[t]
-            lb = lengths[b]
-            for k in range(2):
-                for x in range(3):
-                    kv[nn, x] = lb * E[b, k, x]
-                kc[nn] = 2 * loc[b] + k
-                nn += 1
+        nn = chain_vectors(a, lengths, E, loc, anc_ptr, anc_idx, kv, kc)
         for i in range(nr):
             wi = w[a, i]
             if wi <= 0.0:
@@ -451,15 +475,9 @@ def second_order_comp(c: int, U: np.ndarray, A: np.ndarray, anchors: np.ndarray,
             wr = wi * (r[a, i] - rb)
             if wr == 0.0:
                 continue
-            dx = A[a, 0] - anchors[i, 0]
-            dy = A[a, 1] - anchors[i, 1]
-            dz = A[a, 2] - anchors[i, 2]
-            dn = math.sqrt(dx * dx + dy * dy + dz * dz)
+            dx, dy, dz, dn = anchor_direction(A, a, anchors, i)
             if not dn > 0.0:
                 continue
-            dx /= dn
-            dy /= dn
-            dz /= dn
             for p in range(nn):
                 kn[p] = dx * kv[p, 0] + dy * kv[p, 1] + dz * kv[p, 2]
             f = wr / dn
@@ -499,36 +517,22 @@ def accel_comp(c: int, U: np.ndarray, A: np.ndarray, anchors: np.ndarray, length
     for q0 in range(comp_ptr[c], comp_ptr[c + 1]):
         a = comp_agents[q0]
         gk = group[a]
-        nn = 0
+        nn = chain_vectors(a, lengths, E, loc, anc_ptr, anc_idx, kv, kc)
         vx = 0.0
         vy = 0.0
         vz = 0.0
-        for t in range(anc_ptr[a], anc_ptr[a + 1]):
-            b = anc_idx[t]
-            lb = lengths[b]
-            for k in range(2):
-                col = 2 * loc[b] + k
-                for x in range(3):
-                    kv[nn, x] = lb * E[b, k, x]
-                kc[nn] = col
-                vx += kv[nn, 0] * dlt[col]
-                vy += kv[nn, 1] * dlt[col]
-                vz += kv[nn, 2] * dlt[col]
-                nn += 1
+        for p in range(nn):
+            vx += kv[p, 0] * dlt[kc[p]]
+            vy += kv[p, 1] * dlt[kc[p]]
+            vz += kv[p, 2] * dlt[kc[p]]
         vv = vx * vx + vy * vy + vz * vz
         for i in range(nr):
             wi = w[a, i]
             if wi <= 0.0:
                 continue
-            dx = A[a, 0] - anchors[i, 0]
-            dy = A[a, 1] - anchors[i, 1]
-            dz = A[a, 2] - anchors[i, 2]
-            dn = math.sqrt(dx * dx + dy * dy + dz * dz)
+            dx, dy, dz, dn = anchor_direction(A, a, anchors, i)
             if not dn > 0.0:
                 continue
-            dx /= dn
-            dy /= dn
-            dz /= dn
             vn = dx * vx + dy * vy + dz * vz
             curv = (vv - vn * vn) / dn
             for t in range(anc_ptr[a], anc_ptr[a + 1]):

@@ -96,17 +96,24 @@ def _comp_params(solver: ProductionSolver, c: int) -> tuple[np.ndarray, np.ndarr
     return glob, loc
 
 
-@pytest.mark.parametrize("name", ["paper_arm", "full_body"])
-@pytest.mark.parametrize("case", CASES)
-def test_compiled_normal_equations_match_kinematics_reference(name: str, case: str) -> None:
+def _perturbed_frame(name: str, case: str, seed: int) -> tuple[
+        Body, np.ndarray, Angles, ProductionSolver, np.ndarray, np.random.Generator]:
+    """A noisy frame of a random pose, a start 0.2 rad from it (also as unit vectors),
+    a solver for the body, and the generator for more draws."""
     body = builtin_body(name).with_clock_case(case)
-    rng = np.random.default_rng(11)
+    rng = np.random.default_rng(seed)
     az, po = random_pose(body, rng)
     ranges, _ = frame(body, az, po, rng)
     start = perturb(az, po, rng, 0.2)
-    s = ProductionSolver(body)
+    return (body, ranges, start, ProductionSolver(body),
+            unit_vectors(start.azimuth, start.polar), rng)
+
+
+@pytest.mark.parametrize("name", ["paper_arm", "full_body"])
+@pytest.mark.parametrize("case", CASES)
+def test_compiled_normal_equations_match_kinematics_reference(name: str, case: str) -> None:
+    body, ranges, start, s, U, _rng = _perturbed_frame(name, case, 11)
     k = s._kernels()
-    U = unit_vectors(start.azimuth, start.polar)
     pb = s._packed
     n_comp = len(pb.comp_ptr) - 1
     E_all = np.zeros((body.n_agents, 2, 3))
@@ -186,14 +193,8 @@ def test_chain_jacobian_matches_finite_differences_on_the_sphere(arm: Body) -> N
 def test_geodesic_acceleration_is_the_residuals_second_derivative(name: str, case: str) -> None:
     """accel_comp's Jᵀ W P c: c the second derivative of the residuals along the curve
     t ↦ exp(tδ) (central differences of solver.kinematics), for every component."""
-    body = builtin_body(name).with_clock_case(case)
-    rng = np.random.default_rng(17)
-    az, po = random_pose(body, rng)
-    ranges, _ = frame(body, az, po, rng)
-    start = perturb(az, po, rng, 0.2)
-    s = ProductionSolver(body)
+    body, ranges, start, s, U, rng = _perturbed_frame(name, case, 11)
     k = s._kernels()
-    U = unit_vectors(start.azimuth, start.polar)
     pb = s._packed
     for c in range(len(pb.comp_ptr) - 1):
         glob, loc = _comp_params(s, c)
