@@ -49,23 +49,26 @@ ST_DEADLINE = 6
 # zero-residual frames GN alone is quadratic while a Newton matrix with a weak direction
 # can overshoot; after that the exact Hessian takes over, because on this weakly
 # observable geometry GN is otherwise only linear (rate 0.1-0.4 per step). Measured on
-# the accuracy bench's tracked frames (before GEODESIC_ACCEL; with it, 0 is worse: 4/13
-# async against 3/7): 2 gives the lowest p99 (5/4/7 iterations sync/
-# group/async), 1 the lowest median (4/3/4 against 4/4/4, p99 6/5/8) because two
-# consecutive Newton steps by the third iteration let the contraction test stop there.
+# the accuracy bench's tracked frames (before GEODESIC_ACCEL; with it, 0 is worse:
+# median / p99 4/13 async against 3/7, before the step-based stop): 2 gives the lowest
+# p99 (5/4/7 iterations sync/group/async), 1 the lowest median (4/3/4 against 4/4/4,
+# p99 6/5/8) because two consecutive Newton steps by the third iteration let the
+# contraction test stop there.
 NEWTON_AFTER = 1
 
 # Geodesic acceleration: every step δ is corrected by ½a, a = H⁻¹JᵀWPc with c the
 # residuals' second derivative along δ (:func:`accel_comp`), which cancels the step's
 # second-order error, so one linearisation goes further. Measured on the accuracy
 # bench's tracked frames (iterations median / p99, sync / group / async): 4/6, 3/5,
-# 4/8 without; 3/4, 3/4, 3/7 with it on every step; 3/5, -, 3/7 on GN steps only.
+# 4/8 without; 3/4, 3/4, 3/8 with it on every step (3/5, -, 3/7 on GN steps only,
+# measured before convergence was judged on δ instead of the corrected move).
 GEODESIC_ACCEL = True
 # Largest |a|/(2|δ|) for which the correction is used (Transtrum & Sethna's 0.75): a
 # larger one means the quadratic model of the step's curve is not to be trusted.
 ACCEL_MAX = 0.75
-# Steps shorter than this (rad) skip it: their correction, ≈ C|δ|² with C ≈ 1-10 here,
-# is below the step tolerance, and it costs ≈ 0.4 µs on the arm.
+# Steps shorter than this (rad; Euclidean norm over the component's tangent
+# coordinates) skip it: their correction, ≈ C|δ|² with C ≈ 1-10 here, is below the step
+# tolerance, and it costs ≈ 0.4 µs on the arm.
 ACCEL_MIN_STEP = 1e-4
 
 # On a rejected LM step, try the 1-D quadratic minimiser along it before raising λ.
