@@ -3,7 +3,7 @@
 The schema (documented in ``docs/config.md``)::
 
     [gateway]    id, status_period_s, stats_window, handoff_depth, handoff_max_wait,
-                 handoff_min_wait_s
+                 handoff_min_wait_s, handoff_catch_up_s
     [body]       builtin = "paper_arm" (the default) | file = "arm.toml" | the body
                  schema inline; clock_case (optional)
     [clock_groups]   agent name -> clock group (overrides the body's grouping)
@@ -122,6 +122,7 @@ class GatewayConfig:
     handoff_depth: int = 8
     handoff_max_wait: float = 3.0
     handoff_min_wait_s: float = 0.01
+    handoff_catch_up_s: float = 0.05
     serial: SerialConfig = field(default_factory=SerialConfig)
     solver: SolverConfig = field(default_factory=SolverConfig)
     predictor: PredictorConfig = field(default_factory=PredictorConfig)
@@ -136,7 +137,8 @@ class GatewayConfig:
             "gateway": {"id": self.gateway_id, "status_period_s": self.status_period_s,
                         "stats_window": self.stats_window, "handoff_depth": self.handoff_depth,
                         "handoff_max_wait": self.handoff_max_wait,
-                        "handoff_min_wait_s": self.handoff_min_wait_s},
+                        "handoff_min_wait_s": self.handoff_min_wait_s,
+                        "handoff_catch_up_s": self.handoff_catch_up_s},
             "body": self.body.to_dict(),
             "serial": {"port": self.serial.port, "baudrate": self.serial.baudrate,
                        "read_timeout_s": self.serial.read_timeout_s},
@@ -162,7 +164,7 @@ class GatewayConfig:
 
 _SECTIONS: dict[str, set[str]] = {
     "gateway": {"id", "status_period_s", "stats_window", "handoff_depth", "handoff_max_wait",
-                "handoff_min_wait_s"},
+                "handoff_min_wait_s", "handoff_catch_up_s"},
     "body": set(),  # checked by the body loader
     "clock_groups": set(),
     "serial": {"port", "baudrate", "read_timeout_s"},
@@ -319,6 +321,7 @@ def _build(data: Mapping[str, Any], base: Path, where: str) -> GatewayConfig:
         handoff_depth=_int(g, "handoff_depth", "gateway", 8, lo=1, hi=1000),
         handoff_max_wait=_float(g, "handoff_max_wait", "gateway", 3.0, lo=0.0, hi=1000.0),
         handoff_min_wait_s=_float(g, "handoff_min_wait_s", "gateway", 0.01, lo=0.0, hi=10.0),
+        handoff_catch_up_s=_float(g, "handoff_catch_up_s", "gateway", 0.05, lo=0.0, hi=10.0),
         serial=serial,
         solver=solver,
         predictor=predictor,

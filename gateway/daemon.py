@@ -37,7 +37,7 @@ from drivers.ranges import RangeConfig, RangeConverter
 from gateway import __version__
 from gateway.config import GatewayConfig
 from gateway.errors import RecordError
-from gateway.handoff import NewestWins
+from gateway.handoff import HandoffLimits, LoadTracker, NewestWins
 from gateway.pipeline import PeriodEstimator, Pipeline, RoundItem
 from gateway.recorder import Recorder
 from gateway.sd_notify import Notifier
@@ -48,20 +48,22 @@ from gateway.zenoh_io import GatewayZenoh, dumps
 _log = logging.getLogger(__name__)
 
 
-def handoff_limits(cfg: GatewayConfig, period_s: float) -> tuple[int, int]:
-    """(max wait in ns, capacity) of the hand-off for rounds every ``period_s`` seconds.
+def handoff_limits(cfg: GatewayConfig, period_s: float) -> HandoffLimits:
+    """The hand-off's waits and capacity for rounds every ``period_s`` seconds.
 
     A queued round may wait ``handoff_max_wait`` periods, but at least
     ``handoff_min_wait_s`` (at 1 kHz three periods are shorter than the OS scheduling
-    stalls of a busy machine); the queue holds at least ``handoff_depth`` rounds and
-    always every round still within that wait, so a stall does not drop fresh rounds by
-    capacity.
+    stalls of a busy machine); while the loop keeps up it may wait up to
+    ``handoff_catch_up_s`` (a stall it will work off in a few periods). The queue holds
+    at least ``handoff_depth`` rounds and always every round still within the longer
+    wait, so a stall does not drop fresh rounds by capacity.
     """
     wait_s = max(period_s * cfg.handoff_max_wait, cfg.handoff_min_wait_s)
-    capacity = max(cfg.handoff_depth, min(math.ceil(wait_s / period_s) + 1, 10_000))
+    catch_up_s = max(wait_s, cfg.handoff_catch_up_s)
+    capacity = max(cfg.handoff_depth, min(math.ceil(catch_up_s / period_s) + 1, 10_000))
     if cfg.handoff_depth == 1:
         capacity = 1  # pure newest-wins, as configured
-    return int(wait_s * 1e9), capacity
+    return HandoffLimits(int(wait_s * 1e9), int(catch_up_s * 1e9), capacity)
 
 
 #: Back-off between attempts to open an absent device, seconds.
@@ -205,9 +207,10 @@ class Reader:
                 self.last_round_unix_s = received_unix_s
                 period = self.period.update(rr.hub_time_s)
                 if period is not None and period != self._limits_period:
+                    # The loop sets the wait per round (it knows whether it keeps up);
+                    # the capacity must be right before the put.
                     self._limits_period = period
-                    self.handoff.max_wait_ns, self.handoff.capacity = handoff_limits(
-                        self.cfg, period)
+                    self.handoff.capacity = handoff_limits(self.cfg, period).capacity
                 self.handoff.put(RoundItem(rr, received_ns, received_unix_s, self.epoch, period),
                                  received_ns)
                 handed += 1
@@ -239,8 +242,12 @@ class Daemon:
         self.cfg = cfg
         self.notifier = notifier or Notifier()
         self.stop_event = threading.Event()
-        wait_ns, capacity = handoff_limits(cfg, cfg.solver.initial_period_s)
-        self.handoff: NewestWins[RoundItem] = NewestWins(capacity, wait_ns)
+        self._limits_period = cfg.solver.initial_period_s
+        self._limits = handoff_limits(cfg, self._limits_period)
+        self.handoff: NewestWins[RoundItem] = NewestWins(self._limits.capacity,
+                                                         self._limits.catch_up_ns)
+        self.load = LoadTracker()
+        self.keeping_up = True
         self.pipeline = pipeline or Pipeline(cfg)
         self._transport_factory = transport_factory
         self.recorder: Recorder | None = None
@@ -323,6 +330,10 @@ class Daemon:
                 "published": self.published,
                 "not_converged": self.not_converged,
                 "deadline_misses": self.deadline_misses,
+                "keeping_up": self.keeping_up,
+                "loop_busy_us": round(self.load.busy_s * 1e6, 1),
+                "max_wait_s": self.handoff.max_wait_ns / 1e9
+                if self.handoff.max_wait_ns is not None else None,
             },
             "skipped_rounds": self.handoff.skipped,
             "deadline_misses": self.deadline_misses,
@@ -455,12 +466,14 @@ class Daemon:
         while not self.stop_event.is_set():
             item = self.handoff.get(wait)
             if item is not None:
+                t0 = time.perf_counter()
                 try:
                     self._handle(item)
                 except Exception:
                     # Bad data costs only itself: log it, count it, keep the loop alive.
                     _log.exception("round %s failed", item.ranges.seq)
                     self.not_converged += 1
+                self._track_load(item.period_s, time.perf_counter() - t0)
             now = time.monotonic()
             if self.reader is not None and not self.reader.thread.is_alive() \
                     and not self.stop_event.is_set():
@@ -473,6 +486,20 @@ class Daemon:
                 next_status = max(next_status + period, now + period / 2)
                 self._publish_status()
         return 0
+
+    def _track_load(self, period_s: float | None, busy_s: float) -> None:
+        """Choose the hand-off's wait from whether the loop keeps up with the rounds."""
+        if period_s is not None and period_s != self._limits_period:
+            self._limits_period = period_s
+            self._limits = handoff_limits(self.cfg, period_s)
+        up = self.load.add(busy_s, self._limits_period)
+        if up != self.keeping_up:
+            self.keeping_up = up
+            _log.info("the loop %s (%.0f us per round of %.0f us)",
+                      "keeps up again" if up else "is behind the rounds",
+                      self.load.busy_s * 1e6, self._limits_period * 1e6)
+        lim = self._limits
+        self.handoff.max_wait_ns = lim.catch_up_ns if up else lim.wait_ns
 
     def _shutdown(self) -> None:
         self.stop_event.set()

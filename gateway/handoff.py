@@ -11,6 +11,12 @@ fresh data rather than a backlog. The hand-off holds at most ``capacity`` items:
 ``capacity=1`` is the pure newest-wins slot. A small capacity with ``max_wait_ns`` of
 about one round period absorbs a momentary hiccup (a page fault, another process taking
 the core) without losing a round, while bounding the extra latency to that wait.
+
+How long a round may wait depends on whether the consumer keeps up (:class:`LoadTracker`):
+one that normally needs a fraction of the period per round works off a backlog in a
+few periods, so after a stall it may take older rounds (:attr:`HandoffLimits.catch_up_ns`)
+than one that is really too slow, which must jump to the newest
+(:attr:`HandoffLimits.wait_ns`).
 """
 
 from __future__ import annotations
@@ -18,9 +24,52 @@ from __future__ import annotations
 import threading
 import time
 from collections import deque
+from dataclasses import dataclass
 from typing import Generic, TypeVar
 
 T = TypeVar("T")
+
+
+@dataclass(frozen=True, slots=True)
+class HandoffLimits:
+    """How long a queued round may wait before it is skipped, and how many are queued.
+
+    Attributes:
+        wait_ns: the wait while the consumer is behind (it cannot keep up), ns.
+        catch_up_ns: the wait while it keeps up (a backlog is a stall it will work off),
+            ns; at least ``wait_ns``.
+        capacity: rounds held, enough for every round within the longer wait.
+    """
+
+    wait_ns: int
+    catch_up_ns: int
+    capacity: int
+
+
+class LoadTracker:
+    """Whether a consumer keeps up with items arriving every ``period_s``.
+
+    It keeps an exponential average of the time spent per item with each sample clamped
+    to one period: one long stall (the thread descheduled for 20 ms) then moves the
+    average by at most ``gain`` periods, while a consumer that really needs a period or
+    more per item drives it to the period within a few dozen items.
+
+    Args:
+        fraction: keeping up means an average below this fraction of the period.
+        gain: weight of the newest sample.
+    """
+
+    __slots__ = ("busy_s", "fraction", "gain")
+
+    def __init__(self, fraction: float = 0.5, gain: float = 0.02) -> None:
+        self.fraction = fraction
+        self.gain = gain
+        self.busy_s = 0.0
+
+    def add(self, busy_s: float, period_s: float) -> bool:
+        """Add one item's handling time (s); returns whether the consumer keeps up."""
+        self.busy_s += self.gain * (min(busy_s, period_s) - self.busy_s)
+        return self.busy_s < self.fraction * period_s
 
 
 class NewestWins(Generic[T]):

@@ -14,9 +14,9 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 from gateway.config import default_config
-from gateway.daemon import handoff_limits
+from gateway.daemon import Daemon, handoff_limits
 from gateway.errors import CaptureError
-from gateway.handoff import NewestWins
+from gateway.handoff import HandoffLimits, LoadTracker, NewestWins
 from gateway.recorder import Recorder, capture_files, read_capture
 from gateway.sd_notify import Notifier, watchdog_interval_s
 from gateway.stats import SlidingWindow
@@ -116,13 +116,17 @@ def test_handoff_accounting_property(ops: list[int], capacity: int,
 
 
 def test_handoff_limits_cover_a_stall_at_any_rate() -> None:
-    cfg = default_config()  # wait 3 periods, at least 10 ms; depth 8
-    # 1 kHz: three periods are 3 ms, the floor makes it 10 ms and the queue 11 rounds
-    assert handoff_limits(cfg, 0.001) == (10_000_000, 11)
-    # 100 Hz: three periods (30 ms) exceed the floor; 4 rounds fit in depth 8
-    assert handoff_limits(cfg, 0.01) == (30_000_000, 8)
+    cfg = default_config()  # wait 3 periods, at least 10 ms; 50 ms catching up; depth 8
+    # 1 kHz: three periods are 3 ms, the floor makes it 10 ms; the queue holds the 51
+    # rounds of the catch-up wait
+    assert handoff_limits(cfg, 0.001) == HandoffLimits(10_000_000, 50_000_000, 51)
+    # 100 Hz: three periods (30 ms) exceed the floor; 6 rounds fit in depth 8
+    assert handoff_limits(cfg, 0.01) == HandoffLimits(30_000_000, 50_000_000, 8)
+    # a catch-up wait shorter than the plain one is the plain one
+    slow = dataclasses.replace(cfg, handoff_catch_up_s=0.0)
+    assert handoff_limits(slow, 0.01) == HandoffLimits(30_000_000, 30_000_000, 8)
     newest = dataclasses.replace(cfg, handoff_depth=1)
-    assert handoff_limits(newest, 0.001) == (10_000_000, 1)
+    assert handoff_limits(newest, 0.001).capacity == 1
     h: NewestWins[int] = NewestWins(capacity=4)
     for k in range(4):
         h.put(k, t_ns=k)
@@ -147,6 +151,46 @@ def test_handoff_queue_absorbs_a_hiccup_then_jumps_to_newest() -> None:
     assert h.skipped == 5 and h.pending == 0
     with pytest.raises(ValueError):
         NewestWins(0)
+
+
+def test_load_tracker_ignores_a_stall_but_not_a_slow_loop() -> None:
+    period = 0.001
+    load = LoadTracker()
+    for _ in range(200):
+        assert load.add(0.0002, period)  # 0.2 ms per 1 ms round: keeps up
+    assert load.add(0.020, period)  # the thread descheduled for 20 ms: still keeps up
+    assert load.add(0.016, period)
+    slow = [load.add(0.0012, period) for _ in range(60)]  # really slower than the rounds
+    assert not slow[-1]
+    first_behind = slow.index(False)
+    assert 10 < first_behind < 40  # a few dozen rounds, not one and not hundreds
+    recovered = [load.add(0.0002, period) for _ in range(100)]
+    assert recovered[-1]
+
+
+def test_loop_works_off_a_stall_only_while_it_keeps_up() -> None:
+    """Daemon wiring: 20 ms without the loop at 1 kHz skips nothing when it keeps up;
+    a loop slower than the rounds is put back on the short wait and skips."""
+    cfg = default_config()
+    d = Daemon(cfg)
+    d.handoff.capacity = handoff_limits(cfg, 0.001).capacity  # as the reader sets it
+    for _ in range(30):
+        d._track_load(0.001, 0.0002)
+    assert d.keeping_up and d.handoff.max_wait_ns == 50_000_000
+    ms = 1_000_000
+    for k in range(20):  # rounds arrive every ms while the loop is stalled
+        d.handoff.put(k, t_ns=k * ms)
+    taken = [d.handoff.get(0.0, now_ns=(20 + k) * ms) for k in range(20)]
+    assert taken == list(range(20)) and d.handoff.skipped == 0
+    for _ in range(100):
+        d._track_load(0.001, 0.002)
+    assert not d.keeping_up and d.handoff.max_wait_ns == 10_000_000
+    for k in range(20):
+        d.handoff.put(k, t_ns=k * ms)
+    assert d.handoff.get(0.0, now_ns=20 * ms) == 10  # older than 10 ms: skipped
+    assert d.handoff.skipped == 10
+    st = d.status()["rounds"]
+    assert st["keeping_up"] is False and st["max_wait_s"] == 0.01
 
 
 @given(st.lists(st.floats(-1e6, 1e6), min_size=1, max_size=300), st.integers(1, 50))
