@@ -10,7 +10,11 @@ Zenoh's thread for microseconds.
 Session configuration is built key by key with ``zenoh.Config.insert_json5``: start from
 the user's Zenoh config file if given (routers, TLS, access control live there), then set
 only what the gateway configuration states, with the defaults mode peer, listening on
-``tcp/127.0.0.1:7447``, multicast scouting off.
+``tcp/127.0.0.1:7447``, multicast scouting off. The transmit queue of the data priority
+is raised from Zenoh's default to its maximum (:data:`TX_QUEUE_DATA_BATCHES`) unless the
+file sets another size: with congestion control *drop*, the default of a couple of
+batches lost bursts of poses whenever Zenoh's transmit thread was descheduled for a
+millisecond at 1 kHz.
 """
 
 from __future__ import annotations
@@ -28,6 +32,13 @@ from gateway.errors import ZenohError
 
 #: Key prefix of everything the gateway publishes.
 PREFIX = "uwb"
+
+#: Batches in the data priority's transmit queue of each link (Zenoh allows 1..16; its
+#: default is 2 in zenoh 1.10). Each holds up to one batch (64 KiB) of samples; with
+#: express publication one sample each, so this many poses can wait for the transmit
+#: thread before the next is dropped.
+TX_QUEUE_DATA_BATCHES = 16
+_TX_QUEUE_DATA_KEY = "transport/link/tx/queue/size/data"
 
 
 def pose_key(gateway_id: str) -> str:
@@ -78,6 +89,8 @@ def session_config(zc: ZenohConfig) -> zenoh.Config:
     if zc.connect is not None:
         settings.append(("connect/endpoints", list(zc.connect)))
     settings.append(("scouting/multicast/enabled", zc.multicast_scouting))
+    if conf.get_json(_TX_QUEUE_DATA_KEY) == zenoh.Config().get_json(_TX_QUEUE_DATA_KEY):
+        settings.append((_TX_QUEUE_DATA_KEY, TX_QUEUE_DATA_BATCHES))  # the file kept Zenoh's
     for key, value in settings:
         try:
             conf.insert_json5(key, json.dumps(value))

@@ -18,7 +18,14 @@ from gateway_helpers import (
 
 from gateway.config import default_config, with_overrides
 from gateway.errors import ZenohError
-from gateway.zenoh_io import GatewayZenoh, agent_key, info_key, pose_key, session_config
+from gateway.zenoh_io import (
+    TX_QUEUE_DATA_BATCHES,
+    GatewayZenoh,
+    agent_key,
+    info_key,
+    pose_key,
+    session_config,
+)
 
 
 def test_session_config_defaults_and_file(tmp_path: Path) -> None:
@@ -43,6 +50,18 @@ def test_session_config_defaults_and_file(tmp_path: Path) -> None:
     conf = session_config(replace(file_only, mode="peer", listen=("tcp/127.0.0.1:7998",)))
     assert json.loads(conf.get_json("mode")) == "peer"
     assert json.loads(conf.get_json("listen/endpoints")) == ["tcp/127.0.0.1:7998"]
+
+
+def test_session_config_raises_the_data_queue_unless_the_file_sizes_it(tmp_path: Path) -> None:
+    key = "transport/link/tx/queue/size/data"
+    zc = default_config().zenoh
+    assert json.loads(session_config(zc).get_json(key)) == TX_QUEUE_DATA_BATCHES
+    zfile = tmp_path / "z.json5"
+    zfile.write_text('{ mode: "client" }')  # silent about the queue: raised as well
+    assert json.loads(session_config(replace(zc, config_file=str(zfile))).get_json(key)) \
+        == TX_QUEUE_DATA_BATCHES
+    zfile.write_text("{ transport: { link: { tx: { queue: { size: { data: 5 } } } } } }")
+    assert json.loads(session_config(replace(zc, config_file=str(zfile))).get_json(key)) == 5
 
 
 def test_bad_zenoh_file_is_a_gateway_error(tmp_path: Path) -> None:
