@@ -90,9 +90,14 @@ class Result:
     max_us: float
     cpu_us_per_round: float
     cpu_pct: float
-    daemon_p99_us: float | None = None
+    daemon_p99_us: float | None = None  # the daemon's own latency_us (read → published)
+    daemon_wait_p99_us: float | None = None  # its wait_us (time in the hand-off)
     #: CPU µs per round of the daemon's busiest threads, by thread name
     threads_us_per_round: dict[str, float] | None = None
+    #: seqs written whose pose never arrived (skipped ones included)
+    missing: tuple[int, ...] = ()
+    #: the daemon's last status message (None for the relay)
+    status: dict[str, Any] | None = None
 
 
 def generate(body: str, rate_hz: float, n_rounds: int, seed: int) -> list[tuple[int, bytes]]:
@@ -116,8 +121,11 @@ def _wait_ready(session: Any, key: str, timeout_s: float) -> None:
 
 def run_scenario(name: str, body: str, rate_hz: float, duration_s: float, *,
                  relay: bool = False, seed: int = 1, predictor: str | None = None,
-                 handoff_max_wait: float | None = None) -> Result:
-    """One timed run; ``relay`` runs the bare baseline instead of the daemon."""
+                 gateway: dict[str, float] | None = None,
+                 zenoh_config: str | None = None) -> Result:
+    """One timed run; ``relay`` runs the bare baseline instead of the daemon.
+
+    ``gateway``: [gateway] settings for the daemon's configuration (key -> value)."""
     import zenoh
 
     n = int(rate_hz * duration_s)
@@ -134,11 +142,13 @@ def run_scenario(name: str, body: str, rate_hz: float, duration_s: float, *,
         argv = [sys.executable, __file__, "--relay", path, ep]
     else:
         cfg = Path(tmp.name) / "gw.toml"
-        wait = f"handoff_max_wait = {handoff_max_wait}\n" if handoff_max_wait else ""
-        cfg.write_text(f'[gateway]\nid = "{gid}"\n{wait}[body]\nbuiltin = "{body}"\n'
+        extra = "".join(f"{k} = {v}\n" for k, v in (gateway or {}).items())
+        cfg.write_text(f'[gateway]\nid = "{gid}"\n{extra}[body]\nbuiltin = "{body}"\n'
                        + (f'[predictor]\nname = "{predictor}"\n' if predictor else ""))
         argv = [sys.executable, "-m", "gateway.cli", "run", "--config", str(cfg),
                 "--port", path, "--listen", ep, "--log-level", "WARNING"]
+        if zenoh_config:
+            argv += ["--zenoh-config", zenoh_config]
     proc = subprocess.Popen(argv, env=env, cwd=str(REPO), stdin=subprocess.DEVNULL)
     arrivals: list[tuple[float, bytes]] = []
     session = zenoh.open(client_config(connect=[ep], shared_memory=False))
@@ -147,6 +157,9 @@ def run_scenario(name: str, body: str, rate_hz: float, duration_s: float, *,
         sub = session.declare_subscriber(
             f"uwb/{gid}/pose", lambda s: arrivals.append((time.perf_counter(),
                                                           s.payload.to_bytes())))
+        statuses: list[bytes] = []
+        sub_status = None if relay else session.declare_subscriber(
+            f"uwb/{gid}/status", lambda s: statuses.append(s.payload.to_bytes()))
         time.sleep(1.0)  # let the subscription propagate
         written: dict[int, float] = {}
         period = 1.0 / rate_hz
@@ -165,6 +178,9 @@ def run_scenario(name: str, body: str, rate_hz: float, duration_s: float, *,
         c1 = cpu_s(proc.pid)
         th1 = thread_cpu_s(proc.pid)
         sub.undeclare()
+        if sub_status is not None:
+            time.sleep(1.1)  # one more status, sent after the last round
+            sub_status.undeclare()
     finally:
         session.close()
         proc.terminate()
@@ -180,6 +196,7 @@ def run_scenario(name: str, body: str, rate_hz: float, duration_s: float, *,
     lat: list[float] = []
     skipped = 0
     daemon_lat: list[float] = []
+    daemon_wait: list[float] = []
     seqs = set()
     for t_arr, payload in arrivals:
         if relay:
@@ -189,6 +206,7 @@ def run_scenario(name: str, body: str, rate_hz: float, duration_s: float, *,
             seq = int(msg["seq"])
             skipped = max(skipped, int(msg.get("skipped", 0)))
             daemon_lat.append(float(msg["latency_us"]))
+            daemon_wait.append(float(msg.get("wait_us", 0.0)))
         if seq in written and seq not in seqs:
             seqs.add(seq)
             lat.append((t_arr - written[seq]) * 1e6)
@@ -201,8 +219,11 @@ def run_scenario(name: str, body: str, rate_hz: float, duration_s: float, *,
         max_us=float(np.max(a)), cpu_us_per_round=cpu / max(1, len(rounds)) * 1e6,
         cpu_pct=100.0 * cpu / wall,
         daemon_p99_us=float(np.percentile(daemon_lat, 99)) if daemon_lat else None,
+        daemon_wait_p99_us=float(np.percentile(daemon_wait, 99)) if daemon_wait else None,
         threads_us_per_round={k: (v - th0.get(k, 0.0)) / max(1, len(rounds)) * 1e6
                               for k, v in th1.items() if v - th0.get(k, 0.0) > 0},
+        missing=tuple(sorted(set(written) - seqs)),
+        status=json.loads(statuses[-1]) if statuses else None,
     )
 
 
@@ -253,6 +274,10 @@ def main() -> int:
     ap.add_argument("--predictor", help="override the configuration's predictor")
     ap.add_argument("--handoff-max-wait", type=float, metavar="PERIODS",
                     help="override [gateway] handoff_max_wait (periods a round may wait)")
+    ap.add_argument("--zenoh-config", metavar="FILE.json5",
+                    help="the daemon's Zenoh configuration file (as `run --zenoh-config`)")
+    ap.add_argument("--handoff-catch-up", type=float, metavar="S",
+                    help="override [gateway] handoff_catch_up_s (wait while keeping up)")
     args = ap.parse_args()
     if args.relay:
         return relay_main(*args.relay)
@@ -264,6 +289,9 @@ def main() -> int:
         ("gateway, paper arm 1 kHz", "paper_arm", 1000.0, 5.0 if q else 60.0, False),
         ("gateway, full body 200 Hz", "full_body", 200.0, 5.0 if q else 20.0, False),
     ]
+    gateway = {k: v for k, v in (("handoff_max_wait", args.handoff_max_wait),
+                                 ("handoff_catch_up_s", args.handoff_catch_up))
+               if v is not None}
     results: list[Result] = []
     for name, body, rate, dur, relay in scenarios:
         if args.only and args.only not in name:
@@ -271,7 +299,7 @@ def main() -> int:
         print(f"running: {name}, {dur:g} s ...", flush=True)
         results.append(run_scenario(name, body, rate, dur, relay=relay,
                                     predictor=args.predictor,
-                                    handoff_max_wait=args.handoff_max_wait))
+                                    gateway=gateway, zenoh_config=args.zenoh_config))
     # the baseline of a scenario: the bare relay at the same rate, else the first one
     bases = {r.rate_hz: r for r in results if r.name.startswith("baseline")}
     first = next(iter(bases.values()), None)
@@ -293,12 +321,26 @@ def main() -> int:
             top = sorted(r.threads_us_per_round.items(), key=lambda kv: -kv[1])[:4]
             print(f"{r.name}: CPU per round by thread: "
                   + ", ".join(f"{k} {v:.0f} us" for k, v in top))
+        if r.daemon_p99_us is not None:
+            print(f"{r.name}: p99 inside the daemon (read → published) {r.daemon_p99_us:.0f} us, "
+                  f"of it waiting in the hand-off {r.daemon_wait_p99_us:.0f} us")
+    for r in results:
+        lost = len(r.missing) - r.skipped
+        if not r.name.startswith("baseline") and lost:
+            # neither published nor counted as skipped: lost between the daemon and here
+            print(f"{r.name}: {lost} poses not received and not skipped (written seqs "
+                  f"{', '.join(map(str, r.missing[:12]))}{' ...' if len(r.missing) > 12 else ''})")
+            st = r.status or {}
+            print(f"  the daemon's last status: rounds {st.get('rounds')}, decoder errors "
+                  f"{st.get('decoder_errors')}, seq gaps {st.get('seq_gaps')}, zenoh "
+                  f"{st.get('zenoh')}")
     print()
     for r in results:
         if r.name == "gateway, paper arm 1 kHz":
-            ok = r.skipped == 0 and r.p99_us <= 2000
-            print(f"goal 1 kHz paper arm (no skipped round, p99 <= 2000 us): "
-                  f"{'met' if ok else 'NOT met'} (skipped {r.skipped}, p99 {r.p99_us:.0f} us)")
+            ok = r.skipped == 0 and not r.missing and r.p99_us <= 2000
+            print(f"goal 1 kHz paper arm (every round's pose arrives, p99 <= 2000 us): "
+                  f"{'met' if ok else 'NOT met'} (skipped {r.skipped}, missing "
+                  f"{len(r.missing)}, p99 {r.p99_us:.0f} us)")
         if r.name == "gateway, paper arm 100 Hz":
             print(f"goal CPU at 100 Hz <= 5 % of a core: "
                   f"{'met' if r.cpu_pct <= 5 else 'NOT met'} ({r.cpu_pct:.1f} %)")
