@@ -298,10 +298,13 @@ class Watcher:
             if st:
                 rounds = st.get("rounds", {})
                 errs = sum((st.get("decoder_errors") or {}).values())
+                # the loop is too slow for the round rate: it skips rounds to stay fresh
+                behind = "  BEHIND" if rounds.get("keeping_up") is False else ""
                 lines.append(
                     f"    skipped {rounds.get('skipped', 0)}  late "
                     f"{rounds.get('deadline_misses', 0)}  frame errors {errs}  "
                     f"seq gaps {st.get('seq_gaps', 0)}  reboots {st.get('hub_reboots', 0)}"
+                    f"{behind}"
                 )
         return "\n".join(lines)
 

@@ -18,6 +18,7 @@ from gateway_helpers import (
 
 from gateway.config import default_config, with_overrides
 from gateway.errors import ZenohError
+from gateway.watch import Watcher
 from gateway.zenoh_io import (
     TX_QUEUE_DATA_BATCHES,
     GatewayZenoh,
@@ -134,3 +135,21 @@ def test_dumps_is_compact_json_with_null_for_non_finite() -> None:
     assert json.loads(dumps({"x": math.nan, "y": math.inf})) == {"x": None, "y": None}
     with pytest.raises(TypeError, match="cannot encode as JSON"):
         dumps({"x": object()})
+
+
+def test_watch_shows_a_loop_that_is_behind() -> None:
+    w = Watcher("g1", listen=[endpoint(free_port())])
+    try:
+        pose = {"gateway": "g1", "seq": 1, "iterations": 3, "converged": True,
+                "agents": [{"name": "elbow", "position": [0.1, 0.2, 0.3], "valid": True}]}
+        status = {"rounds": {"skipped": 7, "deadline_misses": 0, "keeping_up": True}}
+        w._q.put(("pose", "uwb/g1/pose", json.dumps(pose).encode()))
+        w._q.put(("status", "uwb/g1/status", json.dumps(status).encode()))
+        w.pump()
+        assert "skipped 7" in w.render() and "BEHIND" not in w.render()
+        status["rounds"]["keeping_up"] = False
+        w._q.put(("status", "uwb/g1/status", json.dumps(status).encode()))
+        w.pump()
+        assert "BEHIND" in w.render()
+    finally:
+        w.close()
