@@ -49,7 +49,7 @@ agents and the worst agent.
 Usage: ``python bench/bench_solver_accuracy.py [--frames 500] [--full-body-frames 100]
 [--motions 5] [--seed 1] [--predictor previous] [--workers 2]``. Seeded; the (case,
 motion) runs go to ``--workers`` processes (the figures are counts and errors, not times,
-so running them in parallel changes nothing); about 8 minutes on a shared 2-core machine.
+so running them in parallel changes nothing); about 6 minutes on a shared 2-core machine.
 """
 
 from __future__ import annotations
