@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import threading
 from dataclasses import replace
+from typing import Any
 
 import numpy as np
 import pytest
@@ -183,3 +184,37 @@ def test_no_smoothed_estimate_from_a_round_the_filter_did_not_take() -> None:
     assert all("smoothed" in a for a in outs[1].pose["agents"])
     assert not any("smoothed" in a for a in outs[3].pose["agents"])
     assert all(a["valid"] for a in outs[3].pose["agents"])
+
+
+@pytest.mark.parametrize("hello_lost", [False, True])
+def test_a_reboot_costs_no_accuracy_even_when_its_hello_is_lost(hello_lost: bool) -> None:
+    """A hub reboot is announced by a HELLO whose seq does not follow (the protocol's
+    only signal). When that frame is lost the decoder cannot call it a reboot — it counts
+    a seq gap instead — but the poses must stay as good as with the HELLO: the clock
+    trackers and the predictor see the jump in hub time and the rounds are solved
+    afresh. Replayed through the daemon's reader and pipeline (gateway.replay)."""
+    from gateway.replay import replay
+    from sim_device.faults import FaultConfig
+    from solver.api import Angles
+    from solver.crlb import crlb
+
+    faults = FaultConfig(reboot_at=(1.0,), reboot_gap_s=0.3,
+                         at=(("lose_frames", 1.3),) if hello_lost else ())
+    hub = SimulatedHub(SimConfig(seed=5, rate_hz=100, faults=faults))
+    data, truths = hub.stream(250)
+    cfg = default_config()
+    poses: list[dict[str, Any]] = []
+    stats = replay(cfg, [data], poses.append)
+    dec = stats.decoder
+    assert dec["hub_reboots"] == (0 if hello_lost else 1)
+    assert (dec["seq_gaps"] > 0) is hello_lost  # the lost HELLO shows as a seq gap
+    assert len(poses) == len(truths) == 250 and stats.converged == 250
+    boot = next(i for i, t in enumerate(truths) if t.boot == 1)
+    errors, bounds = [], []
+    for t, pose in zip(truths[boot:], poses[boot:], strict=True):
+        assert pose["seq"] == t.seq
+        est = np.array([a["position"] for a in pose["agents"]])
+        errors.append(np.sum((est - t.positions_m) ** 2, axis=1))
+        bounds.append(crlb(cfg.body, Angles(t.azimuth, t.polar)).rmse_bound_m ** 2)
+    # after the reboot: mean squared error within 3x the bound per agent, as live
+    assert np.all(np.mean(errors, axis=0) < 3.0 * np.mean(bounds, axis=0))
