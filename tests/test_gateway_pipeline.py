@@ -190,9 +190,8 @@ def test_no_smoothed_estimate_from_a_round_the_filter_did_not_take() -> None:
 def test_a_reboot_costs_no_accuracy_even_when_its_hello_is_lost(hello_lost: bool) -> None:
     """A hub reboot is announced by a HELLO whose seq does not follow (the protocol's
     only signal). When that frame is lost the decoder cannot call it a reboot — it counts
-    a seq gap instead — but the poses must stay as good as with the HELLO: the clock
-    trackers and the predictor see the jump in hub time and the rounds are solved
-    afresh. Replayed through the daemon's reader and pipeline (gateway.replay)."""
+    a seq gap instead — but the poses after the restart must stay as good as with the
+    HELLO. Replayed through the daemon's reader and pipeline (gateway.replay)."""
     from gateway.replay import replay
     from sim_device.faults import FaultConfig
     from solver.api import Angles
