@@ -52,24 +52,32 @@ class LoadTracker:
     It keeps an exponential average of the time spent per item with each sample clamped
     to one period: one long stall (the thread descheduled for 20 ms) then moves the
     average by at most ``gain`` periods, while a consumer that really needs a period or
-    more per item drives it to the period within a few dozen items.
+    more per item takes it past ``fraction`` of the period within a few dozen items.
+    Below that fraction it works off a backlog by at least one item per period. Once
+    behind, it counts as keeping up again only below ``resume`` × ``fraction``, so a
+    consumer near the threshold does not flip at every item.
 
     Args:
         fraction: keeping up means an average below this fraction of the period.
         gain: weight of the newest sample.
+        resume: hysteresis factor (< 1) for returning to keeping up.
     """
 
-    __slots__ = ("busy_s", "fraction", "gain")
+    __slots__ = ("busy_s", "fraction", "gain", "resume", "up")
 
-    def __init__(self, fraction: float = 0.5, gain: float = 0.02) -> None:
+    def __init__(self, fraction: float = 0.5, gain: float = 0.02, resume: float = 0.8) -> None:
         self.fraction = fraction
         self.gain = gain
+        self.resume = resume
         self.busy_s = 0.0
+        self.up = True
 
     def add(self, busy_s: float, period_s: float) -> bool:
         """Add one item's handling time (s); returns whether the consumer keeps up."""
         self.busy_s += self.gain * (min(busy_s, period_s) - self.busy_s)
-        return self.busy_s < self.fraction * period_s
+        limit = self.fraction * period_s
+        self.up = self.busy_s < (limit if self.up else self.resume * limit)
+        return self.up
 
 
 class NewestWins(Generic[T]):

@@ -166,6 +166,13 @@ def test_load_tracker_ignores_a_stall_but_not_a_slow_loop() -> None:
     assert 10 < first_behind < 40  # a few dozen rounds, not one and not hundreds
     recovered = [load.add(0.0002, period) for _ in range(100)]
     assert recovered[-1]
+    # near the threshold there is hysteresis: 0.45 of a period keeps a loop that keeps
+    # up where it is, and one that is behind behind (no flip at every round)
+    near = LoadTracker()
+    assert all(near.add(0.00045, period) for _ in range(300))
+    for _ in range(100):
+        near.add(0.002, period)
+    assert not any(near.add(0.00045, period) for _ in range(300))
 
 
 def test_loop_works_off_a_stall_only_while_it_keeps_up() -> None:
