@@ -54,9 +54,9 @@ def handoff_limits(cfg: GatewayConfig, period_s: float) -> HandoffLimits:
     A queued round may wait ``handoff_max_wait`` periods, but at least
     ``handoff_min_wait_s`` (at 1 kHz three periods are shorter than the OS scheduling
     stalls of a busy machine); while the loop keeps up it may wait up to
-    ``handoff_catch_up_s`` (a stall it will work off in a few periods). The queue holds
-    at least ``handoff_depth`` rounds and always every round still within the longer
-    wait, so a stall does not drop fresh rounds by capacity.
+    ``handoff_catch_up_s`` (a stall it will work off). The queue holds at least
+    ``handoff_depth`` rounds and every round still within the longer wait (up to 10,000
+    rounds), so a stall does not drop fresh rounds by capacity.
     """
     wait_s = max(period_s * cfg.handoff_max_wait, cfg.handoff_min_wait_s)
     catch_up_s = max(wait_s, cfg.handoff_catch_up_s)

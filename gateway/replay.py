@@ -37,7 +37,7 @@ class _Direct:
     def __init__(self, fn: Callable[[RoundItem], None]) -> None:
         self._fn = fn
         self.skipped = 0
-        self.max_wait_ns: int | None = None
+        self.capacity = 1  # the reader sizes it when the period is known; unused here
 
     def put(self, item: RoundItem, t_ns: int | None = None) -> bool:
         self._fn(item)

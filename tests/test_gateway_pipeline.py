@@ -136,6 +136,23 @@ def test_reader_on_simulated_bytes_epochs_and_skips() -> None:
     assert item is not None and item.epoch == 1 and item.period_s == pytest.approx(0.01)
 
 
+def test_reader_sizes_the_handoff_for_the_measured_period() -> None:
+    """At 1 kHz the queue must hold every round of the catch-up wait (51), not the
+    8 it starts with for the initial 100 Hz guess, or a stall drops rounds by capacity."""
+    from gateway.daemon import handoff_limits
+
+    cfg = default_config()
+    h: NewestWins[RoundItem] = NewestWins(handoff_limits(cfg, 0.01).capacity)
+    assert h.capacity == 8
+    hub = SimulatedHub(SimConfig(seed=4, rate_hz=1000))
+    reader = Reader(cfg, h, None, threading.Event())
+    reader.feed(b"".join(w for w, _ in hub.rounds(60)), 0, 0.0)
+    period = reader.period.period_s
+    assert period == pytest.approx(0.001, rel=1e-3)
+    # 51 at exactly 1 ms; the hub's clock makes the measured period a few ppm off
+    assert h.capacity == handoff_limits(cfg, period).capacity in (51, 52)
+
+
 @pytest.mark.parametrize(("name", "publish", "expected"),
                          [("kalman", True, True), ("alpha_beta", True, True),
                           ("kalman", False, False), ("previous", True, False)])
