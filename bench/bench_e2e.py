@@ -90,8 +90,8 @@ class Result:
     max_us: float
     cpu_us_per_round: float
     cpu_pct: float
-    daemon_p99_us: float | None = None  # the daemon's own latency_us (read → published)
-    daemon_wait_p99_us: float | None = None  # its wait_us (time in the hand-off)
+    daemon_p99_us: float | None = None  # p99 of the daemon's latency_us (read → about to publish)
+    daemon_wait_p99_us: float | None = None  # p99 of its wait_us (read → the loop takes the round)
     #: CPU µs per round of the daemon's busiest threads, by thread name
     threads_us_per_round: dict[str, float] | None = None
     #: seqs written whose pose never arrived (skipped ones included)
@@ -322,15 +322,18 @@ def main() -> int:
             print(f"{r.name}: CPU per round by thread: "
                   + ", ".join(f"{k} {v:.0f} us" for k, v in top))
         if r.daemon_p99_us is not None:
-            print(f"{r.name}: p99 inside the daemon (read → published) {r.daemon_p99_us:.0f} us, "
-                  f"of it waiting in the hand-off {r.daemon_wait_p99_us:.0f} us")
+            print(f"{r.name}: inside the daemon, p99 read → about to publish "
+                  f"{r.daemon_p99_us:.0f} us; p99 read → the loop takes the round (decode, "
+                  f"ranges, hand-off) {r.daemon_wait_p99_us:.0f} us")
     for r in results:
-        lost = len(r.missing) - r.skipped
+        st = r.status or {}
+        skipped = (st.get("rounds") or {}).get("skipped", r.skipped)
+        lost = len(r.missing) - skipped
         if not r.name.startswith("baseline") and lost:
-            # neither published nor counted as skipped: lost between the daemon and here
+            # neither delivered nor skipped by the hand-off: lost on the serial side (the
+            # status' decoder counters say) or between the daemon and here
             print(f"{r.name}: {lost} poses not received and not skipped (written seqs "
                   f"{', '.join(map(str, r.missing[:12]))}{' ...' if len(r.missing) > 12 else ''})")
-            st = r.status or {}
             print(f"  the daemon's last status: rounds {st.get('rounds')}, decoder errors "
                   f"{st.get('decoder_errors')}, seq gaps {st.get('seq_gaps')}, zenoh "
                   f"{st.get('zenoh')}")

@@ -380,10 +380,9 @@ def report(by_case: dict[str, list[CaseRun]], args: argparse.Namespace) -> None:
         n_ag = len(names)
         sel = ([(nm, np.array([j])) for j, nm in enumerate(names)] if n_ag <= 2
                else [("mean of all agents", np.arange(n_ag))])
-        if n_ag > 2:
-            ratio = (_pool(runs, lambda r: r.prod.sq_err).mean(axis=0)
-                     / _pool(runs, lambda r: r.bound).mean(axis=0))
-            j = int(np.argmax(ratio))
+        if n_ag > 2:  # the worst agent by the same (well-posed) ratio as the table's
+            each_agent = [efficiency(runs, np.array([j])) for j in range(n_ag)]
+            j = int(np.argmax([e.prod / e.bound for e in each_agent]))
             sel.append((f"worst: {names[j]}", np.array([j])))
         for label, idx in sel:
             e = efficiency(runs, idx)
