@@ -41,7 +41,7 @@ from gateway.handoff import HandoffLimits, LoadTracker, NewestWins
 from gateway.pipeline import PeriodEstimator, Pipeline, RoundItem
 from gateway.recorder import Recorder
 from gateway.sd_notify import Notifier
-from gateway.stats import SlidingWindow
+from gateway.stats import RateMeter, SlidingWindow
 from gateway.threadname import name_native_thread
 from gateway.zenoh_io import GatewayZenoh, dumps
 
@@ -65,6 +65,12 @@ def handoff_limits(cfg: GatewayConfig, period_s: float) -> HandoffLimits:
         capacity = 1  # pure newest-wins, as configured
     return HandoffLimits(int(wait_s * 1e9), int(catch_up_s * 1e9), capacity)
 
+
+#: Bits on the wire per byte: the hub's serial framing is 8N1 (start, 8 data, stop).
+BITS_PER_BYTE = 10
+#: Share of the serial line's capacity above which the daemon warns: the hub then has
+#: no room left for retries or bursts, and its frames queue up or are lost.
+LINE_USE_WARN = 0.9
 
 #: Back-off between attempts to open an absent device, seconds.
 REOPEN_BACKOFF_S = (0.1, 0.2, 0.5, 1.0, 2.0)
@@ -263,6 +269,8 @@ class Daemon:
         self.invalid_agents = 0
         self.started_unix_s = time.time()
         self._started = time.monotonic()
+        self._byte_rate = RateMeter()
+        self._line_warned = False
         self._info_text = dumps({"version": __version__, "gateway": cfg.gateway_id,
                                  "config": cfg.to_dict(), "status": None})
         # The info reply is this text with the latest status in place of the null: built by
@@ -303,6 +311,7 @@ class Daemon:
                      "firmware_version": r.hello.firmware_version,
                      "n_anchors": r.hello.n_anchors}
         period = r.period.period_s if r else None
+        line_use = self._line_use(dec.get("bytes", 0))
         return {
             "gateway": self.cfg.gateway_id,
             "version": __version__,
@@ -314,6 +323,9 @@ class Daemon:
                 "state_changes": r.state_changes if r else 0,
                 "last_error": r.last_error if r else None,
                 "bytes": dec.get("bytes", 0),
+                "bytes_per_s": None if self._byte_rate.rate is None
+                else round(self._byte_rate.rate, 1),
+                "line_use": None if line_use is None else round(line_use, 4),
             },
             "frames": frames,
             "decoder_errors": errors,
@@ -351,6 +363,22 @@ class Daemon:
             "notify_errors": self.notifier.errors,
         }
 
+    def _line_use(self, total_bytes: int) -> float | None:
+        """Share of the serial line's capacity the received bytes use (None until known);
+        warns once each time it rises above LINE_USE_WARN."""
+        rate = self._byte_rate.update(total_bytes, time.monotonic())
+        if rate is None:
+            return None
+        use = rate * BITS_PER_BYTE / self.cfg.serial.baudrate
+        if use > LINE_USE_WARN and not self._line_warned:
+            self._line_warned = True
+            _log.warning("the serial link carries %.0f %% of %d baud (%.0f bytes/s): frames "
+                         "will queue up or be lost; raise the hub's and [serial] baudrate "
+                         "or lower the round rate", 100 * use, self.cfg.serial.baudrate, rate)
+        elif use < 0.8 * LINE_USE_WARN:
+            self._line_warned = False
+        return use
+
     @staticmethod
     def summary_line(st: dict[str, Any]) -> str:
         """One-line health summary for systemd's STATUS=."""
@@ -362,6 +390,9 @@ class Daemon:
             f"{rounds['skipped']} skipped, {rounds['deadline_misses']} late; "
             f"latency p99 {'-' if p99 is None else f'{p99:.0f} us'}; "
             f"frame errors {sum(st['decoder_errors'].values())}, gaps {st['seq_gaps']}"
+            + (f"; serial link {100 * use:.0f} % full"
+               if (use := st["serial"].get("line_use")) is not None and use > LINE_USE_WARN
+               else "")
         )
 
     def _publish_status(self) -> None:

@@ -84,3 +84,30 @@ class SlidingWindow:
         out["count"] = self._n
         out["max_ever"] = None if self._n == 0 else self.maximum
         return out
+
+
+class RateMeter:
+    """Rate of a growing total (e.g. bytes received), per second, over windows of at
+    least ``min_s`` seconds, so that extra readings in between do not make it noisy.
+
+    ``rate`` is None until the first full window. A total that went backwards (a
+    counter reset) restarts the window.
+    """
+
+    __slots__ = ("_n0", "_t0", "min_s", "rate")
+
+    def __init__(self, min_s: float = 0.5) -> None:
+        self.min_s = min_s
+        self._t0: float | None = None
+        self._n0 = 0.0
+        self.rate: float | None = None
+
+    def update(self, total: float, t_s: float) -> float | None:
+        """Note ``total`` at time ``t_s`` (s, monotonic); returns the current rate."""
+        if self._t0 is None or total < self._n0:
+            self._t0, self._n0 = t_s, total
+        elif t_s - self._t0 >= self.min_s:
+            self.rate = (total - self._n0) / (t_s - self._t0)
+            self._t0, self._n0 = t_s, total
+        return self.rate
+

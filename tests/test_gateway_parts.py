@@ -19,7 +19,7 @@ from gateway.errors import CaptureError
 from gateway.handoff import HandoffLimits, LoadTracker, NewestWins
 from gateway.recorder import Recorder, capture_files, read_capture
 from gateway.sd_notify import Notifier, watchdog_interval_s
-from gateway.stats import SlidingWindow
+from gateway.stats import RateMeter, SlidingWindow
 
 
 @pytest.mark.parametrize("abstract", [False, True])
@@ -260,3 +260,45 @@ def test_native_thread_name_shows_in_proc() -> None:
     t.start()
     t.join()
     assert seen == ["uwb-test-thread"]  # cut to the kernel's 15 bytes
+
+
+def test_rate_meter_windows_and_reset() -> None:
+    m = RateMeter(min_s=0.5)
+    assert m.update(100, 10.0) is None  # the first reading starts the window
+    assert m.update(150, 10.2) is None  # too soon for a rate
+    assert m.update(600, 11.0) == pytest.approx(500.0)  # (600 - 100) / 1 s
+    assert m.update(700, 11.1) == pytest.approx(500.0)  # kept between windows
+    assert m.update(10, 12.0) == pytest.approx(500.0)  # counter reset: a new window
+    assert m.update(310, 12.5) == pytest.approx(600.0)
+
+
+def test_status_reports_the_serial_line_use_and_warns_when_full(
+        caplog: pytest.LogCaptureFixture) -> None:
+    """Bytes received per second against the configured baud (8N1: 10 bits per byte);
+    a link over 90 % full is logged once and shown in systemd's one-line status."""
+    import logging
+    import threading
+    import time
+
+    from gateway.daemon import Reader
+    from sim_device.hub import SimConfig, SimulatedHub
+
+    base = default_config()
+    cfg = dataclasses.replace(base, serial=dataclasses.replace(base.serial, baudrate=9600))
+    d = Daemon(cfg)
+    d.reader = Reader(cfg, d.handoff, None, threading.Event())
+    assert d.status()["serial"]["line_use"] is None  # no rate before a full window
+    data = b"".join(w for w, _ in SimulatedHub(SimConfig(seed=1)).rounds(30))
+    t0 = time.monotonic()
+    d.reader.feed(data, 0, 0.0)
+    time.sleep(0.6)
+    with caplog.at_level(logging.WARNING, logger="gateway.daemon"):
+        st = d.status()
+        d.status()
+    elapsed = time.monotonic() - t0
+    rate = st["serial"]["bytes_per_s"]
+    assert len(data) / (elapsed + 0.05) < rate <= len(data) / 0.6
+    assert st["serial"]["line_use"] == pytest.approx(rate * 10 / 9600, rel=1e-3)
+    assert st["serial"]["line_use"] > 0.9
+    assert sum("serial link carries" in r.getMessage() for r in caplog.records) == 1
+    assert "serial link" in Daemon.summary_line(st)
