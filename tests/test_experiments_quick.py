@@ -113,6 +113,10 @@ def test_report_redraws_from_the_csv(quick_run: tuple[Path, list[Row]]) -> None:
     assert before.split("\n## ", 1)[1] == after.split("\n## ", 1)[1]
     run = (out / "run.md").read_text().strip()
     assert run.startswith("`uwb-gateway experiments all` with seed 1")
+    # the package versions that can move the numbers are recorded with the source
+    import numpy
+
+    assert f"numpy {numpy.__version__}" in run and "scipy " in run and "numba " in run
     assert run in after and "Redrawn from `trials.csv`" in after
 
 

@@ -16,6 +16,8 @@ missing, which is reported on stderr), 2 on bad options or a failed experiment.
 from __future__ import annotations
 
 import argparse
+import importlib.metadata
+import platform
 import subprocess
 import sys
 import time
@@ -92,6 +94,23 @@ def source_version() -> str:
     return f"{desc} (solver/ {'modified' if changed else 'clean'})"
 
 
+#: Packages whose versions can change the numbers (the paper method's slowly converging
+#: runs from random starts end on one side of a saddle or the other by the last bits of
+#: the linear algebra), recorded in run.md beside the source.
+RECORDED_PACKAGES = ("numpy", "scipy", "numba")
+
+
+def environment_versions() -> str:
+    """``"Python 3.11.7, numpy 2.4.6, ..."`` for the packages that shape the results."""
+    parts = [f"Python {platform.python_version()}"]
+    for name in RECORDED_PACKAGES:
+        try:
+            parts.append(f"{name} {importlib.metadata.version(name)}")
+        except importlib.metadata.PackageNotFoundError:
+            parts.append(f"{name} not installed")
+    return ", ".join(parts)
+
+
 def main(args: argparse.Namespace) -> int:
     """Run the chosen experiments; returns the exit status."""
     try:
@@ -137,7 +156,8 @@ def _main(args: argparse.Namespace) -> int:
             f"{settings.rate_hz:g} Hz; paper TS ≤{settings.paper_max_iterations} iterations "
             f"(iterations experiment ≤{settings.iterations_cap}), step threshold "
             f"{settings.paper_step_tol_rad:g} rad; {len(rows)} rows; "
-            f"{time.monotonic() - started:.0f} s; source `{source}`."
+            f"{time.monotonic() - started:.0f} s; source `{source}`; "
+            f"{environment_versions()}."
         )
         print(f"wrote {csv_path} ({len(rows)} rows)")
         try:
