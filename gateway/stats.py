@@ -110,4 +110,3 @@ class RateMeter:
             self.rate = (total - self._n0) / (t_s - self._t0)
             self._t0, self._n0 = t_s, total
         return self.rate
-

@@ -94,9 +94,9 @@ def source_version() -> str:
     return f"{desc} (solver/ {'modified' if changed else 'clean'})"
 
 
-#: Packages whose versions can change the numbers (the paper method's slowly converging
-#: runs from random starts end on one side of a saddle or the other by the last bits of
-#: the linear algebra), recorded in run.md beside the source.
+#: Packages whose versions can change the numbers (seen: two rows of the paper method
+#: from random starts moved with the virtualenv alone), recorded in run.md beside the
+#: source.
 RECORDED_PACKAGES = ("numpy", "scipy", "numba")
 
 
