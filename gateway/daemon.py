@@ -253,7 +253,6 @@ class Daemon:
         self.handoff: NewestWins[RoundItem] = NewestWins(self._limits.capacity,
                                                          self._limits.catch_up_ns)
         self.load = LoadTracker()
-        self.keeping_up = True
         self.pipeline = pipeline or Pipeline(cfg)
         self._transport_factory = transport_factory
         self.recorder: Recorder | None = None
@@ -518,14 +517,19 @@ class Daemon:
                 self._publish_status()
         return 0
 
+    @property
+    def keeping_up(self) -> bool:
+        """Whether the loop keeps up with the rounds (see gateway.handoff.LoadTracker)."""
+        return self.load.up
+
     def _track_load(self, period_s: float | None, busy_s: float) -> None:
         """Choose the hand-off's wait from whether the loop keeps up with the rounds."""
         if period_s is not None and period_s != self._limits_period:
             self._limits_period = period_s
             self._limits = handoff_limits(self.cfg, period_s)
+        was_up = self.load.up
         up = self.load.add(busy_s, self._limits_period)
-        if up != self.keeping_up:
-            self.keeping_up = up
+        if up != was_up:
             _log.info("the loop %s (%.0f us per round of %.0f us)",
                       "keeps up again" if up else "is behind the rounds",
                       self.load.busy_s * 1e6, self._limits_period * 1e6)
