@@ -41,7 +41,7 @@ from gateway.handoff import HandoffLimits, LoadTracker, NewestWins
 from gateway.pipeline import PeriodEstimator, Pipeline, RoundItem
 from gateway.recorder import Recorder
 from gateway.sd_notify import Notifier
-from gateway.stats import RateMeter, SlidingWindow
+from gateway.stats import CpuMeter, RateMeter, SlidingWindow
 from gateway.threadname import name_native_thread
 from gateway.zenoh_io import GatewayZenoh, dumps
 
@@ -269,6 +269,7 @@ class Daemon:
         self.started_unix_s = time.time()
         self._started = time.monotonic()
         self._byte_rate = RateMeter()
+        self.cpu = CpuMeter()
         self._line_warned = False
         self._info_text = dumps({"version": __version__, "gateway": cfg.gateway_id,
                                  "config": cfg.to_dict(), "status": None})
@@ -360,6 +361,7 @@ class Daemon:
             "zenoh": {"publish_errors": self.zenoh.publish_errors if self.zenoh else 0,
                       "queries": self.zenoh.queries if self.zenoh else 0},
             "notify_errors": self.notifier.errors,
+            "cpu": self.cpu.last,
         }
 
     def _line_use(self, total_bytes: int) -> float | None:
@@ -395,6 +397,10 @@ class Daemon:
         )
 
     def _publish_status(self) -> None:
+        r = self.reader
+        received = r.rounds if r else 0
+        self.cpu.update({"process": received, "reader": received, "loop": self.handoff.taken},
+                        time.monotonic())
         st = self.status()
         self._last_status = st
         text = dumps(st)
@@ -479,6 +485,8 @@ class Daemon:
             self.reader = Reader(cfg, self.handoff, self.recorder, self.stop_event,
                                  self._transport_factory)
             self.reader.start()
+            self.cpu.watch("reader", self.reader.thread.ident)
+            self.cpu.watch("loop", threading.get_ident())
             self._publish_status()
             self.notifier.ready(self.summary_line(self._last_status or self.status()))
             _log.info("gateway %s running on %s", cfg.gateway_id, cfg.serial.port)

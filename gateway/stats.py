@@ -8,7 +8,9 @@ about once a second.
 
 from __future__ import annotations
 
+import contextlib
 import threading
+import time
 from array import array
 from typing import Any
 
@@ -110,3 +112,62 @@ class RateMeter:
             self.rate = (total - self._n0) / (t_s - self._t0)
             self._t0, self._n0 = t_s, total
         return self.rate
+
+
+class CpuMeter:
+    """CPU time of the process and of named threads, per second and per round, over the
+    interval between two :meth:`update` calls (the status period).
+
+    Reads the kernel's per-thread CPU clocks (``pthread_getcpuclockid``), so it costs
+    nothing per round; a thread is added once it runs (``watch``) and reports None after
+    it has ended.
+    """
+
+    def __init__(self) -> None:
+        self._clocks: dict[str, int] = {}
+        self._prev: tuple[float, dict[str, float | None], dict[str, int]] | None = None
+        self.last: dict[str, Any] | None = None
+
+    def watch(self, name: str, thread_ident: int | None) -> None:
+        """Measure a thread (by ``threading`` ident) under ``name`` from now on; an ident
+        of None (a thread not started) is ignored."""
+        if thread_ident is None:
+            return
+        # not Linux (no per-thread clocks), or the thread is already gone: not measured
+        with contextlib.suppress(OSError, AttributeError):
+            self._clocks[name] = time.pthread_getcpuclockid(thread_ident)
+
+    def _read(self) -> dict[str, float | None]:
+        out: dict[str, float | None] = {"process": time.process_time()}
+        for name, clk in self._clocks.items():
+            try:
+                out[name] = time.clock_gettime(clk)
+            except OSError:  # the thread ended
+                out[name] = None
+        return out
+
+    def update(self, rounds: dict[str, int], now_s: float) -> dict[str, Any] | None:
+        """Note the CPU clocks at ``now_s`` (monotonic s); ``rounds`` maps each clock name
+        to its round count so far (``process`` and every watched thread; a name missing
+        here gets no per-round figure). Returns (and keeps as :attr:`last`)
+        ``{"process_pct": % of one core, "per_round_us": {name: µs or None}}`` for the
+        interval since the previous call, or None on the first call."""
+        cpu = self._read()
+        prev = self._prev
+        self._prev = (now_s, cpu, dict(rounds))
+        if prev is None or now_s <= prev[0]:
+            return self.last
+        t0, cpu0, rounds0 = prev
+        dt = now_s - t0
+        per_round: dict[str, float | None] = {}
+        for name, c1 in cpu.items():
+            c0 = cpu0.get(name)
+            dn = rounds.get(name, 0) - rounds0.get(name, 0)
+            per_round[name] = (round((c1 - c0) / dn * 1e6, 1)
+                               if c1 is not None and c0 is not None and dn > 0 else None)
+        c_proc = cpu["process"]
+        c_proc0 = cpu0["process"]
+        assert c_proc is not None and c_proc0 is not None
+        self.last = {"process_pct": round(100.0 * (c_proc - c_proc0) / dt, 2),
+                     "per_round_us": per_round}
+        return self.last

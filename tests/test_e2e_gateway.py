@@ -150,6 +150,15 @@ def test_live_pipeline_health_record_replay_shutdown(tmp_path: Path) -> None:
     assert errors["crc_error"] + errors["cobs_error"] + errors["bad_length"] >= len(corrupted)
     assert status["frames"]["unknown_type"] > 0
     assert status["frames"]["ranging_round"] >= len(seen)
+    # CPU per round of the process and of the two Python threads, from the kernel's clocks
+    # (per status period: null in one without rounds, such as the last, after the stream)
+    timed = [s["cpu"] for s in _statuses(got, gid)
+             if s["cpu"] is not None and s["cpu"]["per_round_us"]["loop"] is not None]
+    assert timed, "no status with CPU figures"
+    cpu = timed[-1]["per_round_us"]
+    assert all(cpu[k] is not None and cpu[k] > 0 for k in ("process", "reader", "loop")), cpu
+    assert cpu["reader"] + cpu["loop"] <= cpu["process"] * 1.05, cpu
+    assert 0 < timed[-1]["process_pct"] < 200
 
     # Accuracy: per agent within 3× the Cramér–Rao bound at the true poses.
     body = default_config().body

@@ -19,7 +19,7 @@ from gateway.errors import CaptureError
 from gateway.handoff import HandoffLimits, LoadTracker, NewestWins
 from gateway.recorder import Recorder, capture_files, read_capture
 from gateway.sd_notify import Notifier, watchdog_interval_s
-from gateway.stats import RateMeter, SlidingWindow
+from gateway.stats import CpuMeter, RateMeter, SlidingWindow
 
 
 @pytest.mark.parametrize("abstract", [False, True])
@@ -270,6 +270,74 @@ def test_rate_meter_windows_and_reset() -> None:
     assert m.update(700, 11.1) == pytest.approx(500.0)  # kept between windows
     assert m.update(10, 12.0) == pytest.approx(500.0)  # counter reset: a new window
     assert m.update(310, 12.5) == pytest.approx(600.0)
+
+
+def test_cpu_meter_charges_each_thread_its_own_cpu_per_round() -> None:
+    """A thread that burns CPU gets it per round; an idle one next to it gets ~nothing;
+    the process figure covers both; a thread that has ended reports None."""
+    import time
+
+    go, done = threading.Event(), threading.Event()
+    spent: list[float] = []
+
+    def burn() -> None:
+        go.wait()
+        t0 = time.thread_time()
+        while time.thread_time() - t0 < 0.2:
+            pass
+        spent.append(time.thread_time() - t0)
+        done.set()
+
+    busy = threading.Thread(target=burn)
+    idle = threading.Thread(target=done.wait)
+    busy.start()
+    idle.start()
+    m = CpuMeter()
+    m.watch("busy", busy.ident)
+    m.watch("idle", idle.ident)
+    m.watch("never started", None)  # ignored
+    assert m.update({"process": 0, "busy": 0, "idle": 0}, time.monotonic()) is None
+    t0 = time.monotonic()
+    go.set()
+    done.wait(10)
+    busy.join()
+    idle.join()
+    time.sleep(0.05)
+    out = m.update({"process": 100, "busy": 100, "idle": 100}, time.monotonic())
+    assert out is not None and m.last is out
+    per_round = out["per_round_us"]
+    assert set(per_round) == {"process", "busy", "idle"}
+    # both threads have ended by now, so their clocks are gone
+    assert per_round["busy"] is None and per_round["idle"] is None
+    assert per_round["process"] == pytest.approx(spent[0] / 100 * 1e6, rel=0.5)
+    assert out["process_pct"] == pytest.approx(
+        100 * spent[0] / (time.monotonic() - t0), rel=0.5)
+
+
+def test_cpu_meter_per_round_of_live_threads() -> None:
+    """Per round = the thread's CPU in the interval over its rounds in the interval."""
+    import time
+
+    stop = threading.Event()
+    m = CpuMeter()
+    m.watch("me", threading.get_ident())
+    idle = threading.Thread(target=stop.wait)
+    idle.start()
+    m.watch("idle", idle.ident)
+    try:
+        m.update({"me": 10, "idle": 0}, time.monotonic())
+        t0 = time.thread_time()
+        while time.thread_time() - t0 < 0.1:
+            pass
+        used = time.thread_time() - t0
+        out = m.update({"me": 60, "idle": 0}, time.monotonic())
+    finally:
+        stop.set()
+        idle.join()
+    assert out is not None
+    assert out["per_round_us"]["me"] == pytest.approx(used / 50 * 1e6, rel=0.2)
+    assert out["per_round_us"]["idle"] is None  # no rounds in the interval
+    assert out["per_round_us"]["process"] is None  # no count given for it
 
 
 def test_status_reports_the_serial_line_use_and_warns_when_full(
