@@ -98,6 +98,8 @@ class Result:
     missing: tuple[int, ...] = ()
     #: the daemon's last status message (None for the relay)
     status: dict[str, Any] | None = None
+    #: the daemon's own CPU accounting (status "cpu") of its last status period with rounds
+    daemon_cpu: dict[str, Any] | None = None
 
 
 def generate(body: str, rate_hz: float, n_rounds: int, seed: int) -> list[tuple[int, bytes]]:
@@ -224,7 +226,17 @@ def run_scenario(name: str, body: str, rate_hz: float, duration_s: float, *,
                               for k, v in th1.items() if v - th0.get(k, 0.0) > 0},
         missing=tuple(sorted(set(written) - seqs)),
         status=json.loads(statuses[-1]) if statuses else None,
+        daemon_cpu=_last_cpu(statuses),
     )
+
+
+def _last_cpu(statuses: list[bytes]) -> dict[str, Any] | None:
+    """The status "cpu" block of the last status period in which rounds were solved."""
+    for raw in reversed(statuses):
+        cpu = json.loads(raw).get("cpu")
+        if cpu and cpu["per_round_us"].get("loop") is not None:
+            return dict(cpu)
+    return None
 
 
 def relay_main(path: str, ep: str) -> int:
@@ -325,6 +337,14 @@ def main() -> int:
             print(f"{r.name}: inside the daemon, p99 read → about to publish "
                   f"{r.daemon_p99_us:.0f} us; p99 read → the loop takes the round (decode, "
                   f"ranges, hand-off) {r.daemon_wait_p99_us:.0f} us")
+        if r.daemon_cpu is not None:
+            pr = r.daemon_cpu["per_round_us"]
+            rest = (pr["process"] - pr["reader"] - pr["loop"]
+                    if None not in (pr["process"], pr["reader"], pr["loop"]) else None)
+            print(f"{r.name}: the daemon's own CPU figures (status 'cpu', its last second with "
+                  f"rounds): {r.daemon_cpu['process_pct']:.1f} % of a core, per round "
+                  f"process {pr['process']} us = reader {pr['reader']} + loop {pr['loop']} + "
+                  f"Zenoh and the rest {'-' if rest is None else f'{rest:.0f}'} us")
     for r in results:
         st = r.status or {}
         skipped = (st.get("rounds") or {}).get("skipped", r.skipped)
