@@ -40,7 +40,7 @@ from gateway.errors import RecordError
 from gateway.handoff import HandoffLimits, LoadTracker, NewestWins
 from gateway.pipeline import PeriodEstimator, Pipeline, RoundItem
 from gateway.recorder import Recorder
-from gateway.sd_notify import Notifier
+from gateway.sd_notify import Notifier, StartupExtension
 from gateway.stats import CpuMeter, RateMeter, SlidingWindow
 from gateway.threadname import name_native_thread
 from gateway.zenoh_io import GatewayZenoh, dumps
@@ -232,6 +232,12 @@ class Reader:
         return handed
 
 
+class _StopDuringStartup(BaseException):
+    """Raised by the signal handler while the solver loads or compiles, so a stop does
+    not wait for a compilation that can take minutes. A BaseException, as
+    KeyboardInterrupt is: the compiler must not take it for a compile error."""
+
+
 class Daemon:
     """The whole gateway for one hub.
 
@@ -279,6 +285,8 @@ class Daemon:
         self._info_prefix = self._info_text[: -len("null}")]
         self._last_status: dict[str, Any] | None = None
         self._last_seq: int | None = None
+        # True while run() loads the solver: a stop signal then interrupts it
+        self._starting = False
 
     # --- status ---------------------------------------------------------------------------
     def info_text(self) -> str:
@@ -454,6 +462,8 @@ class Daemon:
             # thread holds the hand-off's lock, so taking it here could deadlock. The loop
             # sees the event within one hand-off wait (<= 0.1 s).
             self.stop_event.set()
+            if self._starting:
+                raise _StopDuringStartup
 
         signal.signal(signal.SIGTERM, handler)
         signal.signal(signal.SIGINT, handler)
@@ -469,8 +479,24 @@ class Daemon:
         # Shorter GIL slices: the reader must get the interpreter quickly when bytes arrive.
         sys.setswitchinterval(0.0005)
         # Compile / load the solver before anything is announced, so the first rounds
-        # are not skipped behind the JIT.
-        warm_s = self.pipeline.warm_up()
+        # are not skipped behind the JIT. The first start compiles (no cache yet), which
+        # can take longer than systemd's start timeout on a small box: keep extending it.
+        # A stop signal meanwhile ends the start-up at once (see install_signal_handlers).
+        _log.info("loading the solver %s (the first start compiles it: a minute or more)",
+                  cfg.solver.name)
+        try:
+            self._starting = not self.stop_event.is_set()
+            if self._starting:
+                with StartupExtension(self.notifier, "compiling the solver (first start; "
+                                                     "cached for the next ones)"):
+                    warm_s = self.pipeline.warm_up()
+            self._starting = False
+        except _StopDuringStartup:
+            self._starting = False
+        if self.stop_event.is_set():
+            _log.info("stopped before the solver was ready")
+            self.notifier.close()
+            return 0
         _log.info("solver %s ready in %.2f s", cfg.solver.name, warm_s)
         # Everything allocated so far (modules, compiled code, configuration) lives for the
         # whole run: keep it out of the collector's way so full collections stay short.

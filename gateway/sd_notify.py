@@ -5,6 +5,9 @@ sending datagrams like ``READY=1`` to the AF_UNIX socket named in ``$NOTIFY_SOCK
 (a path, or an abstract socket when it starts with ``@``). ``$WATCHDOG_USEC`` asks for
 ``WATCHDOG=1`` at least that often (we send at half the interval, as sd_watchdog_enabled(3)
 recommends); ``$WATCHDOG_PID``, when set, names the process meant.
+``EXTEND_TIMEOUT_USEC=`` (systemd ≥ 236) asks for more time in the current phase: the daemon
+sends it while its first start compiles the solver (:class:`StartupExtension`), which can
+outlast ``TimeoutStartSec=`` on a small box.
 
 Outside systemd (no ``$NOTIFY_SOCKET``) every call is a no-op, so the daemon runs the same
 from a terminal.
@@ -14,8 +17,10 @@ from __future__ import annotations
 
 import os
 import socket
+import threading
 import time
 from collections.abc import Mapping
+from types import TracebackType
 
 
 class Notifier:
@@ -68,6 +73,14 @@ class Notifier:
         """STATUS=<one line>."""
         return self.send(STATUS=text.replace("\n", " "))
 
+    def extend_timeout(self, seconds: float, status: str | None = None) -> bool:
+        """EXTEND_TIMEOUT_USEC: the current phase (start-up here) may take ``seconds`` more
+        from now; resend before they run out to keep extending."""
+        usec = max(1, int(seconds * 1e6))
+        if status is None:
+            return self.send(EXTEND_TIMEOUT_USEC=usec)
+        return self.send(EXTEND_TIMEOUT_USEC=usec, STATUS=status.replace("\n", " "))
+
     def stopping(self) -> bool:
         """STOPPING=1, at the start of shutdown."""
         return self.send(STOPPING=1)
@@ -92,6 +105,58 @@ class Notifier:
         if self._sock is not None:
             self._sock.close()
             self._sock = None
+
+
+class StartupExtension:
+    """A context manager for a start-up step of unknown length (the solver's first
+    compilation: a minute on an x86 VM, several on a Raspberry Pi): while the step runs,
+    a thread asks systemd for ``extend_s`` more seconds every ``every_s`` seconds, with a
+    STATUS line saying why. A step that ends within ``every_s`` sends nothing, so a
+    normal (cached) start looks as before. After ``limit_s`` the extensions stop, so a
+    step that hangs still meets TimeoutStartSec and systemd's restart policy.
+
+    Does nothing outside systemd (no notify socket).
+
+    Raises:
+        ValueError: ``extend_s`` not above ``every_s`` (the timeout would lapse between
+            two extensions), or a non-positive interval or limit.
+    """
+
+    def __init__(self, notifier: Notifier, status: str, *, every_s: float = 10.0,
+                 extend_s: float = 30.0, limit_s: float = 900.0) -> None:
+        if not (every_s > 0 and limit_s > 0):
+            raise ValueError(f"every_s {every_s} and limit_s {limit_s} must be > 0")
+        if extend_s <= every_s:
+            raise ValueError(f"extend_s {extend_s} must exceed every_s {every_s}")
+        self.notifier = notifier
+        self.status = status
+        self.every_s = every_s
+        self.extend_s = extend_s
+        self.limit_s = limit_s
+        #: EXTEND_TIMEOUT_USEC messages sent so far.
+        self.sent = 0
+        self._done = threading.Event()
+        self._thread: threading.Thread | None = None
+
+    def __enter__(self) -> StartupExtension:
+        if self.notifier.enabled:
+            self._thread = threading.Thread(target=self._run, name="uwb-startup", daemon=True)
+            self._thread.start()
+        return self
+
+    def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
+                 tb: TracebackType | None) -> None:
+        self._done.set()
+        if self._thread is not None:
+            self._thread.join()
+
+    def _run(self) -> None:
+        end = time.monotonic() + self.limit_s
+        while not self._done.wait(self.every_s):
+            if time.monotonic() >= end:
+                return
+            if self.notifier.extend_timeout(self.extend_s, self.status):
+                self.sent += 1
 
 
 def _address(value: str) -> str | bytes | None:

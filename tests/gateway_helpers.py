@@ -290,11 +290,11 @@ class Gateway:
     """``uwb-gateway run`` as a subprocess, with its own notify socket."""
 
     def __init__(self, tmp: Path, port: Path | str, gateway_id: str, *args: str,
-                 watchdog_usec: int = 1_000_000) -> None:
+                 watchdog_usec: int = 1_000_000, env: dict[str, str] | None = None) -> None:
         self.id = gateway_id
         self.notify = NotifySocket(_mkdir(tmp / f"notify-{gateway_id}"))
         env = subprocess_env({"NOTIFY_SOCKET": self.notify.address,
-                              "WATCHDOG_USEC": str(watchdog_usec)})
+                              "WATCHDOG_USEC": str(watchdog_usec), **(env or {})})
         self.proc = Proc(gateway_argv("run", "--port", str(port), "--id", gateway_id, *args),
                          env, f"gateway-{gateway_id}")
 

@@ -71,3 +71,27 @@ def test_systemd_analyze_verify_is_silent(tmp_path: Path) -> None:
         r = subprocess.run(["systemd-analyze", "verify", f"--root={root}", instance],
                            capture_output=True, text=True, timeout=60)
         assert r.returncode == 0 and r.stdout == "" and r.stderr == "", (instance, r)
+
+
+def test_a_first_start_compiling_the_solver_extends_the_timeout_and_stops_promptly(
+        tmp_path: Path) -> None:
+    """With an empty numba cache the daemon compiles the solver (a minute or more):
+    meanwhile systemd gets EXTEND_TIMEOUT_USEC with a STATUS saying why, and a SIGTERM
+    ends it at once with exit 0 and no READY (it never was)."""
+
+    from gateway_helpers import Gateway, free_port
+
+    gw = Gateway(tmp_path, tmp_path / "no-hub", "cold", "--listen",
+                 f"tcp/127.0.0.1:{free_port()}",
+                 env={"NUMBA_CACHE_DIR": str(tmp_path / "empty-numba-cache")})
+    try:
+        gw.proc.wait_line("loading the solver", timeout_s=60)
+        msg = gw.notify.wait_for("EXTEND_TIMEOUT_USEC=30000000", timeout_s=30)
+        assert "STATUS=compiling the solver" in msg
+        assert gw.proc.p.poll() is None, "the start-up ended before the test could stop it"
+    finally:
+        rc, stop_s = gw.stop()
+    assert rc == 0, gw.proc.output()[-2000:]
+    assert stop_s < 2.0, stop_s
+    assert not any("READY=1" in m.split("\n") for _, m in gw.notify.messages)
+    assert "stopped before the solver was ready" in gw.proc.output()
