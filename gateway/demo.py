@@ -125,11 +125,16 @@ def main(args: argparse.Namespace) -> int:
             watcher = Watcher("demo", connect=[ep], truth=truth)
             print("demo: waiting for the first pose (the very first start compiles the "
                   "solver, which can take a minute)...")
-            end = time.monotonic() + args.startup_timeout
+            t_wait = time.monotonic()
+            end = t_wait + args.startup_timeout
+            next_note = t_wait + 10.0
             while time.monotonic() < end and not any(v.poses for v in watcher.views.values()):
                 watcher.pump(timeout_s=0.2)
                 if gw.p.poll() is not None:
                     break
+                if time.monotonic() >= next_note:  # a first start is a silent minute else
+                    next_note += 10.0
+                    print(f"demo: ... {time.monotonic() - t_wait:.0f} s", flush=True)
             if not any(v.poses for v in watcher.views.values()):
                 print(f"demo: no pose from the gateway:\n{gw.tail()}", file=sys.stderr)
                 return 1
