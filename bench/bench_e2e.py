@@ -231,12 +231,14 @@ def run_scenario(name: str, body: str, rate_hz: float, duration_s: float, *,
 
 
 def _last_cpu(statuses: list[bytes]) -> dict[str, Any] | None:
-    """The status "cpu" block of the last status period in which rounds were solved."""
-    for raw in reversed(statuses):
-        cpu = json.loads(raw).get("cpu")
-        if cpu and cpu["per_round_us"].get("loop") is not None:
-            return dict(cpu)
-    return None
+    """The status "cpu" block of the last full status period of the stream: the last
+    with the most rounds (the first and the last period hold part of the stream only)."""
+    blocks = [c for c in (json.loads(raw).get("cpu") for raw in statuses)
+              if c and c["per_round_us"].get("loop") is not None]
+    if not blocks:
+        return None
+    most = max(c["rounds"] / c["interval_s"] for c in blocks)
+    return dict(next(c for c in reversed(blocks) if c["rounds"] / c["interval_s"] >= 0.9 * most))
 
 
 def relay_main(path: str, ep: str) -> int:
@@ -341,8 +343,9 @@ def main() -> int:
             pr = r.daemon_cpu["per_round_us"]
             rest = (pr["process"] - pr["reader"] - pr["loop"]
                     if None not in (pr["process"], pr["reader"], pr["loop"]) else None)
-            print(f"{r.name}: the daemon's own CPU figures (status 'cpu', its last second with "
-                  f"rounds): {r.daemon_cpu['process_pct']:.1f} % of a core, per round "
+            print(f"{r.name}: the daemon's own CPU figures (status 'cpu', its last full "
+                  f"{r.daemon_cpu['interval_s']:.1f} s): {r.daemon_cpu['process_pct']:.1f} % "
+                  "of a core, per round "
                   f"process {pr['process']} us = reader {pr['reader']} + loop {pr['loop']} + "
                   f"Zenoh and the rest {'-' if rest is None else f'{rest:.0f}'} us")
     for r in results:

@@ -150,8 +150,9 @@ class CpuMeter:
         """Note the CPU clocks at ``now_s`` (monotonic s); ``rounds`` maps each clock name
         to its round count so far (``process`` and every watched thread; a name missing
         here gets no per-round figure). Returns (and keeps as :attr:`last`)
-        ``{"process_pct": % of one core, "per_round_us": {name: µs or None}}`` for the
-        interval since the previous call, or None on the first call."""
+        ``{"process_pct": % of one core, "per_round_us": {name: µs or None},
+        "interval_s": s, "rounds": process rounds in it}`` for the interval since the
+        previous call, or None on the first call."""
         cpu = self._read()
         prev = self._prev
         self._prev = (now_s, cpu, dict(rounds))
@@ -169,5 +170,6 @@ class CpuMeter:
         c_proc0 = cpu0["process"]
         assert c_proc is not None and c_proc0 is not None
         self.last = {"process_pct": round(100.0 * (c_proc - c_proc0) / dt, 2),
-                     "per_round_us": per_round}
+                     "per_round_us": per_round, "interval_s": round(dt, 3),
+                     "rounds": rounds.get("process", 0) - rounds0.get("process", 0)}
         return self.last

@@ -346,6 +346,7 @@ def test_cpu_meter_charges_each_thread_its_own_cpu_per_round() -> None:
     time.sleep(0.05)
     out = m.update({"process": 100, "busy": 100, "idle": 100}, time.monotonic())
     assert out is not None and m.last is out
+    assert out["rounds"] == 100 and out["interval_s"] >= 0.2
     per_round = out["per_round_us"]
     assert set(per_round) == {"process", "busy", "idle"}
     # both threads have ended by now, so their clocks are gone
