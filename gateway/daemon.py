@@ -190,7 +190,8 @@ class Reader:
                     self._transport.close()
                 except Exception as exc:  # shutdown must go on
                     _log.warning("closing the serial port: %s", exc)
-            self.state = "closed"
+            if self.state != "failed":  # a crash stays visible in the status
+                self.state = "closed"
 
     def feed(self, chunk: bytes, received_ns: int, received_unix_s: float) -> int:
         """Record, decode and convert one chunk; rounds go to the hand-off. Returns the

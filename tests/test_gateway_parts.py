@@ -412,3 +412,28 @@ def test_status_reports_the_serial_line_use_and_warns_when_full(
     assert st["serial"]["line_use"] > 0.9
     assert sum("serial link carries" in r.getMessage() for r in caplog.records) == 1
     assert "serial link" in Daemon.summary_line(st)
+
+
+def test_a_crashed_reader_stays_failed_in_the_status() -> None:
+    """A bug escaping the reader's loop (here: a transport whose read raises something
+    that is not a driver error) ends the thread as "failed" with the error, and keeps
+    saying so after the port is closed, so the status and the exit tell why."""
+    from gateway.daemon import Reader
+
+    class Buggy:
+        state = "connected"
+
+        def read(self, timeout_s: float) -> bytes:
+            raise RuntimeError("a bug in the transport")
+
+        def close(self) -> None:
+            pass
+
+    cfg = default_config()
+    r = Reader(cfg, NewestWins(4), None, threading.Event(),
+               transport_factory=lambda *a, **k: Buggy())
+    r.start()
+    r.thread.join(5)
+    assert not r.thread.is_alive()
+    assert r.state == "failed"
+    assert r.last_error is not None and "a bug in the transport" in r.last_error
