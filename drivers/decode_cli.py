@@ -26,7 +26,7 @@ from drivers.decoder import DecodedFrame, StreamDecoder
 from drivers.errors import DriverError, FrameError, RangeError
 from drivers.protocol import FrameType, Hello, HubStatus, RangingRound
 from drivers.ranges import RangeConfig, RangeConverter, RoundRanges
-from drivers.transport import is_url, open_transport
+from drivers.transport import BAUD_MAX, BAUD_MIN, is_url, open_transport
 
 _log = logging.getLogger("uwb-gateway.decode")
 
@@ -171,6 +171,13 @@ def main(args: argparse.Namespace) -> int:
         converter = _range_converter(args.body) if args.ranges else None
     except Exception as exc:  # BodyError or a bad file: report, do not trace back
         print(f"decode: cannot load body {args.body!r}: {exc}", file=sys.stderr)
+        return 2
+    if not BAUD_MIN <= args.baud <= BAUD_MAX:
+        print(f"decode: --baud {args.baud} outside {BAUD_MIN}..{BAUD_MAX}", file=sys.stderr)
+        return 2
+    if args.max_idle is not None and not (math.isfinite(args.max_idle) and args.max_idle > 0):
+        print(f"decode: --max-idle {args.max_idle} must be a number of seconds > 0",
+              file=sys.stderr)
         return 2
     source: str = args.source
     port = source != "-" and _is_port(source)

@@ -63,3 +63,8 @@ class RangeError(DriverError):
 
 class TransportError(DriverError):
     """The serial device or URL could not be opened or read."""
+
+
+class PortSettingsError(TransportError):
+    """The port can never be opened as configured (an unknown URL scheme, a baud rate
+    it cannot express): retrying cannot help, so it is raised, not retried."""

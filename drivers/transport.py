@@ -33,7 +33,7 @@ from typing import Final
 
 import serial
 
-from drivers.errors import TransportError
+from drivers.errors import PortSettingsError, TransportError
 
 _log = logging.getLogger(__name__)
 
@@ -46,15 +46,14 @@ StateCallback = Callable[[str], None]
 
 #: Largest chunk one read returns, bytes.
 MAX_READ = 65536
+#: Serial line rates a configuration may ask for, bit/s (inclusive): what termios and
+#: USB serial adapters can be set to, give or take.
+BAUD_MIN, BAUD_MAX = 50, 20_000_000
 #: A read that returns nothing this many times in a row, each well before its timeout,
 #: is a device that reports "readable" but is gone: treated as a disconnect.
 _EMPTY_READS_LIMIT = 3
 
 _PORT_ERRORS = (serial.SerialException, OSError, termios.error)
-
-
-class _PermanentOpenError(TransportError):
-    """Opening can never succeed (e.g. an unknown URL scheme): raised, not retried."""
 
 
 class Transport(ABC):
@@ -218,7 +217,7 @@ class Transport(ABC):
                 if self._closed.is_set():
                     return False
                 self._open()
-        except _PermanentOpenError:
+        except PortSettingsError:
             self._closed.set()
             self._state = CLOSED
             raise
@@ -325,7 +324,7 @@ class SerialDeviceTransport(_PyserialTransport):
                 self.port, self.baudrate, timeout=0.1, exclusive=self._exclusive
             )
         except (ValueError, OverflowError) as exc:  # a baud rate the port cannot express
-            raise _PermanentOpenError(f"bad serial settings for {self.port}: {exc}") from exc
+            raise PortSettingsError(f"bad serial settings for {self.port}: {exc}") from exc
         except _PORT_ERRORS as exc:
             raise TransportError(f"cannot open {self.port}: {exc}") from exc
         # Reads wait on the descriptor ourselves instead of through ``Serial.read``: its
@@ -384,7 +383,7 @@ class SerialUrlTransport(_PyserialTransport):
         try:
             self._ser = serial.serial_for_url(self.port, self.baudrate, timeout=0.1)
         except ValueError as exc:
-            raise _PermanentOpenError(f"bad serial URL {self.port!r}: {exc}") from exc
+            raise PortSettingsError(f"bad serial URL {self.port!r}: {exc}") from exc
         except _PORT_ERRORS as exc:
             raise TransportError(f"cannot open {self.port}: {exc}") from exc
 

@@ -30,6 +30,7 @@ from importlib import resources
 from pathlib import Path
 from typing import Any
 
+from drivers.transport import BAUD_MAX, BAUD_MIN
 from gateway.errors import ConfigError
 from solver.body import ANCHOR_CLOCK, CLOCK_CASES, Body, body_from_dict, builtin_body, load_body
 from solver.errors import BodyError
@@ -201,6 +202,9 @@ def load_config(path: str | Path) -> GatewayConfig:
         text = p.read_text(encoding="utf-8")
     except OSError as exc:
         raise ConfigError(f"{p}: cannot read configuration: {exc.strerror or exc}") from exc
+    except UnicodeDecodeError as exc:
+        raise ConfigError(f"{p}: not a UTF-8 text file (byte 0x{exc.object[exc.start]:02x} "
+                          f"at offset {exc.start})") from exc
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
@@ -243,7 +247,8 @@ def _build(data: Mapping[str, Any], base: Path, where: str) -> GatewayConfig:
     s = sec["serial"]
     serial = SerialConfig(
         port=_str(s, "port", "serial", SerialConfig.port),
-        baudrate=_int(s, "baudrate", "serial", SerialConfig.baudrate, lo=50, hi=20_000_000),
+        baudrate=_int(s, "baudrate", "serial", SerialConfig.baudrate, lo=BAUD_MIN,
+                      hi=BAUD_MAX),
         read_timeout_s=_float(s, "read_timeout_s", "serial", SerialConfig.read_timeout_s,
                               lo=0.001, hi=1.0),
     )
@@ -274,6 +279,7 @@ def _build(data: Mapping[str, Any], base: Path, where: str) -> GatewayConfig:
             f"solver.deadline_min_s: {solver.deadline_min_s} exceeds solver.deadline_max_s "
             f"{solver.deadline_max_s}"
         )
+    _check_solver_options(solver, body)
 
     pr = sec["predictor"]
     pname = _str(pr, "name", "predictor", PredictorConfig.name)
@@ -335,6 +341,19 @@ def _build(data: Mapping[str, Any], base: Path, where: str) -> GatewayConfig:
         record=record,
         source=where,
     )
+
+
+def _check_solver_options(solver: SolverConfig, body: Body) -> None:
+    """Build the solver once, so that a bad ``[solver] options`` entry (an unknown
+    option or a bad value) is a configuration error, not a failure at start-up.
+    Cheap: building compiles nothing (the production solver compiles on first use)."""
+    from solver.errors import SolverError
+    from solver.registry import make_solver
+
+    try:
+        make_solver(solver.name, body, **solver.options)
+    except (ValueError, SolverError) as exc:  # solvers check their options either way
+        raise ConfigError(f"solver.options: {exc}") from exc
 
 
 def _body(b: Mapping[str, Any], groups: Mapping[str, Any], delays: Mapping[str, Any],
@@ -428,8 +447,8 @@ def with_overrides(cfg: GatewayConfig, *, port: str | None = None, gateway_id: s
             raise ConfigError("--port: must not be empty")
         out = replace(out, serial=replace(out.serial, port=port))
     if baudrate is not None:
-        if not 50 <= baudrate <= 20_000_000:
-            raise ConfigError(f"--baud: {baudrate} outside 50..20000000")
+        if not BAUD_MIN <= baudrate <= BAUD_MAX:
+            raise ConfigError(f"--baud: {baudrate} outside {BAUD_MIN}..{BAUD_MAX}")
         out = replace(out, serial=replace(out.serial, baudrate=baudrate))
     if gateway_id is not None:
         if not _ID_RE.match(gateway_id):
@@ -533,9 +552,23 @@ def _endpoints(t: Mapping[str, Any], key: str) -> tuple[str, ...] | None:
     return tuple(_check_endpoint(e, f"zenoh.{key}[{i}]") for i, e in enumerate(v))
 
 
+#: Zenoh link protocols whose address is host:port.
+_HOST_PORT_PROTOCOLS = ("tcp", "udp", "tls", "quic", "ws")
+
+
 def _check_endpoint(e: Any, key: str) -> str:
+    """A Zenoh endpoint, ``protocol/address[?metadata][#config]``, checked as far as it
+    can be without opening it: for the IP protocols the address must be host:port with a
+    port in 0..65535, so a typo is a configuration error instead of a failed session
+    (listen) or a silently unreachable router (connect)."""
+    example = "protocol/address, e.g. tcp/127.0.0.1:7447"
     if not isinstance(e, str) or "/" not in e or e.startswith("/") or e.endswith("/"):
-        raise ConfigError(
-            f"{key}: {e!r} is not a Zenoh endpoint (protocol/address, e.g. tcp/127.0.0.1:7447)"
-        )
+        raise ConfigError(f"{key}: {e!r} is not a Zenoh endpoint ({example})")
+    proto, _, rest = e.partition("/")
+    addr = rest.split("?", 1)[0].split("#", 1)[0]
+    if proto in _HOST_PORT_PROTOCOLS:
+        host, sep, port = addr.rpartition(":")
+        if not sep or not host or not port.isdigit() or int(port) > 65535:
+            raise ConfigError(f"{key}: {e!r}: a {proto} address is host:port with a port in "
+                              f"0..65535 ({example})")
     return e

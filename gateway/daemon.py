@@ -31,7 +31,7 @@ from types import FrameType
 from typing import Any
 
 from drivers.decoder import StreamDecoder
-from drivers.errors import DriverError, RangeError, TransportError
+from drivers.errors import DriverError, PortSettingsError, RangeError, TransportError
 from drivers.protocol import Hello, HubStatus, RangingRound
 from drivers.ranges import RangeConfig, RangeConverter
 from gateway import __version__
@@ -132,7 +132,16 @@ class Reader:
                 state = getattr(t, "state", "connected")
                 self._on_state(state)
                 return t
+            except PortSettingsError as exc:
+                # no retry can help: end the reader, so the daemon exits and says why
+                self.last_error = str(exc)
+                self.state = "failed"
+                _log.error("serial port %s: %s", self.cfg.serial.port, exc)
+                return None
             except (TransportError, OSError) as exc:
+                if str(exc) != self.last_error:  # each new reason once, not every retry
+                    _log.warning("serial port %s not available, retrying: %s",
+                                 self.cfg.serial.port, exc)
                 self.last_error = str(exc)
                 self._on_state("absent")
                 delay = REOPEN_BACKOFF_S[min(attempt, len(REOPEN_BACKOFF_S) - 1)]

@@ -20,6 +20,7 @@ millisecond at 1 kHz.
 from __future__ import annotations
 
 import json
+import re
 import threading
 from collections.abc import Callable, Sequence
 from typing import Any
@@ -75,7 +76,7 @@ def session_config(zc: ZenohConfig) -> zenoh.Config:
     try:
         conf = zenoh.Config.from_file(zc.config_file) if zc.config_file else zenoh.Config()
     except Exception as exc:  # zenoh raises ZError (an Exception) with its own message
-        raise ZenohError(f"zenoh.config_file {zc.config_file}: {exc}") from exc
+        raise ZenohError(f"zenoh.config_file {zc.config_file}: {zenoh_message(exc)}") from exc
     from_file = zc.config_file is not None
     mode = zc.mode if zc.mode is not None or from_file else "peer"
     listen: Sequence[str] | None = zc.listen
@@ -95,8 +96,18 @@ def session_config(zc: ZenohConfig) -> zenoh.Config:
         try:
             conf.insert_json5(key, json.dumps(value))
         except Exception as exc:
-            raise ZenohError(f"zenoh: cannot set {key} = {value!r}: {exc}") from exc
+            raise ZenohError(f"zenoh: cannot set {key} = {value!r}: {zenoh_message(exc)}") from exc
     return conf
+
+
+#: Where in Zenoh's Rust sources an error was raised ("... at /root/.cargo/.../lib.rs:62."):
+#: noise for a user, left out of our messages.
+_RUST_LOCATION = re.compile(r"\s+at\s+\S+\.rs:\d+\.?")
+
+
+def zenoh_message(exc: BaseException) -> str:
+    """A Zenoh error's text without the Rust source locations it carries."""
+    return _RUST_LOCATION.sub("", str(exc)).strip()
 
 
 def client_config(*, mode: str = "peer", listen: Sequence[str] = (),
@@ -126,7 +137,7 @@ def open_session(conf: zenoh.Config, what: str = "zenoh") -> zenoh.Session:
     try:
         return zenoh.open(conf)
     except Exception as exc:
-        raise ZenohError(f"{what}: cannot open the Zenoh session: {exc}") from exc
+        raise ZenohError(f"{what}: cannot open the Zenoh session: {zenoh_message(exc)}") from exc
 
 
 class GatewayZenoh:
@@ -175,7 +186,8 @@ class GatewayZenoh:
             self._queryable = self.session.declare_queryable(info_key(gid), self._on_query)
         except Exception as exc:
             self.session.close()
-            raise ZenohError(f"gateway {gid}: cannot declare Zenoh entities: {exc}") from exc
+            raise ZenohError(f"gateway {gid}: cannot declare Zenoh entities: "
+                             f"{zenoh_message(exc)}") from exc
         self._closed = False
 
     def _matching(self, name: str) -> Callable[[Any], None]:

@@ -18,6 +18,7 @@ Conventions (SI units throughout):
 
 from __future__ import annotations
 
+import math
 import tomllib
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field, replace
@@ -379,6 +380,9 @@ def load_body(path: str | Path) -> Body:
         data = tomllib.loads(p.read_text(encoding="utf-8"))
     except OSError as exc:
         raise BodyError(f"{p}: cannot read body file: {exc.strerror or exc}") from exc
+    except UnicodeDecodeError as exc:
+        raise BodyError(f"{p}: not a UTF-8 text file (byte 0x{exc.object[exc.start]:02x} "
+                        f"at offset {exc.start})") from exc
     except tomllib.TOMLDecodeError as exc:
         raise BodyError(f"{p}: not valid TOML: {exc}") from exc
     return body_from_dict(data, where=str(p))
@@ -435,6 +439,8 @@ def _req(data: Mapping[str, Any], key: str, where: str) -> Any:
 def _num(v: Any, key: str) -> float:
     if isinstance(v, bool) or not isinstance(v, int | float):
         raise BodyError(f"{key}: {v!r} must be a number")
+    if not math.isfinite(v):  # TOML has nan and inf; no body quantity can be either
+        raise BodyError(f"{key}: {v!r} must be a finite number")
     return float(v)
 
 

@@ -47,6 +47,49 @@ def test_run_with_bad_config_exits_2(tmp_path: Path) -> None:
     assert "solver.name" in r.stderr
 
 
+def test_check_config_catches_what_run_would_trip_over(tmp_path: Path) -> None:
+    """Errors that used to pass check-config and then fail (or trace back) in run:
+    each is now exit 2 with the file and the key named."""
+    body = tmp_path / "nan_body.toml"
+    body.write_text('name = "x"\n[[anchors]]\nname = "a0"\nposition_m = [0.0, 0.0, 0.0]\n'
+                    "rx_delay_ticks = nan\n")
+    binary = tmp_path / "binary.toml"
+    binary.write_bytes(b"\xff\xfe[gateway]\n")
+    cases = [
+        ("[solver]\noptions = { bogus = 1 }\n", "solver.options: solver 'production' has no "
+                                                  "option 'bogus'"),
+        ('[solver]\noptions = { robust = "nope" }\n', "solver.options: robust: 'nope'"),
+        (f'[body]\nfile = "{body}"\n', "rx_delay_ticks: nan must be a finite number"),
+        ('[zenoh]\nlisten = ["tcp/nonsense"]\n', "zenoh.listen[0]: 'tcp/nonsense': a tcp "
+                                                  "address is host:port"),
+        ('[zenoh]\nconnect = ["udp/127.0.0.1:99999"]\n', "zenoh.connect[0]"),
+    ]
+    for k, (text, needle) in enumerate(cases):
+        f = tmp_path / f"case{k}.toml"
+        f.write_text(text)
+        r = _run("check-config", str(f))
+        assert r.returncode == 2 and f"{f}: " in r.stderr and needle in r.stderr, (text, r)
+        assert "Traceback" not in r.stderr
+    r = _run("check-config", str(binary))
+    assert r.returncode == 2 and "not a UTF-8 text file (byte 0xff at offset 0)" in r.stderr
+    good = tmp_path / "good_ep.toml"
+    good.write_text('[zenoh]\nlisten = ["tcp/[::1]:7447", "tcp/127.0.0.1:7447#iface=lo"]\n')
+    assert _run("check-config", str(good)).returncode == 0
+
+
+def test_run_on_a_port_that_can_never_open_exits_1_and_says_why() -> None:
+    """A missing device is retried; a URL scheme pyserial does not know cannot appear
+    later, so the reader stops and the daemon exits 1 with the reason (not a silent
+    retry loop)."""
+    from gateway_helpers import free_port
+
+    r = _run("run", "--port", "bogus://x", "--listen", f"tcp/127.0.0.1:{free_port()}")
+    assert r.returncode == 1, r.stderr
+    assert "bad serial URL 'bogus://x'" in r.stderr
+    assert "the serial reader stopped" in r.stderr
+    assert "Traceback" not in r.stderr
+
+
 def test_replay_missing_capture_exits_2(tmp_path: Path) -> None:
     r = _run("replay", str(tmp_path / "nothing.bin"))
     assert r.returncode == 2
