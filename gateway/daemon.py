@@ -100,6 +100,8 @@ class Reader:
         self.state_changes = 0
         self.last_error: str | None = None
         self.range_errors = 0
+        self._range_errors_logged = 0  # range_errors when the last warning was logged
+        self._range_warn_at = 0.0  # monotonic s before which no new warning is logged
         self.feed_errors = 0
         self.hub_status: HubStatus | None = None
         self.hub_status_unix_s: float | None = None
@@ -202,6 +204,19 @@ class Reader:
             if self.state != "failed":  # a crash stays visible in the status
                 self.state = "closed"
 
+    def _warn_range_error(self, exc: RangeError) -> None:
+        """Log refused rounds: the first at once, then at most one line per
+        RANGE_WARN_PERIOD_S with the count since (every round of a hub whose anchor count
+        does not match the body is refused, and that must not pass unnoticed)."""
+        now = time.monotonic()
+        if now < self._range_warn_at:
+            return
+        n = self.range_errors - self._range_errors_logged
+        _log.warning("%s; the round is dropped%s", exc,
+                     f" ({n} rounds dropped for this since the last message)" if n > 1 else "")
+        self._range_errors_logged = self.range_errors
+        self._range_warn_at = now + RANGE_WARN_PERIOD_S
+
     def feed(self, chunk: bytes, received_ns: int, received_unix_s: float) -> int:
         """Record, decode and convert one chunk; rounds go to the hand-off. Returns the
         number of rounds handed off."""
@@ -216,6 +231,7 @@ class Reader:
                 except RangeError as exc:
                     self.range_errors += 1
                     self.last_error = str(exc)
+                    self._warn_range_error(exc)
                     continue
                 if rr is None:
                     continue
@@ -246,6 +262,10 @@ class _StopDuringStartup(BaseException):
     """Raised by the signal handler while the solver loads or compiles, so a stop does
     not wait for a compilation that can take minutes. A BaseException, as
     KeyboardInterrupt is: the compiler must not take it for a compile error."""
+
+
+#: Seconds between two warnings about rounds the range conversion refuses.
+RANGE_WARN_PERIOD_S = 10.0
 
 
 class Daemon:

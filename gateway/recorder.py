@@ -12,6 +12,7 @@ A record is a capture: ``uwb-gateway replay DIR_OR_FILE`` and ``uwb-gateway deco
 
 from __future__ import annotations
 
+import logging
 import os
 import time
 from collections.abc import Iterator
@@ -23,6 +24,8 @@ from gateway.errors import CaptureError, RecordError
 #: File suffix of record files.
 SUFFIX = ".bin"
 
+_log = logging.getLogger(__name__)
+
 
 class Recorder:
     """Rotating raw-byte recorder (used by one thread).
@@ -32,23 +35,35 @@ class Recorder:
         prefix: file-name prefix, normally the gateway id.
         max_file_bytes: rotate once a file reaches this size.
         max_files: keep at most this many files of this prefix (0 = keep all).
+        retry_s: after a failed write (a full disk, a file size limit), the chunks of
+            the next ``retry_s`` seconds are not tried but counted as lost
+            (``bytes_lost``), and then writing is tried again, into the same file.
 
     Raises:
         RecordError: the directory cannot be created or written.
     """
 
     def __init__(self, directory: str | Path, prefix: str = "uwb",
-                 max_file_bytes: int = 64 << 20, max_files: int = 100) -> None:
+                 max_file_bytes: int = 64 << 20, max_files: int = 100,
+                 retry_s: float = 1.0) -> None:
         if max_file_bytes < 1:
             raise ValueError(f"max_file_bytes must be positive, got {max_file_bytes}")
+        if not retry_s >= 0:
+            raise ValueError(f"retry_s must be >= 0, got {retry_s}")
         self.directory = Path(directory)
         self.prefix = prefix
         self.max_file_bytes = max_file_bytes
         self.max_files = max_files
+        self.retry_s = retry_s
         self.bytes_written = 0
+        #: bytes received but not in the record (writes that failed, or skipped while
+        #: waiting to retry)
+        self.bytes_lost = 0
         self.files_opened = 0
         self.errors = 0
         self.last_error: str | None = None
+        self._retry_at: float | None = None  # set while failing: when to try again
+        self._lost_in_episode = 0
         self._file: BinaryIO | None = None
         self._file_bytes = 0
         self._counter = 0
@@ -65,22 +80,52 @@ class Recorder:
         return None if self._file is None else Path(self._file.name)
 
     def write(self, chunk: bytes) -> None:
-        """Append bytes as received. Never raises: a full disk must not stop the gateway,
-        so failures are counted (``errors``, ``last_error``) and retried on the next chunk."""
+        """Append bytes as received. Never raises: a full disk must not stop the gateway.
+
+        A failure is counted (``errors``, ``last_error``, ``bytes_lost``) and logged once
+        per episode; the file stays open and is tried again after ``retry_s``, so a full
+        disk neither opens a new file per chunk nor, through ``max_files``, deletes good
+        records to make room for empty ones. Recovery is logged with the bytes lost.
+        """
         if not chunk:
             return
+        if self._retry_at is not None and time.monotonic() < self._retry_at:
+            self.bytes_lost += len(chunk)
+            self._lost_in_episode += len(chunk)
+            return
+        done = 0
         try:
             if self._file is None or self._file_bytes >= self.max_file_bytes:
                 self._rotate()
             assert self._file is not None
             # Unbuffered: each chunk reaches the kernel at once, so a crash loses nothing.
-            self._file.write(chunk)
-            self._file_bytes += len(chunk)
-            self.bytes_written += len(chunk)
+            # A raw write may take only part of the chunk (a disk filling up): go on until
+            # all is written or the kernel says why not.
+            view = memoryview(chunk)
+            while done < len(chunk):
+                n = self._file.write(view[done:])
+                if not n:
+                    raise OSError(f"wrote {done} of {len(chunk)} bytes, then nothing")
+                done += n
+                self._file_bytes += n
+                self.bytes_written += n
         except OSError as exc:
             self.errors += 1
             self.last_error = str(exc)
-            self._close_file()
+            lost = len(chunk) - done
+            self.bytes_lost += lost
+            if self._retry_at is None:
+                _log.warning("record: writing to %s failed (%s); the bytes received meanwhile "
+                             "are not recorded; retrying every %.1f s", self.directory, exc,
+                             self.retry_s)
+                self._lost_in_episode = 0
+            self._lost_in_episode += lost
+            self._retry_at = time.monotonic() + self.retry_s
+            return
+        if self._retry_at is not None:
+            _log.warning("record: writing again; %d bytes were not recorded",
+                         self._lost_in_episode)
+            self._retry_at = None
 
     def _rotate(self) -> None:
         self._close_file()
@@ -127,6 +172,7 @@ class Recorder:
             "dir": str(self.directory),
             "file": None if self._file is None else os.path.basename(self._file.name),
             "bytes": self.bytes_written,
+            "bytes_lost": self.bytes_lost,
             "files": self.files_opened,
             "errors": self.errors,
             "last_error": self.last_error,

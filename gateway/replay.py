@@ -29,6 +29,8 @@ class ReplayStats:
     converged: int = 0
     wall_s: float = 0.0
     decoder: dict[str, int] = field(default_factory=dict)
+    #: ranging rounds the range conversion refused (e.g. an anchor count unlike the body's)
+    range_errors: int = 0
 
 
 class _Direct:
@@ -90,5 +92,6 @@ def replay(cfg: GatewayConfig, chunks: Iterable[bytes],
         now = time.perf_counter_ns()
         reader.feed(chunk, now, time.time())
     stats.decoder = reader.decoder.counters()
+    stats.range_errors = reader.range_errors
     stats.wall_s = time.perf_counter() - t0_wall
     return stats

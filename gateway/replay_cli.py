@@ -57,5 +57,12 @@ def main(args: argparse.Namespace) -> int:
             out.flush()
     print(json.dumps({"rounds": stats.rounds, "converged": stats.converged,
                       "bytes": stats.bytes, "wall_s": round(stats.wall_s, 3),
-                      "decoder": stats.decoder}), file=sys.stderr)
+                      "decoder": stats.decoder, "range_errors": stats.range_errors}),
+          file=sys.stderr)
+    if stats.rounds == 0 and stats.range_errors:
+        # every round refused: the configuration does not fit the capture (e.g. the
+        # body's anchor count); the warning above says how
+        print(f"uwb-gateway replay: none of the capture's {stats.range_errors} ranging "
+              "rounds fits the configuration", file=sys.stderr)
+        return 2
     return 0

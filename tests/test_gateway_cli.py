@@ -127,3 +127,14 @@ def test_replay_of_a_simulated_capture(tmp_path: Path) -> None:
     assert [p["seq"] for p in again] == [p["seq"] for p in poses]
     for a, b in zip(poses, again, strict=True):
         assert [x["position"] for x in a["agents"]] == [x["position"] for x in b["agents"]]
+
+    # A configuration that does not fit the capture (8 anchors against the hub's 4)
+    # refuses every round: said once, counted, and not a success.
+    fb = tmp_path / "full_body.toml"
+    fb.write_text('[body]\nbuiltin = "full_body"\n')
+    r = _run("replay", str(cap), "--config", str(fb), "--output", str(tmp_path / "x.jsonl"))
+    assert r.returncode == 2, r.stderr
+    assert r.stderr.count("has 4 anchors, the configuration has 8") == 1, r.stderr
+    summary = json.loads(next(ln for ln in r.stderr.splitlines() if ln.startswith("{")))
+    assert summary["rounds"] == 0 and summary["range_errors"] >= len(intact) - 1
+    assert "none of the capture's" in r.stderr

@@ -280,6 +280,58 @@ def test_recorder_rotates_keeps_every_byte_and_prunes(tmp_path: Path) -> None:
     assert len(capture_files(tmp_path / "few")) == 3
 
 
+def test_recorder_on_a_full_disk_keeps_its_files_counts_the_loss_and_recovers(
+        tmp_path: Path) -> None:
+    """The disk fills (here: a file size limit, RLIMIT_FSIZE, in a child process, so the
+    kernel really refuses the writes, EFBIG, as a full disk does with ENOSPC). The
+    recorder must keep its one file open instead of opening a new one per chunk (which
+    made max_files prune the good records for empty ones), count every byte it could
+    not record, log the episode once, and write again once space is back."""
+    import subprocess
+    import sys
+    import textwrap
+
+    code = textwrap.dedent(f"""
+        import logging, resource, signal, sys, time
+        from pathlib import Path
+        from gateway.recorder import Recorder, capture_files
+        logging.basicConfig(level=logging.WARNING, stream=sys.stdout,
+                            format="%(levelname)s %(message)s")
+        signal.signal(signal.SIGXFSZ, signal.SIG_IGN)  # EFBIG instead of a kill
+        d = Path({str(tmp_path / "rec")!r})
+        old = d / "hub0-19700101T000000Z-0001.bin"  # an earlier record, must survive
+        d.mkdir()
+        old.write_bytes(b"x" * 10)
+        rec = Recorder(d, prefix="hub0", max_file_bytes=1 << 20, max_files=2,
+                       retry_s=0.05)
+        resource.setrlimit(resource.RLIMIT_FSIZE, (1000, resource.RLIM_INFINITY))
+        for _ in range(40):            # 4000 bytes against a 1000-byte limit
+            rec.write(b"y" * 100)
+            time.sleep(0.005)
+        resource.setrlimit(resource.RLIMIT_FSIZE,
+                           (resource.RLIM_INFINITY, resource.RLIM_INFINITY))
+        time.sleep(0.06)
+        rec.write(b"z" * 100)          # space is back
+        rec.close()
+        st = rec.stats()
+        files = capture_files(d)
+        print("RESULT", st["bytes"], st["bytes_lost"], st["files"], st["errors"] > 0,
+              len(files), old.exists(), files[-1].read_bytes().endswith(b"z" * 100))
+    """)
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                       timeout=60)
+    assert r.returncode == 0, r.stderr
+    result = next(ln for ln in r.stdout.splitlines() if ln.startswith("RESULT")).split()[1:]
+    written, lost, opened, had_errors, n_files, old_kept, recovered = result
+    assert int(written) == 1000 + 100  # up to the limit, then the chunk after recovery
+    assert int(lost) == 4000 - 1000  # every byte refused or skipped is counted
+    assert opened == "1" and n_files == "2" and old_kept == "True"  # no churn, no pruning
+    assert had_errors == "True" and recovered == "True"
+    logs = [ln for ln in r.stdout.splitlines() if ln.startswith("WARNING")]
+    assert len(logs) == 2, logs  # the failure once, the recovery once
+    assert "failed" in logs[0] and "3000 bytes were not recorded" in logs[1]
+
+
 def test_capture_errors(tmp_path: Path) -> None:
     with pytest.raises(CaptureError, match="no such capture"):
         capture_files(tmp_path / "nope.bin")
