@@ -365,6 +365,10 @@ def _body(b: Mapping[str, Any], groups: Mapping[str, Any], delays: Mapping[str, 
     builtin = spec.pop("builtin", None)
     file = spec.pop("file", None)
     given = [k for k, v in (("builtin", builtin), ("file", file)) if v is not None]
+    if spec and given:
+        raise ConfigError(
+            f"body: {', '.join(sorted(spec))}: not allowed next to {given[0]} (keys of an "
+            "inline body definition, or misspelt)")
     if spec:
         given.append("inline definition")
     if len(given) != 1:

@@ -67,6 +67,8 @@ class Recorder:
         self._file: BinaryIO | None = None
         self._file_bytes = 0
         self._counter = 0
+        if self.directory.exists() and not self.directory.is_dir():
+            raise RecordError(f"record.dir {self.directory}: exists and is not a directory")
         try:
             self.directory.mkdir(parents=True, exist_ok=True)
         except OSError as exc:

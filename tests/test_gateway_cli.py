@@ -63,6 +63,8 @@ def test_check_config_catches_what_run_would_trip_over(tmp_path: Path) -> None:
         ('[zenoh]\nlisten = ["tcp/nonsense"]\n', "zenoh.listen[0]: 'tcp/nonsense': a tcp "
                                                   "address is host:port"),
         ('[zenoh]\nconnect = ["udp/127.0.0.1:99999"]\n', "zenoh.connect[0]"),
+        ('[body]\nbuiltin = "paper_arm"\nbogus = 1\n', "body: bogus: not allowed next to "
+                                                       "builtin"),
     ]
     for k, (text, needle) in enumerate(cases):
         f = tmp_path / f"case{k}.toml"

@@ -15,7 +15,7 @@ from hypothesis import strategies as st
 
 from gateway.config import default_config
 from gateway.daemon import Daemon, handoff_limits
-from gateway.errors import CaptureError
+from gateway.errors import CaptureError, RecordError
 from gateway.handoff import HandoffLimits, LoadTracker, NewestWins
 from gateway.recorder import Recorder, capture_files, read_capture
 from gateway.sd_notify import Notifier, StartupExtension, watchdog_interval_s
@@ -330,6 +330,14 @@ def test_recorder_on_a_full_disk_keeps_its_files_counts_the_loss_and_recovers(
     logs = [ln for ln in r.stdout.splitlines() if ln.startswith("WARNING")]
     assert len(logs) == 2, logs  # the failure once, the recovery once
     assert "failed" in logs[0] and "3000 bytes were not recorded" in logs[1]
+
+
+def test_recorder_refuses_a_file_where_its_directory_should_be(tmp_path: Path) -> None:
+    f = tmp_path / "capture.bin"
+    f.write_bytes(b"keep me")
+    with pytest.raises(RecordError, match="exists and is not a directory"):
+        Recorder(f)
+    assert f.read_bytes() == b"keep me"
 
 
 def test_capture_errors(tmp_path: Path) -> None:
