@@ -344,3 +344,17 @@ def test_demo_runs_and_summarises(predictor: str | None) -> None:
     assert all("n/a" not in line for line in rmse_lines), summary
     smoothed = [line for line in rmse_lines if "smoothed estimate" in line]
     assert len(smoothed) == (len(rmse_lines) if predictor else 0), summary
+    # The figures themselves: each agent's RMSE within 3x the bound the summary prints
+    # (the end-to-end accuracy criterion of issue 5), at least 90 % of rounds matched.
+    import re
+
+    bound_line = next(ln for ln in summary.splitlines() if "Cramér–Rao bound" in ln)
+    bounds = {m[0]: float(m[1]) for m in re.findall(r"(\w+) ([\d.]+) cm", bound_line)}
+    assert set(bounds) == {"elbow", "wrist"}, bound_line
+    for name, b in bounds.items():
+        line = next(ln for ln in rmse_lines if ln.split()[0] == name)
+        m = re.search(r"RMSE ([\d.]+) cm.*\((\d+) matched, (\d+) valid\)", line)
+        assert m, line
+        rmse, matched = float(m[1]), int(m[2])
+        assert 0 < rmse <= 3 * b, (name, rmse, b)
+        assert matched >= 0.9 * 3 * 100, line  # 3 s at 100 Hz

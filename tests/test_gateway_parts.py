@@ -140,19 +140,35 @@ def test_handoff_wakes_getter_and_close() -> None:
 def test_handoff_accounting_property(ops: list[int], capacity: int,
                                      max_wait: int | None) -> None:
     """Every item put is taken, skipped or still pending; order is kept; nothing taken is
-    older than allowed while a newer one waited; the bound holds."""
+    older than allowed while a newer one waited; the bound holds. Checked step by step
+    against a plain model of the rule: a put beyond the capacity drops the oldest; a get
+    drops items older than max_wait while a newer one waits, then takes the oldest."""
     h: NewestWins[int] = NewestWins(capacity, max_wait)
+    model: list[tuple[int, int]] = []  # (put time, item), oldest first
+    skipped_model = 0
     last_taken = -1
     for i, op in enumerate(ops):
         clock = i + 1
         if op == 0:
+            expect = None
+            if model:
+                while max_wait is not None and len(model) > 1 and clock - model[0][0] > max_wait:
+                    model.pop(0)
+                    skipped_model += 1
+                expect = model.pop(0)[1]
             item = h.get(0.0, now_ns=clock)
+            assert item == expect
             if item is not None:
                 assert item > last_taken
                 last_taken = item
         else:
+            if len(model) >= capacity:
+                model.pop(0)
+                skipped_model += 1
+            model.append((clock, i))
             h.put(i, t_ns=clock)
-        assert h.pending <= capacity
+        assert h.pending == len(model) <= capacity
+        assert h.skipped == skipped_model
     assert h.put_count == h.taken + h.skipped + h.pending
 
 

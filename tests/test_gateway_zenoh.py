@@ -8,6 +8,7 @@ from dataclasses import replace
 from pathlib import Path
 
 import pytest
+import zenoh
 from gateway_helpers import (
     Collector,
     endpoint,
@@ -38,7 +39,10 @@ def test_session_config_defaults_and_file(tmp_path: Path) -> None:
     # A client does not listen unless told to.
     conf = session_config(replace(cfg.zenoh, mode="client", connect=("tcp/127.0.0.1:7999",)))
     assert json.loads(conf.get_json("mode")) == "client"
-    assert json.loads(conf.get_json("listen/endpoints")) != ["tcp/127.0.0.1:7447"]
+    # Zenoh's own per-mode default stays, and it has no endpoint for a client
+    listen = json.loads(conf.get_json("listen/endpoints"))
+    assert listen == json.loads(zenoh.Config().get_json("listen/endpoints"))
+    assert "client" not in listen
 
     zfile = tmp_path / "z.json5"
     zfile.write_text('{ mode: "client", connect: { endpoints: ["tcp/127.0.0.1:7999"] } }')

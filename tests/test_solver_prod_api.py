@@ -40,12 +40,8 @@ def test_registry_names_and_errors(monkeypatch: pytest.MonkeyPatch) -> None:
 def test_registry_resolves_the_reference_solvers_lazily(name: str) -> None:
     from solver import registry
 
-    try:
-        cls = registry.solver_class(name)
-    except UnknownSolverError as exc:  # the other helper's module has not landed
-        assert f"solver.{name}" in str(exc)
-        return
-    assert cls.__name__ in ("PaperSolver", "MlSolver")
+    cls = registry.solver_class(name)
+    assert cls.__name__ == {"paper": "PaperSolver", "ml": "MlSolver"}[name]
 
 
 def test_importing_the_package_compiles_nothing() -> None:

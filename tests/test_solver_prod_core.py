@@ -402,7 +402,13 @@ def test_warm_start_converges_in_few_iterations(full: Body) -> None:
         ranges, _ = frame(body, az, po, rng)
         first = s.solve(Measurements(ranges), perturb(az, po, rng, 0.02))
         its.append(first.iterations)
-        np.testing.assert_allclose(first.positions_m, positions(body, az, po), atol=0.2)
+        # within a few times each agent's Cramér-Rao RMS bound (≈ 1 cm): another basin
+        # is tens of cm off (measured worst over 4 seeds: 3.1 × the bound per coordinate)
+        from solver.crlb import crlb
+
+        bound = crlb(body, Angles(az, po)).rmse_bound_m
+        err = np.abs(first.positions_m - positions(body, az, po)).max(axis=1)
+        assert np.all(err <= 5 * bound), (err, bound)
         # re-solving from a tightly converged solution: one or two confirming steps
         tight = s.solve(Measurements(ranges), first.angles, max_iterations=500)
         again = s.solve(Measurements(ranges), tight.angles)

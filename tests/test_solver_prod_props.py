@@ -5,7 +5,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 from solver_prod_helpers import frame, reference_cost
 
@@ -22,10 +22,12 @@ SETTINGS = settings(max_examples=60, deadline=None,
 
 angle = st.floats(-math.pi, math.pi, allow_nan=False)
 polar = st.floats(0.25, math.pi - 0.25, allow_nan=False)
+# poles included: the sphere parametrisation must make them ordinary
+polar_any = st.floats(0.0, math.pi, allow_nan=False)
 small = st.floats(-0.15, 0.15, allow_nan=False)
 # a clock case, a pose, a start within 0.15 rad of it and a noise seed
 NEAR_TRUTH = given(case=st.sampled_from(sorted(SOLVERS)), az=st.tuples(angle, angle),
-                   po=st.tuples(polar, polar), daz=st.tuples(small, small),
+                   po=st.tuples(polar_any, polar_any), daz=st.tuples(small, small),
                    dpo=st.tuples(small, small), seed=st.integers(0, 2**32 - 1))
 
 
@@ -45,7 +47,8 @@ def test_starts_near_the_truth_converge_to_the_local_ml_solution(
     assert res.valid.all()
     cost = reference_cost(body, ranges, res.angles.azimuth, res.angles.polar)
     err = np.abs(res.positions_m - positions(body, a, p)).max()
-    assert err < 1e-6 or (case == "asynchronous" and cost < 1.0)
+    # the second basin fits exactly too: zero cost up to the 1e-6 rad stop, not "close"
+    assert err < 1e-6 or (case == "asynchronous" and cost < 1e-6), (err, cost)
     assert np.all(np.isfinite(res.covariance_m2))
 
 
@@ -125,7 +128,8 @@ def test_default_stop_is_close_to_the_fully_converged_minimum(
     start = Angles(a + np.array(daz), p + np.array(dpo))
     res = SOLVERS[case].solve(Measurements(ranges), start)
     ref = TIGHT[case].solve(Measurements(ranges), start)
-    if res.status != "ok" or ref.status != "ok":
-        return  # a re-initialised or unobservable frame is another test's business
+    # a re-initialised or unobservable frame is another test's business (assume: hypothesis
+    # fails the test if that filters out most examples, so it cannot pass vacuously)
+    assume(res.status == "ok" and ref.status == "ok")
     limb = float(ARM.lengths.min())
     assert np.abs(res.positions_m - ref.positions_m).max() / limb < 1e-5
