@@ -234,3 +234,37 @@ def test_a_reboot_costs_no_accuracy_even_when_its_hello_is_lost(hello_lost: bool
         bounds.append(crlb(cfg.body, Angles(t.azimuth, t.polar)).rmse_bound_m ** 2)
     # after the reboot: mean squared error within 3x the bound per agent, as live
     assert np.all(np.mean(errors, axis=0) < 3.0 * np.mean(bounds, axis=0))
+
+
+def test_a_round_that_breaks_the_loop_costs_only_itself(
+        caplog: pytest.LogCaptureFixture) -> None:
+    """The daemon's real loop (no Zenoh, no serial: just the hand-off): a round whose
+    ranges do not fit the body (3 anchors for a 4-anchor body, as a buggy or mismatched
+    source could hand over) makes the solve raise; that is logged with its seq, counted,
+    and the next, good round is solved and counted as published."""
+    import logging
+    import time
+
+    from gateway.daemon import Daemon
+
+    d = Daemon(default_config())
+    d.pipeline.warm_up()
+    body = d.pipeline.body
+    good = _round(body, 8, 0.01, tuple(body.radio_ids))
+    bad = replace(good, seq=7, hub_time_s=0.0, ranges_m=good.ranges_m[:, :3],
+                  quality=good.quality[:, :3])
+    now = time.perf_counter_ns()
+    loop = threading.Thread(target=d._loop)
+    with caplog.at_level(logging.ERROR, logger="gateway.daemon"):
+        loop.start()
+        d.handoff.put(RoundItem(bad, now, time.time(), 0, 0.01), now)
+        d.handoff.put(RoundItem(good, now, time.time(), 0, 0.01), now)
+        end = time.monotonic() + 30
+        while d.published < 1 and time.monotonic() < end:
+            time.sleep(0.01)
+        d.request_stop()
+        loop.join(10)
+    assert not loop.is_alive()
+    assert d.published == 1 and d.handoff.taken == 2
+    assert d.not_converged >= 1
+    assert any("round 7 failed" in r.getMessage() for r in caplog.records)

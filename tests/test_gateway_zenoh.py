@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import time
+from collections.abc import Callable
 from dataclasses import replace
 from pathlib import Path
 
@@ -114,6 +115,42 @@ def test_publish_liveliness_and_info() -> None:
         lsub.undeclare()
     finally:
         watcher.close()
+
+
+def _until(pred: Callable[[], bool], timeout_s: float = 30.0) -> bool:
+    end = time.monotonic() + timeout_s
+    while time.monotonic() < end:
+        if pred():
+            return True
+        time.sleep(0.02)
+    return False
+
+
+def test_per_agent_samples_are_wanted_only_while_someone_subscribes() -> None:
+    """The gateway encodes and sends uwb/<id>/agent/<name>/position only while a
+    subscriber matches it (Zenoh's matching listeners, over a real session): nothing
+    is wanted before, the one agent subscribed to is once it is, a wildcard makes every
+    agent wanted, and undeclaring the subscribers turns it off again."""
+    port = free_port()
+    cfg = with_overrides(default_config(), gateway_id="t4", listen=[endpoint(port)])
+    gz = GatewayZenoh(cfg, info=lambda: "{}")
+    watcher = open_test_session(connect=[endpoint(port)])
+    try:
+        time.sleep(0.5)  # connected, no subscriber yet
+        assert not gz.any_agent_wanted
+        assert not gz.agent_wanted("elbow") and not gz.agent_wanted("wrist")
+        one = watcher.declare_subscriber(agent_key("t4", "wrist"), lambda s: None)
+        assert _until(lambda: gz.agent_wanted("wrist"))
+        assert gz.any_agent_wanted and not gz.agent_wanted("elbow")
+        every = watcher.declare_subscriber("uwb/t4/agent/*/position", lambda s: None)
+        assert _until(lambda: gz.agent_wanted("elbow"))
+        one.undeclare()
+        every.undeclare()
+        assert _until(lambda: not gz.any_agent_wanted)
+        assert not gz.agent_wanted("wrist") and not gz.agent_wanted("elbow")
+    finally:
+        watcher.close()
+        gz.close()
 
 
 def test_listen_port_in_use_is_reported() -> None:

@@ -74,9 +74,13 @@ def test_builtin_motions_are_smooth_and_stay_off_the_poles(
     # Smooth: no angle moves more than 0.05 rad in 10 ms (≈ 5 rad/s), no azimuth jumps.
     assert np.abs(np.diff(az, axis=0)).max() < 0.05
     assert np.abs(np.diff(po, axis=0)).max() < 0.05
-    # Limbs stay attached: chain positions are at their lengths from the parents.
+    # Limbs stay attached: every agent at its limb's length from its parent joint.
     p = positions(body, az[123], po[123])  # type: ignore[arg-type]
-    assert np.isfinite(p).all()
+    parents = body.parent_index  # type: ignore[attr-defined]
+    base = body.base_points  # type: ignore[attr-defined]
+    for j, length in enumerate(body.lengths):  # type: ignore[attr-defined]
+        parent = base[j] if parents[j] < 0 else p[parents[j]]
+        assert np.linalg.norm(p[j] - parent) == pytest.approx(length, rel=1e-9)
 
 
 @pytest.mark.parametrize("motion", ["walk", "reach", "fig4", "random"])

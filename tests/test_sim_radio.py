@@ -163,11 +163,12 @@ def test_group_offsets_are_shared_after_the_converter_removes_drift(drift: float
     # is 0.2 µs ≈ 56 m away from the first's unless the converter refers it back
     assert abs(res.std() - sigma) < _std_tolerance(res.size, sigma), res.std()
     per_agent_bias = dev_arr.mean(axis=0)  # each agent's mean offset minus the group's
-    # "Shared well below σ": a quarter of σ. Measured (seed 26): < 0.02σ without drift;
-    # ±0.13σ with drift, growing linearly along the blink order: the converter's rate
-    # estimate is the median of integer-tick slopes, biased by up to half a tick per
-    # round period (≈ 0.0006 ppm at 100 Hz), times the 8.9 ms spread of the blinks.
-    assert np.abs(per_agent_bias).max() < 0.25 * sigma, per_agent_bias
+    # "Shared well below σ". Measured (seed 26): 0.017σ without drift and 0.018σ with
+    # it, since the rate estimate is the robust mean of the pair slopes. The median of
+    # integer-tick slopes it replaced was biased by up to half a tick per round period,
+    # which times the 8.9 ms spread of the blinks gave ±0.13σ along the blink order: the
+    # limit sits between the two, so that regression fails here.
+    assert np.abs(per_agent_bias).max() < 0.06 * sigma, per_agent_bias
     if drift == 0.0:
         bound = 6 * sigma / math.sqrt(8 * dev_arr.shape[0])  # 8 anchors per agent per round
         assert np.abs(per_agent_bias).max() < bound, per_agent_bias

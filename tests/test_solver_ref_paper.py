@@ -265,6 +265,9 @@ def test_cold_start_is_seeded() -> None:
     a = PaperSolver(body, seed=3, max_iterations=4).solve(meas)
     b = PaperSolver(body, seed=3, max_iterations=4).solve(meas)
     np.testing.assert_array_equal(a.positions_m, b.positions_m)
+    # and the seed is used: another one starts elsewhere (4 iterations do not converge)
+    c = PaperSolver(body, seed=4, max_iterations=4).solve(meas)
+    assert not np.array_equal(a.positions_m, c.positions_m)
 
 
 @settings(max_examples=40, deadline=None)
