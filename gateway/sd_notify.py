@@ -20,6 +20,7 @@ import socket
 import threading
 import time
 from collections.abc import Mapping
+from dataclasses import dataclass
 from types import TracebackType
 
 
@@ -107,32 +108,43 @@ class Notifier:
             self._sock = None
 
 
-class StartupExtension:
-    """A context manager for a start-up step of unknown length (the solver's first
-    compilation: a minute on an x86 VM, several on a Raspberry Pi): while the step runs,
-    a thread asks systemd for ``extend_s`` more seconds every ``every_s`` seconds, with a
-    STATUS line saying why. A step that ends within ``every_s`` sends nothing, so a
-    normal (cached) start looks as before. After ``limit_s`` the extensions stop, so a
-    step that hangs still meets TimeoutStartSec and systemd's restart policy.
-
-    Does nothing outside systemd (no notify socket).
+@dataclass(frozen=True)
+class ExtensionTiming:
+    """How :class:`StartupExtension` asks for time, seconds: every ``every_s`` it asks for
+    ``extend_s`` more, for at most ``limit_s`` in all.
 
     Raises:
         ValueError: ``extend_s`` not above ``every_s`` (the timeout would lapse between
             two extensions), or a non-positive interval or limit.
     """
 
-    def __init__(self, notifier: Notifier, status: str, *, every_s: float = 10.0,
-                 extend_s: float = 30.0, limit_s: float = 900.0) -> None:
-        if not (every_s > 0 and limit_s > 0):
-            raise ValueError(f"every_s {every_s} and limit_s {limit_s} must be > 0")
-        if extend_s <= every_s:
-            raise ValueError(f"extend_s {extend_s} must exceed every_s {every_s}")
+    every_s: float = 10.0
+    extend_s: float = 30.0
+    limit_s: float = 900.0
+
+    def __post_init__(self) -> None:
+        if not (self.every_s > 0 and self.limit_s > 0):
+            raise ValueError(f"every_s {self.every_s} and limit_s {self.limit_s} must be > 0")
+        if self.extend_s <= self.every_s:
+            raise ValueError(f"extend_s {self.extend_s} must exceed every_s {self.every_s}")
+
+
+class StartupExtension:
+    """A context manager for a start-up step of unknown length (the solver's first
+    compilation: a minute on an x86 VM, several on a Raspberry Pi): while the step runs,
+    a thread asks systemd for more time (:class:`ExtensionTiming`), with a STATUS line
+    saying why. A step that ends within ``every_s`` sends nothing, so a normal (cached)
+    start looks as before. After ``limit_s`` the extensions stop, so a step that hangs
+    still meets TimeoutStartSec and systemd's restart policy.
+
+    Does nothing outside systemd (no notify socket).
+    """
+
+    def __init__(self, notifier: Notifier, status: str,
+                 timing: ExtensionTiming = ExtensionTiming()) -> None:
         self.notifier = notifier
         self.status = status
-        self.every_s = every_s
-        self.extend_s = extend_s
-        self.limit_s = limit_s
+        self.timing = timing
         #: EXTEND_TIMEOUT_USEC messages sent so far.
         self.sent = 0
         self._done = threading.Event()
@@ -151,11 +163,12 @@ class StartupExtension:
             self._thread.join()
 
     def _run(self) -> None:
-        end = time.monotonic() + self.limit_s
-        while not self._done.wait(self.every_s):
+        t = self.timing
+        end = time.monotonic() + t.limit_s
+        while not self._done.wait(t.every_s):
             if time.monotonic() >= end:
                 return
-            if self.notifier.extend_timeout(self.extend_s, self.status):
+            if self.notifier.extend_timeout(t.extend_s, self.status):
                 self.sent += 1
 
 

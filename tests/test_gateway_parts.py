@@ -18,7 +18,7 @@ from gateway.daemon import Daemon, handoff_limits
 from gateway.errors import CaptureError, RecordError
 from gateway.handoff import HandoffLimits, LoadTracker, NewestWins
 from gateway.recorder import Recorder, capture_files, read_capture
-from gateway.sd_notify import Notifier, StartupExtension, watchdog_interval_s
+from gateway.sd_notify import ExtensionTiming, Notifier, StartupExtension, watchdog_interval_s
 from gateway.stats import CpuMeter, RateMeter, SlidingWindow
 
 
@@ -30,7 +30,7 @@ def test_a_long_start_up_step_keeps_extending_systemds_start_timeout(tmp_path: P
     sock = NotifySocket(tmp_path)
     try:
         n = Notifier({"NOTIFY_SOCKET": sock.address})
-        with StartupExtension(n, "compiling", every_s=0.05, extend_s=0.5, limit_s=60) as ext:
+        with StartupExtension(n, "compiling", ExtensionTiming(0.05, 0.5, 60)) as ext:
             time.sleep(0.3)
         assert ext.sent >= 3
         msg = sock.wait_for("EXTEND_TIMEOUT_USEC=500000", timeout_s=5)
@@ -39,11 +39,11 @@ def test_a_long_start_up_step_keeps_extending_systemds_start_timeout(tmp_path: P
         count = sum("EXTEND_TIMEOUT_USEC" in m for _, m in sock.messages)
         assert count == ext.sent  # none after the step ended
 
-        with StartupExtension(n, "quick", every_s=0.5, extend_s=1.0) as quick:
+        with StartupExtension(n, "quick", ExtensionTiming(0.5, 1.0)) as quick:
             pass
         assert quick.sent == 0
 
-        with StartupExtension(n, "hung", every_s=0.05, extend_s=0.5, limit_s=0.12) as hung:
+        with StartupExtension(n, "hung", ExtensionTiming(0.05, 0.5, 0.12)) as hung:
             time.sleep(0.4)
         assert 1 <= hung.sent <= 3  # stopped at the limit, though the step went on
         n.close()
@@ -52,15 +52,15 @@ def test_a_long_start_up_step_keeps_extending_systemds_start_timeout(tmp_path: P
 
 
 def test_startup_extension_is_a_no_op_outside_systemd_and_checks_its_intervals() -> None:
-    with StartupExtension(Notifier({}), "x", every_s=0.01, extend_s=0.1) as ext:
+    with StartupExtension(Notifier({}), "x", ExtensionTiming(0.01, 0.1)) as ext:
         import time
 
         time.sleep(0.05)
     assert ext.sent == 0
     with pytest.raises(ValueError, match="extend_s"):
-        StartupExtension(Notifier({}), "x", every_s=10, extend_s=10)
+        ExtensionTiming(every_s=10, extend_s=10)
     with pytest.raises(ValueError, match="every_s"):
-        StartupExtension(Notifier({}), "x", every_s=0, extend_s=10)
+        ExtensionTiming(every_s=0, extend_s=10)
 
 
 @pytest.mark.parametrize("abstract", [False, True])
