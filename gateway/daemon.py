@@ -74,6 +74,8 @@ LINE_USE_WARN = 0.9
 
 #: Back-off between attempts to open an absent device, seconds.
 REOPEN_BACKOFF_S = (0.1, 0.2, 0.5, 1.0, 2.0)
+#: Seconds between two warnings about rounds the range conversion refuses.
+RANGE_WARN_PERIOD_S = 10.0
 
 
 class Reader:
@@ -262,10 +264,6 @@ class _StopDuringStartup(BaseException):
     """Raised by the signal handler while the solver loads or compiles, so a stop does
     not wait for a compilation that can take minutes. A BaseException, as
     KeyboardInterrupt is: the compiler must not take it for a compile error."""
-
-
-#: Seconds between two warnings about rounds the range conversion refuses.
-RANGE_WARN_PERIOD_S = 10.0
 
 
 class Daemon:
@@ -515,13 +513,14 @@ class Daemon:
         _log.info("loading the solver %s (the first start compiles it: a minute or more)",
                   cfg.solver.name)
         try:
-            self._starting = not self.stop_event.is_set()
-            if self._starting:
+            self._starting = True
+            if not self.stop_event.is_set():
                 with StartupExtension(self.notifier, "compiling the solver (first start; "
                                                      "cached for the next ones)"):
                     warm_s = self.pipeline.warm_up()
-            self._starting = False
         except _StopDuringStartup:
+            pass  # the stop event is set: handled just below
+        finally:
             self._starting = False
         if self.stop_event.is_set():
             _log.info("stopped before the solver was ready")
