@@ -510,8 +510,9 @@ def _check_pos(name: str, v: float) -> None:
 def warmup(body: Body, **options: Any) -> float:
     """Compile (or load from the numba cache) every kernel the solver and batch use.
 
-    Solves a synthetic frame cold, warm, with a deadline and as a 2-frame batch.
-    Returns the seconds it took. Safe to call more than once.
+    Solves a synthetic frame cold and warm, each also with a deadline (the chunked
+    path), with quality bytes, and as a 2-frame batch. Returns the seconds it took.
+    Safe to call more than once.
     """
     from solver.batch import solve_batch
     from solver.kinematics import distances, positions
@@ -527,6 +528,7 @@ def warmup(body: Body, **options: Any) -> float:
     res = s.solve(m, None)
     s.solve(m, res.angles)
     s.solve(m, res.angles, deadline=time.perf_counter() + 1.0)
+    s.solve(m, None, deadline=time.perf_counter() + 1.0)  # cold under a deadline: init_all
     s.solve(Measurements(ranges_m=r, quality=np.full(r.shape, 200, dtype=np.uint8)), res.angles)
     solve_batch(body, np.stack([r, r]), None)
     return time.perf_counter() - t0

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import subprocess
 import sys
+import time
 
 import numpy as np
 import pytest
@@ -173,9 +174,36 @@ def test_batch_tracking_follows_a_trajectory() -> None:
 
 
 def test_warmup_runs_every_entry_point() -> None:
+    """After warmup, the solves the daemon and the batch path make (cold, warm, with a
+    deadline, with quality bytes, batched) add no compiled specialisation: nothing is
+    left to compile in the middle of a stream."""
+    from numba.core.registry import CPUDispatcher
+
+    from solver import _kernels
+    from solver.batch import solve_batch
     from solver.production import warmup
 
-    assert warmup(builtin_body("paper_arm")) >= 0.0
+    body = builtin_body("paper_arm")
+    assert warmup(body) >= 0.0
+
+    def specialisations() -> dict[str, int]:
+        return {name: len(f.signatures) for name, f in vars(_kernels).items()
+                if isinstance(f, CPUDispatcher)}
+
+    before = specialisations()
+    assert sum(before.values()) > 0
+    s = ProductionSolver(body)
+    rng = np.random.default_rng(8)
+    az, po = random_pose(body, rng)
+    ranges, _ = frame(body, az, po, rng)
+    cold = s.solve(Measurements(ranges))
+    s.solve(Measurements(ranges), cold.angles)
+    s.solve(Measurements(ranges), cold.angles, deadline=time.perf_counter() + 1.0)
+    s.solve(Measurements(ranges), None, deadline=time.perf_counter() + 1.0)
+    s.solve(Measurements(ranges, quality=np.full(ranges.shape, 90, dtype=np.uint8)),
+            cold.angles)
+    solve_batch(body, np.stack([ranges] * 3), None)
+    assert specialisations() == before
 
 
 def _same_result(a: object, b: object) -> None:
