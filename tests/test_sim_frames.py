@@ -71,8 +71,17 @@ def test_truth_geometry_matches_forward_kinematics() -> None:
         for j in range(body.n_agents):
             # each agent's pose at its own blink instant
             az, po = hub.motion.evaluate(np.array([tr.blink_t_s[j]]))
-            np.testing.assert_allclose(positions(body, az[0], po[0])[j], tr.positions_m[j])
+            pose = positions(body, az[0], po[0])
+            np.testing.assert_allclose(pose[j], tr.positions_m[j])
             assert tr.azimuth[j] == az[0, j] and tr.polar[j] == po[0, j]
+            # independent of how positions() computes it: the agent hangs at its limb's
+            # length from its parent, in the direction its two angles give
+            k = body.parent_index[j]
+            base = body.base_points[j] if k < 0 else pose[k]
+            u = np.array([np.sin(po[0, j]) * np.cos(az[0, j]),
+                          np.sin(po[0, j]) * np.sin(az[0, j]), np.cos(po[0, j])])
+            np.testing.assert_allclose(tr.positions_m[j], base + body.lengths[j] * u,
+                                       atol=1e-12)
         d = np.linalg.norm(tr.positions_m[:, None, :] - body.anchor_positions[None], axis=-1)
         np.testing.assert_allclose(d, tr.distances_m, rtol=1e-12)
 
