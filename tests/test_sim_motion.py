@@ -229,3 +229,10 @@ def test_file_motion_interpolation_property(samples: list[tuple[float, float]],
     expect = samples[lo][1] * (1 - w) + samples[hi][1] * w
     assert a.polar[0] == pytest.approx(expect, abs=1e-12)
     assert m(float(lo)).polar[1] == pytest.approx(samples[lo][1], abs=1e-12)
+    # azimuth along the shorter arc between the neighbours (across ±π when that is
+    # shorter), whatever representative of the angle the motion returns
+    a0, a1 = samples[lo][0], samples[hi][0]
+    step = math.remainder(a1 - a0, 2 * math.pi)
+    for j, sign in ((0, 1.0), (1, -1.0)):  # the file's second agent has azimuth -a
+        want = sign * a0 + w * sign * step
+        assert math.remainder(a.azimuth[j] - want, 2 * math.pi) == pytest.approx(0.0, abs=1e-9)
