@@ -176,29 +176,19 @@ def test_filter_estimate_is_published_beside_the_solve(name: str, publish: bool,
 
 def test_no_smoothed_estimate_from_a_round_the_filter_did_not_take() -> None:
     """A lost track's result is not fed to the filter (solver.predict.ACCEPTED_STATUSES),
-    so its pose must not carry the filter's older state as this round's estimate."""
-    from solver.registry import make_solver
-
+    so its pose must not carry the filter's older state as this round's estimate. The
+    real solver loses the track on a round no pose fits: one range 0.5 m too long (a
+    multipath outlier), which fails the χ² test even after the global search."""
     base = default_config()
     cfg = replace(base, predictor=replace(base.predictor, name="kalman"))
-    real = make_solver("production", cfg.body)
-
-    class LosingSolver:
-        """The real solver, reporting every round after the second as a lost track."""
-
-        name = "production"
-
-        def __init__(self) -> None:
-            self.calls = 0
-
-        def solve(self, *args: object, **kwargs: object) -> object:
-            self.calls += 1
-            res = real.solve(*args, **kwargs)  # type: ignore[arg-type]
-            return replace(res, status="lost") if self.calls > 2 else res
-
-    pipe = Pipeline(cfg, solver=LosingSolver())  # type: ignore[arg-type]
-    outs = [pipe.process(_round(cfg.body, k, 0.01 * k, (1, 2))) for k in range(4)]
-    assert all("smoothed" in a for a in outs[1].pose["agents"])
+    pipe = Pipeline(cfg)
+    rounds = [_round(cfg.body, k, 0.01 * k, (1, 2)) for k in range(4)]
+    outlier = rounds[3].ranges_m.copy()
+    outlier[0, 0] += 0.5
+    rounds[3] = replace(rounds[3], ranges_m=outlier)
+    outs = [pipe.process(rr) for rr in rounds]
+    assert [o.result.status for o in outs] == ["ok", "ok", "ok", "lost"]
+    assert all("smoothed" in a for a in outs[2].pose["agents"])
     assert not any("smoothed" in a for a in outs[3].pose["agents"])
     assert all(a["valid"] for a in outs[3].pose["agents"])
 

@@ -179,18 +179,27 @@ def test_dumps_is_compact_json_with_null_for_non_finite() -> None:
 
 
 def test_watch_shows_a_loop_that_is_behind() -> None:
-    w = Watcher("g1", listen=[endpoint(free_port())])
+    """The watcher over a real session: a gateway's status saying the loop keeps up,
+    then that it does not, shows as BEHIND only the second time."""
+    port = free_port()
+    w = Watcher("g1", listen=[endpoint(port)])
+    pub = open_test_session(connect=[endpoint(port)])
     try:
         pose = {"gateway": "g1", "seq": 1, "iterations": 3, "converged": True,
                 "agents": [{"name": "elbow", "position": [0.1, 0.2, 0.3], "valid": True}]}
         status = {"rounds": {"skipped": 7, "deadline_misses": 0, "keeping_up": True}}
-        w._q.put(("pose", "uwb/g1/pose", json.dumps(pose).encode()))
-        w._q.put(("status", "uwb/g1/status", json.dumps(status).encode()))
-        w.pump()
-        assert "skipped 7" in w.render() and "BEHIND" not in w.render()
+
+        def shown(needle: str) -> bool:
+            # republish until the subscription has reached the publisher's session
+            pub.put("uwb/g1/pose", json.dumps(pose))
+            pub.put("uwb/g1/status", json.dumps(status))
+            w.pump(timeout_s=0.1)
+            return needle in w.render()
+
+        assert _until(lambda: shown("skipped 7"))
+        assert "BEHIND" not in w.render()
         status["rounds"]["keeping_up"] = False
-        w._q.put(("status", "uwb/g1/status", json.dumps(status).encode()))
-        w.pump()
-        assert "BEHIND" in w.render()
+        assert _until(lambda: shown("BEHIND"))
     finally:
+        pub.close()
         w.close()
