@@ -229,11 +229,21 @@ def test_all_missing_and_nonfinite_inputs_never_raise() -> None:
 
 
 def test_nan_initial_angle_falls_back_to_cold_guess_for_that_agent() -> None:
+    """A NaN in one agent's start is replaced by the cold guess for that agent only: the
+    same as starting there explicitly, with the other agent's start kept."""
+    from solver.paper import FIXED_GUESS_RAD
+
     body = arm("synchronous")
     pose = random_pose(np.random.default_rng(9), 2)
-    res = PaperSolver(body, cold_start="fixed", max_iterations=3).solve(
-        frame(body, pose), Angles(np.array([np.nan, 0.0]), np.array([1.0, 1.0])))
+    s = PaperSolver(body, cold_start="fixed", max_iterations=3)
+    res = s.solve(frame(body, pose), Angles(np.array([np.nan, 0.0]), np.array([1.0, 1.0])))
+    explicit = s.solve(frame(body, pose), Angles(np.array([FIXED_GUESS_RAD[0], 0.0]),
+                                                 np.array([FIXED_GUESS_RAD[1], 1.0])))
     assert np.all(np.isfinite(res.positions_m))
+    np.testing.assert_array_equal(res.positions_m, explicit.positions_m)
+    # and not the same as replacing both agents' starts
+    both = s.solve(frame(body, pose), None)
+    assert not np.array_equal(res.positions_m, both.positions_m)
 
 
 def test_start_exactly_at_a_pole_is_flagged_not_raised() -> None:
