@@ -88,8 +88,9 @@ class DecodedFrame:
     late: bool = False
 
 
-class _RateLimitedLog:
-    """Logs frame errors: each at DEBUG, and at most one WARNING per interval per reason.
+class RateLimitedLog:
+    """Logs recurring errors: each at DEBUG, and at most one WARNING per interval per
+    reason (frame errors here; the gateway's reader uses it for refused rounds).
 
     A noisy link can produce thousands of errors a second; the warning says how many
     of that reason were suppressed since the last one, so nothing is hidden.
@@ -101,9 +102,9 @@ class _RateLimitedLog:
         self._last: dict[str, float] = {}
         self._suppressed: dict[str, int] = {}
 
-    def __call__(self, err: FrameError) -> None:
-        reason = err.reason
-        self._logger.debug("dropped frame (%s): %s", reason, err)
+    def __call__(self, reason: str, message: str) -> None:
+        """Log ``message``, one of the errors counted under ``reason``."""
+        self._logger.debug("%s", message)
         now = time.monotonic()
         last = self._last.get(reason)
         if last is not None and now - last < self._interval_s:
@@ -112,7 +113,7 @@ class _RateLimitedLog:
         self._last[reason] = now
         more = self._suppressed.pop(reason, 0)
         suffix = f" ({more} more {reason} since the last report)" if more else ""
-        self._logger.warning("dropped frame (%s): %s%s", reason, err, suffix)
+        self._logger.warning("%s%s", message, suffix)
 
 
 class StreamDecoder:
@@ -140,7 +141,7 @@ class StreamDecoder:
     ) -> None:
         self.strict = strict
         self._on_error = on_error
-        self._log = _RateLimitedLog(logger or _log, log_interval_s)
+        self._log = RateLimitedLog(logger or _log, log_interval_s)
         self._counts = dict.fromkeys(COUNTER_KEYS, 0)
         self._buf = bytearray()  # the unfinished frame: at most MAX_ENCODED bytes
         self._discarding = False  # inside an oversize run or a resync: drop to next 0x00
@@ -339,7 +340,7 @@ class StreamDecoder:
             self._on_error(err, enc)
         if self.strict:
             raise err
-        self._log(err)
+        self._log(err.reason, f"dropped frame ({err.reason}): {err}")
 
 
 def decode_all(data: bytes, *, strict: bool = False) -> tuple[list[DecodedFrame], dict[str, int]]:

@@ -30,7 +30,7 @@ from collections.abc import Callable
 from types import FrameType
 from typing import Any
 
-from drivers.decoder import StreamDecoder
+from drivers.decoder import RateLimitedLog, StreamDecoder
 from drivers.errors import DriverError, PortSettingsError, RangeError, TransportError
 from drivers.protocol import Hello, HubStatus, RangingRound
 from drivers.ranges import RangeConfig, RangeConverter
@@ -102,8 +102,9 @@ class Reader:
         self.state_changes = 0
         self.last_error: str | None = None
         self.range_errors = 0
-        self._range_errors_logged = 0  # range_errors when the last warning was logged
-        self._range_warn_at = 0.0  # monotonic s before which no new warning is logged
+        # every round of a hub whose anchor count does not fit the body is refused:
+        # that must show in the log, but not as a line per round
+        self._range_log = RateLimitedLog(_log, RANGE_WARN_PERIOD_S)
         self.feed_errors = 0
         self.hub_status: HubStatus | None = None
         self.hub_status_unix_s: float | None = None
@@ -143,9 +144,6 @@ class Reader:
                 _log.error("serial port %s: %s", self.cfg.serial.port, exc)
                 return None
             except (TransportError, OSError) as exc:
-                if str(exc) != self.last_error:  # each new reason once, not every retry
-                    _log.warning("serial port %s not available, retrying: %s",
-                                 self.cfg.serial.port, exc)
                 self.last_error = str(exc)
                 self._on_state("absent")
                 delay = REOPEN_BACKOFF_S[min(attempt, len(REOPEN_BACKOFF_S) - 1)]
@@ -206,19 +204,6 @@ class Reader:
             if self.state != "failed":  # a crash stays visible in the status
                 self.state = "closed"
 
-    def _warn_range_error(self, exc: RangeError) -> None:
-        """Log refused rounds: the first at once, then at most one line per
-        RANGE_WARN_PERIOD_S with the count since (every round of a hub whose anchor count
-        does not match the body is refused, and that must not pass unnoticed)."""
-        now = time.monotonic()
-        if now < self._range_warn_at:
-            return
-        n = self.range_errors - self._range_errors_logged
-        _log.warning("%s; the round is dropped%s", exc,
-                     f" ({n} rounds dropped for this since the last message)" if n > 1 else "")
-        self._range_errors_logged = self.range_errors
-        self._range_warn_at = now + RANGE_WARN_PERIOD_S
-
     def feed(self, chunk: bytes, received_ns: int, received_unix_s: float) -> int:
         """Record, decode and convert one chunk; rounds go to the hand-off. Returns the
         number of rounds handed off."""
@@ -233,7 +218,7 @@ class Reader:
                 except RangeError as exc:
                     self.range_errors += 1
                     self.last_error = str(exc)
-                    self._warn_range_error(exc)
+                    self._range_log("refused rounds", f"{exc}; the round is dropped")
                     continue
                 if rr is None:
                     continue
