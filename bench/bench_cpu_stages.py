@@ -33,7 +33,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import socket
 import statistics
 import sys
 import time
@@ -48,17 +47,13 @@ from drivers.ranges import RangeConfig, RangeConverter  # noqa: E402
 from gateway.config import GatewayConfig, default_config  # noqa: E402
 from gateway.pipeline import Pipeline  # noqa: E402
 from gateway.zenoh_io import GatewayZenoh, client_config, dumps  # noqa: E402
+from gateway.zenoh_io import free_loopback_port as free_port  # noqa: E402
 from sim_device.hub import SimConfig, SimulatedHub  # noqa: E402
 
 STAGES = ("decode", "ranges", "pipeline", "(solve)", "encode", "publish")
 BUDGET_US = 500.0  # 5 % of a core at 100 Hz
 PACE_S = 0.01
 
-
-def free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def run(wires: list[bytes], cfg: GatewayConfig, gz: GatewayZenoh, pace_s: float,

@@ -28,7 +28,6 @@ import argparse
 import json
 import os
 import pty
-import socket
 import subprocess
 import sys
 import tempfile
@@ -44,15 +43,11 @@ REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO))
 
 from gateway.zenoh_io import client_config  # noqa: E402
+from gateway.zenoh_io import free_loopback_port as free_port  # noqa: E402
 from sim_device.hub import SimConfig, SimulatedHub  # noqa: E402
 
 CLK_TCK = os.sysconf("SC_CLK_TCK")
 
-
-def free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def cpu_s(pid: int) -> float:

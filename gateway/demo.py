@@ -12,7 +12,6 @@ from __future__ import annotations
 import argparse
 import os
 import signal
-import socket
 import sys
 import tempfile
 import time
@@ -41,11 +40,6 @@ def configure(p: argparse.ArgumentParser) -> None:
                    help="seconds to wait for the first pose (the first start compiles "
                         "the solver)")
 
-
-def _free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def _crlb_reference(body: Any, truth_file: Path, every: int = 10) -> dict[str, float]:
@@ -81,7 +75,9 @@ def main(args: argparse.Namespace) -> int:
     body = builtin_body(args.body)
     if args.clock_case:
         body = body.with_clock_case(args.clock_case)
-    port = _free_port()
+    from gateway.zenoh_io import free_loopback_port
+
+    port = free_loopback_port()
     ep = f"tcp/127.0.0.1:{port}"
     env = dict(os.environ)
     env["PYTHONUNBUFFERED"] = "1"

@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import json
 import re
+import socket
 import threading
 from collections.abc import Callable, Sequence
 from typing import Any
@@ -103,6 +104,14 @@ def session_config(zc: ZenohConfig) -> zenoh.Config:
 #: Where in Zenoh's Rust sources an error was raised ("... at /root/.cargo/.../lib.rs:62."):
 #: noise for a user, left out of our messages.
 _RUST_LOCATION = re.compile(r"\s+at\s+\S+\.rs:\d+\.?")
+
+
+def free_loopback_port() -> int:
+    """A TCP port on 127.0.0.1 that was free a moment ago, for an explicit loopback
+    endpoint (the demo, benchmarks and tests never use a fixed or non-loopback port)."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
 
 
 def zenoh_message(exc: BaseException) -> str:

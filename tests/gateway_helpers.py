@@ -19,18 +19,13 @@ from typing import Any
 import pytest
 
 from gateway.child import ChildProcess
+from gateway.zenoh_io import free_loopback_port as free_port
 
 REPO = Path(__file__).resolve().parent.parent
 VENV_BIN = Path(sys.executable).parent
 #: Generous waits: the test machine is a loaded 2-core box.
 EVENT_TIMEOUT_S = 60.0
 
-
-def free_port() -> int:
-    """A TCP port on 127.0.0.1 that was free a moment ago."""
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def endpoint(port: int) -> str:
