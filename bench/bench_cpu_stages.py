@@ -5,10 +5,10 @@ The stages are the daemon's own code, run in this process on the simulated hub's
 
   decode   ``StreamDecoder.feed`` on one round's bytes (COBS, CRC, parse)
   ranges   ``RangeConverter.feed`` (timestamps → pseudo-ranges, clock tracking)
-  pipeline ``Pipeline.process``: measurements, predictor, production solve, pose message
+  pipeline ``Pipeline.process``: measurements, predictor, production solve -> RoundResult
   (solve) the production solver's share of it (``solve_us`` is wall time: preempted or
            not, this is what the loop waited for)
-  encode   ``dumps`` of the pose (orjson)
+  encode   ``PoseEncoder.encode``: the pose message from the result, then orjson
   publish  ``GatewayZenoh.publish_pose`` on a real session (loopback, one subscriber in
            this process, so the sample really goes out)
 
@@ -45,8 +45,9 @@ from drivers.decoder import StreamDecoder  # noqa: E402
 from drivers.protocol import RangingRound  # noqa: E402
 from drivers.ranges import RangeConfig, RangeConverter  # noqa: E402
 from gateway.config import GatewayConfig, default_config  # noqa: E402
+from gateway.messages import Delivery, PoseEncoder  # noqa: E402
 from gateway.pipeline import Pipeline  # noqa: E402
-from gateway.zenoh_io import GatewayZenoh, client_config, dumps  # noqa: E402
+from gateway.zenoh_io import GatewayZenoh, client_config  # noqa: E402
 from gateway.zenoh_io import free_loopback_port as free_port  # noqa: E402
 from sim_device.hub import SimConfig, SimulatedHub  # noqa: E402
 
@@ -64,6 +65,7 @@ def run(wires: list[bytes], cfg: GatewayConfig, gz: GatewayZenoh, pace_s: float,
     conv = RangeConverter(RangeConfig.from_body(cfg.body))
     pipe = Pipeline(cfg)
     pipe.warm_up()
+    encoder = PoseEncoder(cfg.body, cfg.gateway_id)
     tt = time.thread_time_ns
     per: dict[str, list[float]] = {s: [] for s in STAGES}
     n = len(wires)
@@ -86,7 +88,7 @@ def run(wires: list[bytes], cfg: GatewayConfig, gz: GatewayZenoh, pace_s: float,
         for rr in rounds:
             out = pipe.process(rr, epoch=0)
             t3 = tt()
-            text = dumps(out.pose)
+            text, _ = encoder.encode(out, Delivery(skipped=0, latency_us=0.0))
             t4 = tt()
             gz.publish_pose(text, {})
             t5 = tt()

@@ -21,11 +21,15 @@ than one that is really too slow, which must jump to the newest
 
 from __future__ import annotations
 
+import math
 import threading
 import time
 from collections import deque
 from dataclasses import dataclass
-from typing import Generic, TypeVar
+from typing import TYPE_CHECKING, Generic, TypeVar
+
+if TYPE_CHECKING:
+    from gateway.config import GatewayConfig
 
 T = TypeVar("T")
 
@@ -148,3 +152,21 @@ class NewestWins(Generic[T]):
         """Number of items waiting."""
         with self._cond:
             return len(self._items)
+
+
+def handoff_limits(cfg: GatewayConfig, period_s: float) -> HandoffLimits:
+    """The hand-off's waits and capacity for rounds every ``period_s`` seconds.
+
+    A queued round may wait ``handoff_max_wait`` periods, but at least
+    ``handoff_min_wait_s`` (at 1 kHz three periods are shorter than the OS scheduling
+    stalls of a busy machine); while the loop keeps up it may wait up to
+    ``handoff_catch_up_s`` (a stall it will work off). The queue holds at least
+    ``handoff_depth`` rounds and every round still within the longer wait (up to 10,000
+    rounds), so a stall does not drop fresh rounds by capacity.
+    """
+    wait_s = max(period_s * cfg.handoff_max_wait, cfg.handoff_min_wait_s)
+    catch_up_s = max(wait_s, cfg.handoff_catch_up_s)
+    capacity = max(cfg.handoff_depth, min(math.ceil(catch_up_s / period_s) + 1, 10_000))
+    if cfg.handoff_depth == 1:
+        capacity = 1  # pure newest-wins, as configured
+    return HandoffLimits(int(wait_s * 1e9), int(catch_up_s * 1e9), capacity)

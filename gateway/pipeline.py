@@ -3,8 +3,8 @@
 :class:`Pipeline` owns the solver and the warm-start predictor of one body. For each
 round it reorders the driver's rows (frame order, by radio id) into body order, asks the
 predictor for a warm start, solves under the iteration cap and a deadline, updates or
-resets the predictor, and returns the pose as plain data (the JSON of ``uwb/<id>/pose``,
-see ``docs/zenoh-api.md``).
+resets the predictor, and returns a typed :class:`~gateway.result.RoundResult` (encoded
+to the wire only by :mod:`gateway.messages`).
 
 Predictor policy (why): after a hub reboot the hub's clock and our time base restart, and
 after a long gap (``reset_gap_s``) the limbs may be anywhere, so the warm start would be
@@ -15,97 +15,19 @@ the track is lost: restart cold.
 
 from __future__ import annotations
 
-import math
-import statistics
 import time
-from collections import deque
-from collections.abc import Mapping
-from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
 from drivers.ranges import RoundRanges
 from gateway.config import GatewayConfig
+from gateway.result import RoundResult, Smoothed
 from solver.api import Angles, Measurements, Solver, SolveResult
-from solver.predict import ACCEPTED_STATUSES
-
-
-@dataclass(frozen=True)
-class RoundItem:
-    """A converted round on its way from the reader to the solver loop.
-
-    Attributes:
-        ranges: the driver's pseudo-ranges.
-        received_ns: ``time.perf_counter_ns()`` when the read that completed the frame
-            returned (the start of the latency measurement).
-        received_unix_s: Unix time at receipt, seconds.
-        epoch: increments at every hub reboot the reader saw (survives skipped rounds).
-        period_s: the update period measured by the reader so far (None until known).
-    """
-
-    ranges: RoundRanges
-    received_ns: int
-    received_unix_s: float
-    epoch: int = 0
-    period_s: float | None = None
-
-
-class PeriodEstimator:
-    """Update period of the rounds, seconds: the median of recent hub-time steps.
-
-    Steps that are not positive or longer than ``max_step_s`` (gaps, reboots) are ignored;
-    a median is robust to the odd lost round doubling one step.
-    """
-
-    def __init__(self, window: int = 64, max_step_s: float = 1.0) -> None:
-        self._steps: deque[float] = deque(maxlen=window)
-        self._last: float | None = None
-        self._max = max_step_s
-        self._value: float | None = None
-
-    def update(self, t_s: float) -> float | None:
-        """Note a round at hub time ``t_s``; returns the current estimate."""
-        if self._last is not None:
-            dt = t_s - self._last
-            if 0.0 < dt <= self._max:
-                self._steps.append(dt)
-                if len(self._steps) >= 3:
-                    self._value = statistics.median(self._steps)
-        self._last = t_s
-        return self._value
-
-    @property
-    def period_s(self) -> float | None:
-        """Current estimate, or None until three steps were seen."""
-        return self._value
-
+from solver.predict import ACCEPTED_STATUSES, Predictor
 
 #: Predictors that filter (their ``smoothed()`` is an estimate of its own).
 SMOOTHING_PREDICTORS = frozenset({"alpha_beta", "kalman"})
-
-
-@dataclass(frozen=True)
-class Processed:
-    """Result of one round: the pose as plain data plus what the loop's statistics need."""
-
-    pose: dict[str, Any]
-    result: SolveResult
-    solve_s: float
-    warm: bool
-    predictor_reset: str | None
-
-
-def _num(x: float) -> float | None:
-    """A float for JSON: NaN and infinities become null."""
-    return float(x) if math.isfinite(x) else None
-
-
-def _std(trace_m2: float) -> float | None:
-    """sqrt of a covariance trace (negative round-off → 0), null when not finite."""
-    if not math.isfinite(trace_m2):
-        return None
-    return math.sqrt(trace_m2) if trace_m2 > 0.0 else 0.0
 
 
 class Pipeline:
@@ -120,7 +42,7 @@ class Pipeline:
     """
 
     def __init__(self, cfg: GatewayConfig, solver: Solver | None = None,
-                 predictor: Any | None = None) -> None:
+                 predictor: Predictor | None = None) -> None:
         self.cfg = cfg
         self.body = cfg.body
         if solver is None:
@@ -228,16 +150,14 @@ class Pipeline:
         return reason
 
     def process(self, rr: RoundRanges, *, epoch: int = 0, deadline: float | None = None,
-                gateway_id: str | None = None, received_unix_s: float | None = None
-                ) -> Processed:
-        """Solve one round and build its pose message (without latency fields).
+                received_unix_s: float | None = None) -> RoundResult:
+        """Solve one round.
 
         Args:
             rr: the round's pseudo-ranges.
             epoch: hub reboot counter of the reader (a change resets the predictor).
             deadline: ``time.perf_counter()`` value for the solver, None = no deadline.
-            gateway_id: the ``gateway`` field (default: the configuration's id).
-            received_unix_s: the ``time`` field (default: now).
+            received_unix_s: when the round was received, Unix s (default: now).
         """
         t = rr.hub_time_s
         reset = self._maybe_reset(t, epoch)
@@ -247,90 +167,29 @@ class Pipeline:
         result = self.solver.solve(meas, initial, max_iterations=self.cfg.solver.max_iterations,
                                    deadline=deadline)
         solve_s = time.perf_counter() - t0
-        pose = self.pose_message(rr, result, solve_s, gateway_id=gateway_id,
-                                 received_unix_s=received_unix_s, warm=initial is not None)
-        if any(a["valid"] for a in pose["agents"]):
+        smoothed = None
+        if result.valid.any():
             self.predictor.update(t, result)
             self._invalid_run = 0
             # a result the filter did not take (a lost track) must not carry its old state
             if self._smoothed and result.status in ACCEPTED_STATUSES:
-                self._add_smoothed(pose)
+                smoothed = self._smoothed_estimate(result)
         else:
             self._invalid_run += 1
         self._last_t = t
-        return Processed(pose=pose, result=result, solve_s=solve_s, warm=initial is not None,
-                         predictor_reset=reset)
+        return RoundResult(
+            seq=int(rr.seq), hub_time_s=float(t),
+            received_unix_s=time.time() if received_unix_s is None else received_unix_s,
+            solution=result, warm_start=initial is not None, solve_s=solve_s,
+            predictor_reset=reset, smoothed=smoothed)
 
-    def pose_message(self, rr: RoundRanges, result: SolveResult, solve_s: float, *,
-                     gateway_id: str | None, received_unix_s: float | None,
-                     warm: bool) -> dict[str, Any]:
-        """The ``uwb/<id>/pose`` sample as plain data (see docs/zenoh-api.md)."""
-        # This runs per round: one conversion to Python floats per array (not per element),
-        # then plain loops; numpy calls on 2-16 agents cost more in overhead than work.
-        n = len(self._names)
-        pos = np.asarray(result.positions_m, dtype=np.float64).tolist()
-        az = np.asarray(result.angles.azimuth, dtype=np.float64).tolist()
-        po = np.asarray(result.angles.polar, dtype=np.float64).tolist()
-        valid = np.asarray(result.valid, dtype=bool).tolist()
-        cov = np.asarray(result.covariance_m2, dtype=np.float64)
-        if cov.ndim == 3 and cov.shape[0] == n and cov.shape[1] >= 3 and cov.shape[2] >= 3:
-            std = [_std(x) for x in (cov[:, 0, 0] + cov[:, 1, 1] + cov[:, 2, 2]).tolist()]
-        else:
-            std = [None] * n
-        isfinite = math.isfinite
-        agents = [
-            {
-                "id": rid,
-                "name": name,
-                "position": [x if isfinite(x) else None for x in pk],
-                "azimuth": a if isfinite(a) else None,
-                "polar": b if isfinite(b) else None,
-                "valid": v,
-                "position_std": sd,
-            }
-            for rid, name, pk, a, b, v, sd in zip(self._ids, self._names, pos, az, po, valid,
-                                                   std, strict=True)
-        ]
-        offsets: Mapping[str, float] = result.offsets_m
-        return {
-            "gateway": gateway_id or self.cfg.gateway_id,
-            "seq": int(rr.seq),
-            "hub_time": float(rr.hub_time_s),
-            "time": float(received_unix_s if received_unix_s is not None else time.time()),
-            "agents": agents,
-            "offsets": {g: _num(float(offsets[g])) for g in offsets},
-            "iterations": int(result.iterations),
-            "converged": bool(result.converged),
-            "status": str(result.status),
-            "residual_rms": _num(float(result.residual_rms_m)),
-            "chi2_per_dof": _num(float(result.chi2_per_dof)),
-            "warm_start": warm,
-            "solve_us": round(solve_s * 1e6, 1),
-        }
-
-    def _add_smoothed(self, pose: dict[str, Any]) -> None:
-        """The filter's estimate at this round (just updated with it) for every agent
-        valid in it: ``{"position": [x, y, z] (m), "azimuth", "polar" (rad)}``."""
+    def _smoothed_estimate(self, result: SolveResult) -> Smoothed | None:
+        """The filter's estimate at this round (just updated with it), carried by every
+        agent valid in it."""
         from solver.kinematics import positions
 
         est = self.predictor.smoothed()
         if est is None:
-            return
-        pos = positions(self.body, est.azimuth, est.polar).tolist()
-        az = np.asarray(est.azimuth, dtype=np.float64).tolist()
-        po = np.asarray(est.polar, dtype=np.float64).tolist()
-        for agent, pk, a, b in zip(pose["agents"], pos, az, po, strict=True):
-            if agent["valid"]:
-                agent["smoothed"] = {"position": [_num(x) for x in pk], "azimuth": _num(a),
-                                     "polar": _num(b)}
-
-    @staticmethod
-    def agent_message(pose: Mapping[str, Any], agent: Mapping[str, Any]) -> dict[str, Any]:
-        """The ``uwb/<id>/agent/<name>/position`` sample of one agent of a pose."""
-        msg = {"gateway": pose["gateway"], "seq": pose["seq"], "hub_time": pose["hub_time"],
-               "time": pose["time"], **{k: agent[k] for k in
-                                        ("id", "name", "position", "azimuth", "polar",
-                                         "valid")}}
-        if "smoothed" in agent:
-            msg["smoothed"] = agent["smoothed"]
-        return msg
+            return None
+        return Smoothed(angles=est, positions_m=positions(self.body, est.azimuth, est.polar),
+                        agents=np.asarray(result.valid, dtype=bool))

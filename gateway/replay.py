@@ -1,6 +1,6 @@
 """The daemon's pipeline run over a capture, without threads, skipping nothing.
 
-The bytes go through exactly the reader's code (:class:`gateway.daemon.Reader` ``feed``:
+The bytes go through exactly the reader's code (:meth:`gateway.reader.Reader.feed`:
 decoder, range converter, period estimate, reboot epochs) and every round through the
 same :class:`~gateway.pipeline.Pipeline`, so a record made by ``run --record`` replays
 to the poses ``run`` published (up to rounds the live solver skipped or cut short at a
@@ -13,11 +13,12 @@ import threading
 import time
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
-from typing import Any
 
 from gateway.config import GatewayConfig
-from gateway.daemon import Reader
-from gateway.pipeline import Pipeline, RoundItem
+from gateway.messages import Delivery
+from gateway.pipeline import Pipeline
+from gateway.reader import Reader, RoundItem
+from gateway.result import RoundResult
 
 
 @dataclass
@@ -47,15 +48,17 @@ class _Direct:
 
 
 def replay(cfg: GatewayConfig, chunks: Iterable[bytes],
-           on_pose: Callable[[dict[str, Any]], None], *, realtime: bool = False,
+           on_round: Callable[[RoundResult, Delivery], None], *, realtime: bool = False,
            use_deadline: bool = False, pipeline: Pipeline | None = None,
            speed: float = 1.0) -> ReplayStats:
-    """Decode and solve a byte stream, calling ``on_pose`` with each pose message.
+    """Decode and solve a byte stream, calling ``on_round`` with each round's result.
 
     Args:
         cfg: configuration (body, solver, predictor...).
         chunks: the capture's bytes (e.g. :func:`gateway.recorder.read_capture`).
-        on_pose: receives the same plain data the daemon publishes on ``uwb/<id>/pose``.
+        on_round: receives each result and its delivery figures (latency: the round's
+            processing time; nothing skipped), e.g. to encode with
+            :class:`gateway.messages.PoseEncoder`.
         realtime: pace the rounds by their hub time (``speed`` × real time).
         use_deadline: apply the daemon's deadline too (default: solve every round in full).
     """
@@ -79,14 +82,11 @@ def replay(cfg: GatewayConfig, chunks: Iterable[bytes],
             deadline = start + pipe.deadline_budget_s(item.period_s)
         out = pipe.process(item.ranges, epoch=item.epoch, deadline=deadline,
                            received_unix_s=time.time())
-        pose = out.pose
-        pose["skipped"] = 0
-        pose["latency_us"] = round((time.perf_counter() - start) * 1e6, 1)
         stats.rounds += 1
-        stats.converged += int(out.result.converged)
-        on_pose(pose)
+        stats.converged += int(out.solution.converged)
+        on_round(out, Delivery(skipped=0, latency_us=(time.perf_counter() - start) * 1e6))
 
-    reader = Reader(cfg, _Direct(handle), None, threading.Event())  # type: ignore[arg-type]
+    reader = Reader(cfg, _Direct(handle), None, threading.Event())
     for chunk in chunks:
         stats.bytes += len(chunk)
         now = time.perf_counter_ns()

@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-from typing import Any, TextIO
+from typing import TextIO
 
 from gateway.errors import GatewayError
 from gateway.options import config_from_args
@@ -28,9 +28,10 @@ def configure(p: argparse.ArgumentParser) -> None:
 
 def main(args: argparse.Namespace) -> int:
     """Replay; 0 on success, 2 on a bad configuration or capture."""
+    from gateway.messages import Delivery, PoseEncoder
     from gateway.recorder import read_capture
     from gateway.replay import replay
-    from gateway.zenoh_io import dumps
+    from gateway.result import RoundResult
 
     try:
         cfg = config_from_args(args)
@@ -42,8 +43,10 @@ def main(args: argparse.Namespace) -> int:
         print(f"uwb-gateway replay: {exc}", file=sys.stderr)
         return 2
     try:
-        def write(pose: dict[str, Any]) -> None:
-            out.write(dumps(pose) + "\n")
+        encoder = PoseEncoder(cfg.body, cfg.gateway_id)
+
+        def write(result: RoundResult, delivery: Delivery) -> None:
+            out.write(encoder.encode(result, delivery)[0] + "\n")
 
         stats = replay(cfg, read_capture(args.capture), write, realtime=args.realtime,
                        use_deadline=args.deadline, speed=args.speed)

@@ -26,7 +26,6 @@ import threading
 from collections.abc import Callable, Sequence
 from typing import Any
 
-import orjson
 import zenoh
 
 from gateway.config import DEFAULT_LISTEN, GatewayConfig, ZenohConfig
@@ -258,23 +257,3 @@ class GatewayZenoh:
             self.session.close()
         except Exception:
             self.publish_errors += 1
-
-
-#: One encoder for every message: ``json.dumps`` with options builds a new one per call.
-# orjson: the same compact text as json's C encoder, byte for byte on our messages, in
-# 1.3 µs instead of 12.5 µs per pose (the pose is encoded every round). Non-string keys
-# become strings, as with json (0.4 µs of that).
-_OPTIONS = orjson.OPT_SERIALIZE_NUMPY | orjson.OPT_NON_STR_KEYS
-
-
-def dumps(obj: Any) -> str:
-    """Compact JSON for the wire (UTF-8 text). NaN and infinities, which JSON cannot
-    express, become null (callers map them to null themselves where it matters).
-
-    Raises:
-        TypeError: ``obj`` holds something JSON cannot express.
-    """
-    try:
-        return orjson.dumps(obj, option=_OPTIONS).decode()
-    except orjson.JSONEncodeError as exc:  # a TypeError subclass; keep the message
-        raise TypeError(f"cannot encode as JSON: {exc}") from exc

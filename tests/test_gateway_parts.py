@@ -14,9 +14,9 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 from gateway.config import default_config
-from gateway.daemon import Daemon, handoff_limits
+from gateway.daemon import Daemon
 from gateway.errors import CaptureError, RecordError
-from gateway.handoff import HandoffLimits, LoadTracker, NewestWins
+from gateway.handoff import HandoffLimits, LoadTracker, NewestWins, handoff_limits
 from gateway.recorder import Recorder, capture_files, read_capture
 from gateway.sd_notify import ExtensionTiming, Notifier, StartupExtension, watchdog_interval_s
 from gateway.stats import CpuMeter, RateMeter, SlidingWindow
@@ -239,16 +239,16 @@ def test_loop_works_off_a_stall_only_while_it_keeps_up() -> None:
     d = Daemon(cfg)
     d.handoff.capacity = handoff_limits(cfg, 0.001).capacity  # as the reader sets it
     for _ in range(30):
-        d._track_load(0.001, 0.0002)
-    assert d.keeping_up and d.handoff.max_wait_ns == 50_000_000
+        d.loop.track_load(0.001, 0.0002)
+    assert d.loop.keeping_up and d.handoff.max_wait_ns == 50_000_000
     ms = 1_000_000
     for k in range(20):  # rounds arrive every ms while the loop is stalled
         d.handoff.put(k, t_ns=k * ms)
     taken = [d.handoff.get(0.0, now_ns=(20 + k) * ms) for k in range(20)]
     assert taken == list(range(20)) and d.handoff.skipped == 0
     for _ in range(100):
-        d._track_load(0.001, 0.002)
-    assert not d.keeping_up and d.handoff.max_wait_ns == 10_000_000
+        d.loop.track_load(0.001, 0.002)
+    assert not d.loop.keeping_up and d.handoff.max_wait_ns == 10_000_000
     for k in range(20):
         d.handoff.put(k, t_ns=k * ms)
     assert d.handoff.get(0.0, now_ns=20 * ms) == 10  # older than 10 ms: skipped
@@ -466,7 +466,7 @@ def test_status_reports_the_serial_line_use_and_warns_when_full(
     import threading
     import time
 
-    from gateway.daemon import Reader
+    from gateway.reader import Reader
     from sim_device.hub import SimConfig, SimulatedHub
 
     base = default_config()
@@ -494,7 +494,7 @@ def test_a_crashed_reader_stays_failed_in_the_status() -> None:
     """A bug escaping the reader's loop (here: a transport whose read raises something
     that is not a driver error) ends the thread as "failed" with the error, and keeps
     saying so after the port is closed, so the status and the exit tell why."""
-    from gateway.daemon import Reader
+    from gateway.reader import Reader
 
     class Buggy:
         state = "connected"

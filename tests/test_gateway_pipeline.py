@@ -12,9 +12,11 @@ import pytest
 
 from drivers.ranges import RoundRanges
 from gateway.config import default_config
-from gateway.daemon import Reader
 from gateway.handoff import NewestWins
-from gateway.pipeline import PeriodEstimator, Pipeline, RoundItem
+from gateway.messages import Delivery, PoseEncoder
+from gateway.pipeline import Pipeline
+from gateway.reader import PeriodEstimator, Reader, RoundItem
+from gateway.result import RoundResult
 from sim_device.hub import SimConfig, SimulatedHub
 from solver.kinematics import distances, positions
 
@@ -72,9 +74,20 @@ def test_rows_go_to_body_order_and_absent_agents_are_nan(pipe: Pipeline) -> None
     np.testing.assert_allclose(meas.ranges_m[1], want[1])
 
 
+def _pose(pipe: Pipeline, out: RoundResult, gateway_id: str = "g") -> dict[str, Any]:
+    return PoseEncoder(pipe.body, gateway_id).pose(out, Delivery(skipped=0, latency_us=1.0))
+
+
+def _agent_messages(pipe: Pipeline, out: RoundResult) -> dict[str, Any]:
+    import json
+
+    _, agents = PoseEncoder(pipe.body, "g").encode(out, Delivery(0, 1.0), lambda _: True)
+    return {name: json.loads(text) for name, text in agents.items()}
+
+
 def test_pose_message_and_solution(pipe: Pipeline) -> None:
-    out = pipe.process(_round(pipe.body, 7, 1.0, (1, 2)), gateway_id="g", received_unix_s=5.0)
-    p = out.pose
+    out = pipe.process(_round(pipe.body, 7, 1.0, (1, 2)), received_unix_s=5.0)
+    p = _pose(pipe, out)
     assert (p["gateway"], p["seq"], p["hub_time"], p["time"]) == ("g", 7, 1.0, 5.0)
     assert [a["name"] for a in p["agents"]] == ["elbow", "wrist"]
     want = positions(pipe.body, np.array([0.4, 0.9]), np.array([1.3, 1.0]))
@@ -82,8 +95,9 @@ def test_pose_message_and_solution(pipe: Pipeline) -> None:
         assert a["valid"]
         np.testing.assert_allclose(a["position"], want[k], atol=1e-6)
     assert set(p["offsets"]) == {"elbow", "wrist"}
-    agent = Pipeline.agent_message(p, p["agents"][1])
+    agent = _agent_messages(pipe, out)["wrist"]
     assert agent["name"] == "wrist" and agent["seq"] == 7
+    assert agent["position"] == p["agents"][1]["position"]
 
 
 def test_predictor_reset_policy(pipe: Pipeline) -> None:
@@ -139,7 +153,7 @@ def test_reader_on_simulated_bytes_epochs_and_skips() -> None:
 def test_reader_sizes_the_handoff_for_the_measured_period() -> None:
     """At 1 kHz the queue must hold every round of the catch-up wait (51), not the
     8 it starts with for the initial 100 Hz guess, or a stall drops rounds by capacity."""
-    from gateway.daemon import handoff_limits
+    from gateway.handoff import handoff_limits
 
     cfg = default_config()
     h: NewestWins[RoundItem] = NewestWins(handoff_limits(cfg, 0.01).capacity)
@@ -164,13 +178,13 @@ def test_filter_estimate_is_published_beside_the_solve(name: str, publish: bool,
     want = positions(cfg.body, np.array([0.4, 0.9]), np.array([1.3, 1.0]))
     for k in range(5):
         out = pipe.process(_round(cfg.body, k, 0.01 * k, (1, 2)))
-    for j, a in enumerate(out.pose["agents"]):
+    for j, a in enumerate(_pose(pipe, out)["agents"]):
         assert ("smoothed" in a) is expected
         if expected:
             # noise-free, still pose: the filter has settled on the solve
             np.testing.assert_allclose(a["smoothed"]["position"], want[j], atol=1e-6)
             assert a["smoothed"]["polar"] == pytest.approx(a["polar"], abs=1e-6)
-    agent = Pipeline.agent_message(out.pose, out.pose["agents"][0])
+    agent = _agent_messages(pipe, out)["elbow"]
     assert ("smoothed" in agent) is expected
 
 
@@ -187,10 +201,11 @@ def test_no_smoothed_estimate_from_a_round_the_filter_did_not_take() -> None:
     outlier[0, 0] += 0.5
     rounds[3] = replace(rounds[3], ranges_m=outlier)
     outs = [pipe.process(rr) for rr in rounds]
-    assert [o.result.status for o in outs] == ["ok", "ok", "ok", "lost"]
-    assert all("smoothed" in a for a in outs[2].pose["agents"])
-    assert not any("smoothed" in a for a in outs[3].pose["agents"])
-    assert all(a["valid"] for a in outs[3].pose["agents"])
+    assert [o.solution.status for o in outs] == ["ok", "ok", "ok", "lost"]
+    assert all("smoothed" in a for a in _pose(pipe, outs[2])["agents"])
+    assert outs[3].smoothed is None
+    assert not any("smoothed" in a for a in _pose(pipe, outs[3])["agents"])
+    assert all(a["valid"] for a in _pose(pipe, outs[3])["agents"])
 
 
 @pytest.mark.parametrize("hello_lost", [False, True])
@@ -210,7 +225,8 @@ def test_a_reboot_costs_no_accuracy_even_when_its_hello_is_lost(hello_lost: bool
     data, truths = hub.stream(250)
     cfg = default_config()
     poses: list[dict[str, Any]] = []
-    stats = replay(cfg, [data], poses.append)
+    encoder = PoseEncoder(cfg.body, cfg.gateway_id)
+    stats = replay(cfg, [data], lambda r, dl: poses.append(encoder.pose(r, dl)))
     dec = stats.decoder
     assert dec["hub_reboots"] == (0 if hello_lost else 1)
     assert (dec["seq_gaps"] > 0) is hello_lost  # the lost HELLO shows as a seq gap
@@ -244,17 +260,17 @@ def test_a_round_that_breaks_the_loop_costs_only_itself(
     bad = replace(good, seq=7, hub_time_s=0.0, ranges_m=good.ranges_m[:, :3],
                   quality=good.quality[:, :3])
     now = time.perf_counter_ns()
-    loop = threading.Thread(target=d._loop)
-    with caplog.at_level(logging.ERROR, logger="gateway.daemon"):
+    loop = threading.Thread(target=d._serve)
+    with caplog.at_level(logging.ERROR, logger="gateway.loop"):
         loop.start()
         d.handoff.put(RoundItem(bad, now, time.time(), 0, 0.01), now)
         d.handoff.put(RoundItem(good, now, time.time(), 0, 0.01), now)
         end = time.monotonic() + 30
-        while d.published < 1 and time.monotonic() < end:
+        while d.loop.published < 1 and time.monotonic() < end:
             time.sleep(0.01)
         d.request_stop()
         loop.join(10)
     assert not loop.is_alive()
-    assert d.published == 1 and d.handoff.taken == 2
-    assert d.not_converged >= 1
+    assert d.loop.published == 1 and d.handoff.taken == 2
+    assert d.loop.not_converged >= 1
     assert any("round 7 failed" in r.getMessage() for r in caplog.records)

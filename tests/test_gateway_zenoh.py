@@ -169,7 +169,7 @@ def test_dumps_is_compact_json_with_null_for_non_finite() -> None:
 
     import numpy as np
 
-    from gateway.zenoh_io import dumps
+    from gateway.messages import dumps
 
     text = dumps({"a": [1.5, np.float64(2.25)], 3: True, "s": "µ"})
     assert text == '{"a":[1.5,2.25],"3":true,"s":"µ"}'

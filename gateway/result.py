@@ -1,0 +1,85 @@
+"""What one round produces inside the gateway: a typed value, encoded only at the edges.
+
+The pipeline returns a :class:`RoundResult` per round; the loop counts from it, the
+publisher and ``replay --output`` encode it (:mod:`gateway.messages`). Nothing inside
+the gateway reads a wire message back.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from solver.api import Angles, SolveResult
+
+FloatArray = NDArray[np.float64]
+BoolArray = NDArray[np.bool_]
+
+
+@dataclass(frozen=True)
+class Smoothed:
+    """The warm-start filter's own estimate at the round (``alpha_beta``, ``kalman``).
+
+    Attributes:
+        angles: azimuth/polar per agent in body order, rad.
+        positions_m: (n_agents, 3) agent positions of those angles, m.
+        agents: (n_agents,) which agents carry it (those valid in the round).
+    """
+
+    angles: Angles
+    positions_m: FloatArray
+    agents: BoolArray
+
+
+@dataclass(frozen=True)
+class RoundResult:
+    """One solved round, agents in body order.
+
+    Attributes:
+        seq: the hub's frame sequence number.
+        hub_time_s: the round's hub time, s.
+        received_unix_s: Unix time at which the round was received (or solved, in a
+            replay), s.
+        solution: the solver's estimate (angles, positions, covariance, offsets,
+            validity, iterations, status, residuals).
+        warm_start: whether the solve started from the predictor's estimate.
+        solve_s: wall time of the solve, s.
+        predictor_reset: why the predictor was reset before this round ("reboot",
+            "gap", "lost_track"), or None.
+        smoothed: the filter's estimate, when the configuration publishes one and the
+            filter took this round; None otherwise.
+    """
+
+    seq: int
+    hub_time_s: float
+    received_unix_s: float
+    solution: SolveResult
+    warm_start: bool
+    solve_s: float
+    predictor_reset: str | None = None
+    smoothed: Smoothed | None = None
+
+    @property
+    def valid(self) -> BoolArray:
+        """(n_agents,) whether each agent's estimate is usable."""
+        return self.solution.valid
+
+    @property
+    def n_invalid(self) -> int:
+        """Agents whose estimate is not usable in this round."""
+        v = self.solution.valid
+        return int(v.size - np.count_nonzero(v))
+
+    def position_std_m(self) -> list[float]:
+        """Per agent √trace of the position covariance, m (NaN where it is unknown)."""
+        cov = np.asarray(self.solution.covariance_m2, dtype=np.float64)
+        n = self.solution.valid.shape[0]
+        if cov.ndim != 3 or cov.shape[0] != n or cov.shape[1] < 3 or cov.shape[2] < 3:
+            return [math.nan] * n
+        tr = (cov[:, 0, 0] + cov[:, 1, 1] + cov[:, 2, 2]).tolist()
+        # a negative trace is round-off of a zero covariance
+        return [(math.sqrt(t) if t > 0.0 else 0.0) if math.isfinite(t) else math.nan
+                for t in tr]
