@@ -18,7 +18,7 @@ from typing import Any
 
 import pytest
 
-from gateway.child import ChildProcess
+from gateway.cli.child import ChildProcess
 from gateway.zenoh_io import free_loopback_port as free_port
 
 REPO = Path(__file__).resolve().parent.parent
@@ -195,7 +195,7 @@ def subprocess_env(extra: dict[str, str] | None = None) -> dict[str, str]:
 
 
 class Proc(ChildProcess):
-    """The product's :class:`~gateway.child.ChildProcess`, run from the repository, whose
+    """The product's :class:`~gateway.cli.child.ChildProcess`, run from the repository, whose
     waits fail the test (with the child's output) instead of returning None."""
 
     def __init__(self, argv: list[str], env: dict[str, str], name: str) -> None:

@@ -12,8 +12,8 @@ from types import ModuleType
 
 import pytest
 
-from drivers.decode_cli import frame_record
 from drivers.decoder import StreamDecoder
+from drivers.records import frame_record
 
 DATA = Path(__file__).resolve().parent / "data"
 ROOT = DATA.parents[1]

@@ -18,9 +18,9 @@ from gateway_helpers import (
     zenoh_runtime,  # noqa: F401 - session fixture, see its docstring
 )
 
+from gateway.cli.watcher import Watcher
 from gateway.config import default_config, with_overrides
 from gateway.errors import ZenohError
-from gateway.watch import Watcher
 from gateway.zenoh_io import (
     TX_QUEUE_DATA_BATCHES,
     GatewayZenoh,

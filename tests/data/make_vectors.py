@@ -28,7 +28,6 @@ HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE.parents[1]))
 
 from drivers import cobs  # noqa: E402
-from drivers.decode_cli import frame_record  # noqa: E402
 from drivers.decoder import COUNTER_KEYS, DecodedFrame  # noqa: E402
 from drivers.protocol import (  # noqa: E402
     MAX_ENCODED,
@@ -43,6 +42,7 @@ from drivers.protocol import (  # noqa: E402
     encode_payload,
     with_crc,
 )
+from drivers.records import frame_record  # noqa: E402
 
 
 @dataclass

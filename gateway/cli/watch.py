@@ -26,8 +26,8 @@ def configure(p: argparse.ArgumentParser) -> None:
 
 def main(args: argparse.Namespace) -> int:
     """Watch until interrupted or ``--duration``; prints a summary; 0 if poses were seen."""
+    from gateway.cli.watcher import Watcher, format_summary
     from gateway.errors import GatewayError
-    from gateway.watch import Watcher, format_summary
 
     connect = args.connect if args.connect else ([] if args.listen else ["tcp/127.0.0.1:7447"])
     try:

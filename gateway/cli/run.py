@@ -8,8 +8,8 @@ import logging
 import signal
 import sys
 
+from gateway.cli.options import add_config_options, config_from_args
 from gateway.errors import ConfigError
-from gateway.options import add_config_options, config_from_args
 
 
 def configure(p: argparse.ArgumentParser) -> None:

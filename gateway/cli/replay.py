@@ -7,8 +7,8 @@ import json
 import sys
 from typing import TextIO
 
+from gateway.cli.options import config_from_args
 from gateway.errors import GatewayError
-from gateway.options import config_from_args
 
 
 def configure(p: argparse.ArgumentParser) -> None:

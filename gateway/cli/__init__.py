@@ -16,12 +16,12 @@ from gateway import __version__
 
 #: sub-command -> (module, one-line help)
 COMMANDS: dict[str, tuple[str, str]] = {
-    "decode": ("drivers.decode_cli", "decode a capture, serial device or stdin to JSON lines"),
-    "run": ("gateway.run_cli", "run the daemon on a hub"),
-    "replay": ("gateway.replay_cli", "run the pipeline on a capture file"),
-    "watch": ("gateway.watch_cli", "show live poses and health from Zenoh"),
-    "check-config": ("gateway.check_config_cli", "validate a configuration file"),
-    "demo": ("gateway.demo", "simulated hub + daemon + watch, with a summary"),
+    "decode": ("gateway.cli.decode", "decode a capture, serial device or stdin to JSON lines"),
+    "run": ("gateway.cli.run", "run the daemon on a hub"),
+    "replay": ("gateway.cli.replay", "run the pipeline on a capture file"),
+    "watch": ("gateway.cli.watch", "show live poses and health from Zenoh"),
+    "check-config": ("gateway.cli.check_config", "validate a configuration file"),
+    "demo": ("gateway.cli.demo", "simulated hub + daemon + watch, with a summary"),
     "experiments": ("solver.experiments.cli", "reproduce the paper's experiments"),
 }
 
@@ -63,6 +63,3 @@ def main(argv: Sequence[str] | None = None) -> int:
     module = importlib.import_module(COMMANDS[args.command][0])
     return int(module.main(args))
 
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -19,7 +19,7 @@ from pathlib import Path
 from types import FrameType
 from typing import Any
 
-from gateway.child import ChildProcess
+from gateway.cli.child import ChildProcess
 from gateway.config import KNOWN_PREDICTORS
 
 
@@ -69,7 +69,7 @@ def _crlb_reference(body: Any, truth_file: Path, every: int = 10) -> dict[str, f
 
 def main(args: argparse.Namespace) -> int:
     """Run the demo; 0 when poses flowed and everything stopped cleanly."""
-    from gateway.watch import Watcher, format_summary
+    from gateway.cli.watcher import Watcher, format_summary
     from solver.body import builtin_body
 
     body = builtin_body(args.body)
