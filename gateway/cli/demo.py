@@ -17,10 +17,13 @@ import tempfile
 import time
 from pathlib import Path
 from types import FrameType
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from gateway.cli.child import ChildProcess
 from gateway.config import KNOWN_PREDICTORS
+
+if TYPE_CHECKING:
+    from solver.body import Body
 
 
 def configure(p: argparse.ArgumentParser) -> None:
@@ -42,7 +45,7 @@ def configure(p: argparse.ArgumentParser) -> None:
 
 
 
-def _crlb_reference(body: Any, truth_file: Path, every: int = 10) -> dict[str, float]:
+def _crlb_reference(body: Body, truth_file: Path, every: int = 10) -> dict[str, float]:
     """RMS over the run of each agent's Cramér–Rao position bound at the true poses, m."""
     import json
 
