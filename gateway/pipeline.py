@@ -1,4 +1,4 @@
-"""One round from ranges to a published pose: the part shared by ``run`` and ``replay``.
+"""One round from ranges to a typed result: the part shared by ``run`` and ``replay``.
 
 :class:`Pipeline` owns the solver and the warm-start predictor of one body. For each
 round it reorders the driver's rows (frame order, by radio id) into body order, asks the
