@@ -73,22 +73,39 @@ def open_test_session(*, listen: list[str] | None = None, connect: list[str] | N
 
 
 class Collector:
-    """Subscriber callback target: JSON samples into a queue (short callback)."""
+    """Subscriber callback target: JSON samples into a queue (short callback).
+
+    Pose and status samples are validated as every shipped consumer does
+    (:mod:`gateway.client`): one that does not follow the schema is not queued but kept
+    in ``malformed`` with the reason, so a test sees exactly what a client would get.
+    """
 
     def __init__(self) -> None:
         self.q: queue.Queue[tuple[str, Any, float]] = queue.Queue()
         self.deletes: queue.Queue[str] = queue.Queue()
+        self.malformed: list[tuple[str, str]] = []
 
     def __call__(self, sample: Any) -> None:
+        from gateway.client import SampleError, parse_pose, parse_status
+
         t = time.perf_counter()
+        key = str(sample.key_expr)
         if str(sample.kind).endswith("DELETE"):
-            self.deletes.put(str(sample.key_expr))
+            self.deletes.put(key)
             return
+        text = sample.payload.to_string()
+        check = {"pose": parse_pose, "status": parse_status}.get(key.rsplit("/", 1)[-1])
+        if check is not None:
+            try:
+                check(text)
+            except SampleError as exc:
+                self.malformed.append((key, str(exc)))
+                return
         try:
-            value = json.loads(sample.payload.to_string())
+            value = json.loads(text)
         except ValueError:
             value = None
-        self.q.put((str(sample.key_expr), value, t))
+        self.q.put((key, value, t))
 
     def wait_delete(self, key: str, timeout_s: float = EVENT_TIMEOUT_S) -> None:
         """Wait for a DELETE sample (e.g. a liveliness token going away) on ``key``."""

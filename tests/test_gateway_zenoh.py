@@ -185,9 +185,12 @@ def test_watch_shows_a_loop_that_is_behind() -> None:
     w = Watcher("g1", listen=[endpoint(port)])
     pub = open_test_session(connect=[endpoint(port)])
     try:
-        pose = {"gateway": "g1", "seq": 1, "iterations": 3, "converged": True,
-                "agents": [{"name": "elbow", "position": [0.1, 0.2, 0.3], "valid": True}]}
-        status = {"rounds": {"skipped": 7, "deadline_misses": 0, "keeping_up": True}}
+        pose = {"gateway": "g1", "seq": 1, "hub_time": 0.5, "time": 1.0e9, "iterations": 3,
+                "converged": True, "status": "ok",
+                "agents": [{"id": 1, "name": "elbow", "position": [0.1, 0.2, 0.3],
+                            "valid": True}]}
+        status = {"gateway": "g1", "time": 1.0e9,
+                  "rounds": {"skipped": 7, "deadline_misses": 0, "keeping_up": True}}
 
         def shown(needle: str) -> bool:
             # republish until the subscription has reached the publisher's session

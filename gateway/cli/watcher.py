@@ -1,16 +1,16 @@
 """A Zenoh client that shows live poses and health, optionally against ground truth.
 
-:class:`Watcher` subscribes to ``uwb/<id>/pose``, ``uwb/<id>/status`` and the liveliness
-tokens ``uwb/<id>`` (``id`` may be ``*``). Zenoh callbacks only put samples into a queue;
-the watcher's own loop folds them into per-gateway state and redraws the terminal a few
-times a second. With a truth file (the simulator's ``--truth`` JSON lines, read as it
-grows) each pose is matched by seq and its error shown, and the summary gives the RMSE
-per agent.
+:class:`Watcher` subscribes (:func:`gateway.client.subscribe`) to ``uwb/<id>/pose``,
+``uwb/<id>/status`` and the liveliness tokens ``uwb/<id>`` (``id`` may be ``*``). Every
+sample is validated there: a malformed or forged one is counted and skipped, so no peer
+can stop the watcher. Zenoh callbacks only put samples into a queue; the watcher's own
+loop folds them into per-gateway state and redraws the terminal a few times a second.
+With a truth file (the simulator's ``--truth`` JSON lines, read as it grows) each pose
+is matched by seq and its error shown, and the summary gives the RMSE per agent.
 """
 
 from __future__ import annotations
 
-import contextlib
 import json
 import math
 import queue
@@ -23,8 +23,9 @@ from typing import Any, TextIO
 
 import numpy as np
 
+from gateway.client import AgentPose, Pose, Status, key_gateway, subscribe
 from gateway.stats import SlidingWindow
-from gateway.zenoh_io import PREFIX, client_config, open_session
+from gateway.zenoh_io import PREFIX, client_config
 
 #: How long a pose waits for its truth line before it counts as unmatched, s.
 MATCH_WAIT_S = 5.0
@@ -88,7 +89,7 @@ class TruthTail:
 class AgentTrack:
     """Per-agent running state."""
 
-    position: list[float | None] = field(default_factory=lambda: [None, None, None])
+    position: tuple[float, float, float] | None = None
     valid: bool = False
     error_m: float | None = None
     sq_sum: float = 0.0
@@ -124,7 +125,7 @@ class GatewayView:
     agents: dict[str, AgentTrack] = field(default_factory=dict)
     latency_us: SlidingWindow = field(default_factory=lambda: SlidingWindow(100_000))
     iterations: SlidingWindow = field(default_factory=lambda: SlidingWindow(100_000))
-    status: dict[str, Any] | None = None
+    status: Status | None = None
     unmatched: int = 0
 
     def rate_hz(self) -> float | None:
@@ -150,31 +151,23 @@ class Watcher:
                  listen: list[str] | None = None, mode: str = "peer",
                  truth: str | Path | None = None) -> None:
         self.gateway_id = gateway_id
-        self._q: queue.Queue[tuple[str, str, bytes]] = queue.Queue()
+        self._q: queue.Queue[tuple[str, Pose | Status | bool]] = queue.Queue()
         conf = client_config(mode=mode, connect=connect or [], listen=listen or [],
                              shared_memory=False)
-        self.session = open_session(conf, "watch")
-        gid = gateway_id
-        self._subs = [
-            self.session.declare_subscriber(f"{PREFIX}/{gid}/pose", self._cb("pose")),
-            self.session.declare_subscriber(f"{PREFIX}/{gid}/status", self._cb("status")),
-            self.session.liveliness().declare_subscriber(f"{PREFIX}/{gid}", self._alive,
-                                                         history=True),
-        ]
+        # Zenoh threads: enqueue and return.
+        self.subscription = subscribe(
+            gateway_id, lambda key, pose: self._q.put((key, pose)),
+            on_status=lambda key, st: self._q.put((key, st)),
+            on_liveliness=lambda key, alive: self._q.put((key, alive)), config=conf)
         self.views: dict[str, GatewayView] = {}
         self.truth = TruthTail(truth) if truth is not None else None
-        self._pending: list[tuple[float, GatewayView, int, list[dict[str, Any]]]] = []
+        self._pending: list[tuple[float, GatewayView, int, tuple[AgentPose, ...]]] = []
         self.started = time.monotonic()
 
-    def _cb(self, kind: str) -> Any:
-        def cb(sample: Any) -> None:
-            # Zenoh thread: enqueue and return.
-            self._q.put((kind, str(sample.key_expr), sample.payload.to_bytes()))
-        return cb
-
-    def _alive(self, sample: Any) -> None:
-        gone = str(sample.kind).endswith("DELETE")
-        self._q.put(("gone" if gone else "alive", str(sample.key_expr), b""))
+    @property
+    def malformed(self) -> int:
+        """Samples refused so far because they did not follow the schema."""
+        return self.subscription.counts.malformed
 
     def _view(self, gid: str) -> GatewayView:
         v = self.views.get(gid)
@@ -192,50 +185,44 @@ class Watcher:
         while True:
             try:
                 left = deadline - time.monotonic()
-                kind, key, payload = (self._q.get(timeout=left) if left > 0 and n == 0
-                                      else self._q.get_nowait())
+                key, item = (self._q.get(timeout=left) if left > 0 and n == 0
+                             else self._q.get_nowait())
             except queue.Empty:
                 return n
             n += 1
-            parts = key.split("/")
-            gid = parts[1] if len(parts) > 1 else key
-            if kind in ("alive", "gone"):
-                self._view(gid).alive = kind == "alive"
-                continue
-            try:
-                msg = json.loads(payload.decode("utf-8"))
-            except ValueError:
-                continue
-            if kind == "status":
-                self._view(gid).status = msg
+            view = self._view(key_gateway(key))
+            if isinstance(item, bool):
+                view.alive = item
+            elif isinstance(item, Status):
+                view.status = item
             else:
-                self._pose(self._view(gid), msg)
+                self._pose(view, item)
 
-    def _pose(self, v: GatewayView, msg: dict[str, Any]) -> None:
+    def _pose(self, v: GatewayView, pose: Pose) -> None:
         now = time.monotonic()
         v.poses += 1
         v.alive = True
-        seq = int(msg.get("seq", -1))
+        seq = pose.seq
         if v.first_seq is None:
             v.first_seq = seq
             v.first_t = now
         v.last_seq = seq
         v.last_t = now
-        v.converged += bool(msg.get("converged"))
-        if msg.get("latency_us") is not None:
-            v.latency_us.add(float(msg["latency_us"]))
-        v.iterations.add(float(msg.get("iterations", 0)))
-        for a in msg.get("agents", []):
-            tr = v.agents.setdefault(a["name"], AgentTrack())
+        v.converged += pose.converged
+        if pose.latency_us is not None:
+            v.latency_us.add(pose.latency_us)
+        v.iterations.add(float(pose.iterations))
+        for a in pose.agents:
+            tr = v.agents.setdefault(a.name, AgentTrack())
             tr.n += 1
-            tr.position = a["position"]
-            tr.valid = bool(a["valid"])
+            tr.position = a.position_m
+            tr.valid = a.valid
             if tr.valid:
                 tr.n_valid += 1
         if self.truth is not None:
             # The truth file may lag the poses (the simulator writes it as it goes):
             # match when its line has been read, or give up after a while.
-            self._pending.append((now, v, seq, msg.get("agents", [])))
+            self._pending.append((now, v, seq, pose.agents))
 
     def _match_pending(self, final: bool = False) -> None:
         if self.truth is None:
@@ -252,15 +239,16 @@ class Watcher:
                     keep.append(item)
                 continue
             for a in agents:
-                tr = v.agents.setdefault(a["name"], AgentTrack())
-                if a["valid"] and a["name"] in truth and None not in a["position"]:
-                    err = float(np.linalg.norm(np.subtract(a["position"], truth[a["name"]])))
+                tr = v.agents.setdefault(a.name, AgentTrack())
+                true_pos = truth.get(a.name)
+                if a.valid and true_pos is not None and a.position_m is not None:
+                    err = float(np.linalg.norm(np.subtract(a.position_m, true_pos)))
                     tr.error_m = err
                     tr.sq_sum += err * err
                     tr.n_err += 1
-                    sm = (a.get("smoothed") or {}).get("position")
-                    if sm is not None and None not in sm:
-                        e_s = float(np.linalg.norm(np.subtract(sm, truth[a["name"]])))
+                    sm = a.smoothed_position_m
+                    if sm is not None:
+                        e_s = float(np.linalg.norm(np.subtract(sm, true_pos)))
                         tr.smoothed_sq_sum += e_s * e_s
                         tr.n_smoothed += 1
         self._pending = keep
@@ -275,8 +263,8 @@ class Watcher:
         for gid, v in sorted(self.views.items()):
             rate = v.rate_hz()
             lat = v.latency_us.percentiles()
-            st = v.status or {}
-            serial = (st.get("serial") or {}).get("state", "?")
+            st = v.status
+            serial = (st.serial_state if st is not None else None) or "?"
             lines.append(
                 f"[{gid}] {'alive' if v.alive else 'GONE '}  serial {serial}  "
                 f"seq {v.last_seq}  {v.poses} poses"
@@ -286,7 +274,7 @@ class Watcher:
             )
             for name, tr in v.agents.items():
                 p = tr.position
-                ptxt = ("  ".join(f"{x:+.3f}" for x in p) if None not in p
+                ptxt = ("  ".join(f"{x:+.3f}" for x in p) if p is not None
                         else "   -      -      -  ")
                 etxt = "" if tr.error_m is None else f"  err {tr.error_m * 100:6.2f} cm"
                 rtxt = "" if tr.rmse_m is None else f"  rmse {tr.rmse_m * 100:6.2f} cm"
@@ -295,17 +283,17 @@ class Watcher:
                     rtxt += f"  smoothed {srm * 100:6.2f} cm"
                 lines.append(f"    {name:<12} {'ok ' if tr.valid else 'inv'}  "
                              f"[{ptxt}] m{etxt}{rtxt}")
-            if st:
-                rounds = st.get("rounds", {})
-                errs = sum((st.get("decoder_errors") or {}).values())
+            if st is not None:
                 # the loop is too slow for the round rate: it skips rounds to stay fresh
-                behind = "  BEHIND" if rounds.get("keeping_up") is False else ""
+                behind = "  BEHIND" if st.keeping_up is False else ""
                 lines.append(
-                    f"    skipped {rounds.get('skipped', 0)}  late "
-                    f"{rounds.get('deadline_misses', 0)}  frame errors {errs}  "
-                    f"seq gaps {st.get('seq_gaps', 0)}  reboots {st.get('hub_reboots', 0)}"
-                    f"{behind}"
+                    f"    skipped {st.skipped or 0}  late {st.deadline_misses or 0}  "
+                    f"frame errors {st.frame_errors or 0}  seq gaps {st.seq_gaps or 0}  "
+                    f"reboots {st.hub_reboots or 0}{behind}"
                 )
+        if self.malformed:
+            lines.append(f"  malformed samples skipped: {self.malformed} (last: "
+                         f"{self.subscription.counts.last_error})")
         return "\n".join(lines)
 
     def summary(self) -> dict[str, Any]:
@@ -315,8 +303,7 @@ class Watcher:
             self._match_pending(final=True)
         out: dict[str, Any] = {}
         for gid, v in sorted(self.views.items()):
-            st = v.status or {}
-            rounds = st.get("rounds", {})
+            st = v.status
             out[gid] = {
                 "poses": v.poses,
                 "rate_hz": v.rate_hz(),
@@ -327,11 +314,11 @@ class Watcher:
                 "valid": {n: tr.n_valid for n, tr in v.agents.items()},
                 "iterations": v.iterations.percentiles(),
                 "latency_us": v.latency_us.percentiles(),
-                "skipped": rounds.get("skipped"),
-                "deadline_misses": rounds.get("deadline_misses"),
-                "seq_gaps": st.get("seq_gaps"),
-                "frame_errors": None if not st else sum(
-                    (st.get("decoder_errors") or {}).values()),
+                "skipped": None if st is None else st.skipped,
+                "deadline_misses": None if st is None else st.deadline_misses,
+                "seq_gaps": None if st is None else st.seq_gaps,
+                "frame_errors": None if st is None else st.frame_errors,
+                "malformed": self.malformed,
                 "first_seq": v.first_seq,
                 "last_seq": v.last_seq,
             }
@@ -360,10 +347,7 @@ class Watcher:
 
     def close(self) -> None:
         """Undeclare and close the session."""
-        for s in self._subs:
-            with contextlib.suppress(Exception):
-                s.undeclare()
-        self.session.close()
+        self.subscription.close()
         if self.truth is not None:
             self.truth.close()
 
