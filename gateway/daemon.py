@@ -270,6 +270,12 @@ class Daemon:
                     warm_s = self.pipeline.warm_up()
         except _StopDuringStartup:
             pass  # the stop event is set: handled just below
+        except Exception:
+            # The interrupt can land inside numba's own error handling or cache saving,
+            # which then fails with an error of its own ("no compiled object yet"): once
+            # a stop was asked for, that is the stop, not a broken solver.
+            if not self.stop_event.is_set():
+                raise
         finally:
             self._starting = False
         if self.stop_event.is_set():
