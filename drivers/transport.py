@@ -15,7 +15,14 @@ Reading never busy-waits: a connected read blocks in ``poll`` on the descriptor 
 the timeout, and an absent device is retried from an ``Event.wait`` sleep. When the
 device goes away (unplugged, pty closed, EIO, path removed, a read that keeps
 returning nothing) the transport closes it, reports ``absent`` and retries after
-``backoff_min_s``, doubling up to ``backoff_max_s``, until it comes back.
+``backoff_min_s``, doubling up to ``backoff_max_s``, until it comes back. A device path
+that was missing is also looked for every :data:`PRESENCE_POLL_S` (one ``stat``), so a
+replugged adapter is reopened within that time of its node reappearing, not after the
+backoff.
+
+Opening never flushes the input: bytes the hub sent before the port was (re)opened are
+data, not junk (pyserial's ``open`` discards them; a partial first frame is the
+decoder's to resynchronise on).
 """
 
 from __future__ import annotations
@@ -49,6 +56,9 @@ MAX_READ = 65536
 #: Serial line rates a configuration may ask for, bit/s (inclusive): what termios and
 #: USB serial adapters can be set to, give or take.
 BAUD_MIN, BAUD_MAX = 50, 20_000_000
+#: While a device path is missing, how often to look for it, s: a replugged adapter is
+#: reopened within this of udev creating its node (a stat per look: no CPU to speak of).
+PRESENCE_POLL_S = 0.05
 #: A read that returns nothing this many times in a row, each well before its timeout,
 #: is a device that reports "readable" but is gone: treated as a disconnect.
 _EMPTY_READS_LIMIT = 3
@@ -97,6 +107,8 @@ class Transport(ABC):
         self._backoff_max_s = backoff_max_s
         self._delay_s = backoff_min_s
         self._next_attempt = 0.0
+        # whether the device's node existed at the last failed open (None: unknown)
+        self._was_present: bool | None = None
         self._state: str = ABSENT
         self._closed = threading.Event()
         self._io_lock = threading.Lock()
@@ -157,11 +169,14 @@ class Transport(ABC):
                 if time.monotonic() >= deadline:
                     return b""
                 continue
-            if now >= self._next_attempt and self._try_open():
+            if (now >= self._next_attempt or self._appeared()) and self._try_open():
                 continue
             if now >= deadline:
                 return b""
-            self._closed.wait(max(0.0, min(self._next_attempt, deadline) - now))
+            wake = min(self._next_attempt, deadline)
+            if self._sees_presence:
+                wake = min(wake, now + PRESENCE_POLL_S)
+            self._closed.wait(max(0.0, wake - now))
 
     def close(self) -> None:
         """Close the port and stop retrying; wakes a reader sleeping in :meth:`read`."""
@@ -207,6 +222,24 @@ class Transport(ABC):
         """Called after a read timed out: an error if the device has visibly gone."""
         return None
 
+    def _present(self) -> bool | None:
+        """Whether the device can be seen without opening it (None: cannot tell)."""
+        return None
+
+    @property
+    def _sees_presence(self) -> bool:
+        return type(self)._present is not Transport._present
+
+    def _appeared(self) -> bool:
+        """The device was seen missing since the last open attempt and is there now."""
+        present = self._present()
+        if present is None:
+            return False
+        if not present:
+            self._was_present = False
+            return False
+        return self._was_present is False
+
     # --- state machine ---------------------------------------------------------------
     def _try_open(self, initial: bool = False) -> bool:
         self.open_attempts += 1
@@ -224,6 +257,7 @@ class Transport(ABC):
         except TransportError as exc:
             self._close_port()
             self.last_error = exc
+            self._was_present = self._present()
             now = time.monotonic()
             self._next_attempt = now + self._delay_s
             self._delay_s = min(self._delay_s * 2.0, self._backoff_max_s)
@@ -235,6 +269,7 @@ class Transport(ABC):
             return False
         self._delay_s = self._backoff_min_s
         self._empty_reads = 0
+        self._was_present = None
         self.last_error = None
         self.connects += 1
         self._set_state(CONNECTED, "opened")
@@ -294,6 +329,14 @@ class _PyserialTransport(Transport):
         return ser
 
 
+class _KeepInputSerial(serial.Serial):
+    """pyserial's ``Serial`` without the input flush its ``open`` does (``tcflush``):
+    what the hub sent before the port was (re)opened is kept (see the module doc)."""
+
+    def _reset_input_buffer(self) -> None:
+        return None
+
+
 class SerialDeviceTransport(_PyserialTransport):
     """A serial device by path (``/dev/ttyUSB0``, ``/dev/serial/by-id/...``, a pty).
 
@@ -320,7 +363,7 @@ class SerialDeviceTransport(_PyserialTransport):
 
     def _open(self) -> None:
         try:
-            self._ser = ser = serial.Serial(
+            self._ser = ser = _KeepInputSerial(
                 self.port, self.baudrate, timeout=0.1, exclusive=self._exclusive
             )
         except (ValueError, OverflowError) as exc:  # a baud rate the port cannot express
@@ -370,6 +413,9 @@ class SerialDeviceTransport(_PyserialTransport):
         if not os.path.exists(self.port):
             return TransportError(f"{self.port}: path no longer exists")
         return None
+
+    def _present(self) -> bool:
+        return os.path.exists(self.port)
 
 
 class SerialUrlTransport(_PyserialTransport):

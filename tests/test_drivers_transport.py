@@ -188,3 +188,40 @@ def test_a_baud_rate_the_port_cannot_do_fails_at_once(tmp_path: Path) -> None:
             open_transport(hub.link, 10**12)  # no termios can express it
     finally:
         hub.close()
+
+
+def test_bytes_the_hub_sent_before_the_port_opened_are_kept(tmp_path: Path) -> None:
+    """pyserial's open flushes the input queue; the hub's bytes written before the
+    transport opened the pty (a daemon starting after the hub, a replug) are data and
+    must be read, at the first open and at a reopen alike."""
+    hub = PtyHub(str(tmp_path / "early"))
+    try:
+        hub.write(b"sent-before-open")
+        with open_transport(hub.link) as t:
+            assert _read_until(t, lambda g: len(g) >= 16) == b"sent-before-open"
+    finally:
+        hub.close()
+
+
+def test_a_replugged_device_is_found_by_its_node_not_after_the_backoff(
+        tmp_path: Path) -> None:
+    """With a 30 s backoff the retry alone would come far later than the test's patience:
+    reconnecting within it shows the transport looked for the device's node."""
+    hub = PtyHub(str(tmp_path / "replug"))
+    states: list[str] = []
+    try:
+        t = open_transport(hub.link, on_state=states.append, backoff_min_s=30.0,
+                           backoff_max_s=30.0)
+        with t:
+            assert _read_until(t, lambda g: g == b"one", hub, b"one") == b"one"
+            hub.unplug()
+            _read_until(t, lambda g: t.state == "absent")
+            # the first retry, 30 s after the loss, has not come yet: it is the look for
+            # the node that must open it, and with the bytes sent meanwhile kept
+            hub.plug()
+            hub.write(b"two")
+            assert _read_until(t, lambda g: g == b"two") == b"two"
+            assert t.connects == 2
+        assert states == ["connected", "absent", "connected", "closed"]
+    finally:
+        hub.close()
