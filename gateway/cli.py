@@ -22,7 +22,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "watch": ("gateway.watch_cli", "show live poses and health from Zenoh"),
     "check-config": ("gateway.check_config_cli", "validate a configuration file"),
     "demo": ("gateway.demo", "simulated hub + daemon + watch, with a summary"),
-    "experiments": ("solver.experiments.cli", "reproduce the paper's experiments"),
+    "experiments": ("experiments.cli", "reproduce the paper's experiments"),
 }
 
 

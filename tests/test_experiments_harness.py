@@ -15,15 +15,12 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from solver import kinematics
-from solver.api import Angles
-from solver.body import builtin_body
-from solver.experiments import ExperimentError, cli, config
-from solver.experiments.progress import Progress
-from solver.experiments.records import COLUMNS, Row, read_csv, write_csv
-from solver.experiments.report import findings, render_markdown, summarise
-from solver.experiments.runner import parse_run, plan_sizes
-from solver.experiments.sampling import (
+from experiments import ExperimentError, cli, config
+from experiments.progress import Progress
+from experiments.records import COLUMNS, Row, read_csv, write_csv
+from experiments.report import findings, render_markdown, summarise
+from experiments.runner import parse_run, plan_sizes
+from experiments.sampling import (
     draw_trial,
     group_offsets,
     sample_angles,
@@ -31,8 +28,11 @@ from solver.experiments.sampling import (
     trial_rng,
     true_positions,
 )
-from solver.experiments.stats import ecdf, failure_fraction, percentile
-from solver.experiments.trajectory import KnownPathPredictor, WaveTrajectory
+from experiments.stats import ecdf, failure_fraction, percentile
+from experiments.trajectory import KnownPathPredictor, WaveTrajectory
+from solver import kinematics
+from solver.api import Angles
+from solver.body import builtin_body
 
 ARM = builtin_body("paper_arm")
 FULL = builtin_body("full_body")
@@ -288,13 +288,13 @@ def _matplotlib_fonts_loaded(tmp_path_factory: pytest.TempPathFactory) -> None:
     # matplotlib keeps the font files it has rendered with open for the life of the
     # process (its font cache). Render once before the per-test leak check starts, so
     # that cache is not mistaken for a descriptor leak of the test.
-    from solver.experiments.plots import plot_all
+    from experiments.plots import plot_all
 
     plot_all(_plot_rows(), tmp_path_factory.mktemp("fonts"))
 
 
 def test_plots_are_written_from_rows(tmp_path: Path) -> None:
-    from solver.experiments.plots import plot_all
+    from experiments.plots import plot_all
 
     written = plot_all(_plot_rows(), tmp_path)
     names = sorted(p.name for p in written)
@@ -305,7 +305,7 @@ def test_plots_are_written_from_rows(tmp_path: Path) -> None:
 
 def test_missing_matplotlib_gives_a_clear_message(monkeypatch: pytest.MonkeyPatch,
                                                   tmp_path: Path) -> None:
-    from solver.experiments import plots
+    from experiments import plots
 
     monkeypatch.setitem(sys.modules, "matplotlib", None)
     with pytest.raises(ExperimentError, match=r"uwb-gateway\[plots\]"):

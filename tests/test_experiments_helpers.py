@@ -8,8 +8,8 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 
-from solver.experiments.records import Row
-from solver.experiments.stats import percentile
+from experiments.records import Row
+from experiments.stats import percentile
 
 CASES = ("synchronous", "group", "asynchronous")
 AGENTS = ("elbow", "wrist")

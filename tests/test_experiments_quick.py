@@ -16,10 +16,10 @@ from pathlib import Path
 import pytest
 import test_experiments_helpers as checks
 
+from experiments import cli
+from experiments.config import QUICK_SIZES
+from experiments.records import Row, read_csv
 from gateway.cli import main as gateway_main
-from solver.experiments import cli
-from solver.experiments.config import QUICK_SIZES
-from solver.experiments.records import Row, read_csv
 
 SEED = 1
 

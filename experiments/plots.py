@@ -13,10 +13,10 @@ from typing import Any
 
 import numpy as np
 
-from solver.experiments import ExperimentError, config
-from solver.experiments.records import Row
-from solver.experiments.report import group_rows
-from solver.experiments.stats import ecdf
+from experiments import ExperimentError, config
+from experiments.records import Row
+from experiments.report import group_rows
+from experiments.stats import ecdf
 
 #: Colours of the clock cases, after the paper's Fig. 2 (black, green, yellow).
 CASE_COLOURS = {"synchronous": "black", "group": "tab:green", "asynchronous": "goldenrod",

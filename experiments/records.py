@@ -8,7 +8,7 @@ from collections.abc import Iterable, Sequence
 from dataclasses import astuple, dataclass, fields
 from pathlib import Path
 
-from solver.experiments import ExperimentError
+from experiments import ExperimentError
 
 
 @dataclass(frozen=True)

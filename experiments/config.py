@@ -8,7 +8,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, replace
 
-from solver.experiments import ExperimentError
+from experiments import ExperimentError
 
 #: Clock cases of the paper's Fig. 2 (on the two-agent arm "partial" is "asynchronous").
 ARM_CASES = ("synchronous", "group", "asynchronous")

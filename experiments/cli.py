@@ -24,12 +24,13 @@ import time
 from dataclasses import replace
 from pathlib import Path
 
-from solver.experiments import ExperimentError
-from solver.experiments.config import DEFAULT_SIZES, QUICK_SIZES, Settings
-from solver.experiments.progress import Progress
-from solver.experiments.records import read_csv, write_csv
-from solver.experiments.report import render_markdown
-from solver.experiments.runner import FIGURES, run_figures
+import solver
+from experiments import ExperimentError
+from experiments.config import DEFAULT_SIZES, QUICK_SIZES, Settings
+from experiments.progress import Progress
+from experiments.records import read_csv, write_csv
+from experiments.report import render_markdown
+from experiments.runner import FIGURES, run_figures
 
 CHOICES = (*FIGURES, "all", "report")
 CSV_NAME = "trials.csv"
@@ -77,7 +78,7 @@ def source_version() -> str:
     ``"<git describe> (solver/ clean)"``, ``"... (solver/ modified)"``, or "unknown"
     outside a git checkout.
     """
-    package = Path(__file__).resolve().parent.parent  # the solver package
+    package = Path(solver.__file__).resolve().parent  # the solver package
     try:
         desc = subprocess.run(
             ["git", "describe", "--always", "--dirty"], cwd=package, capture_output=True,
@@ -171,7 +172,7 @@ def _main(args: argparse.Namespace) -> int:
         raise ExperimentError(f"{summary}: cannot write: {exc.strerror or exc}") from exc
     print(f"wrote {summary}")
     if not args.no_plots:
-        from solver.experiments.plots import plot_all
+        from experiments.plots import plot_all
 
         try:
             for path in plot_all(rows, out):

@@ -24,15 +24,15 @@ from typing import Any
 
 import numpy as np
 
+from experiments import ExperimentError, config
+from experiments.config import Settings
+from experiments.progress import Progress
+from experiments.records import Row
+from experiments.sampling import draw_trial, simulate_ranges, trial_rng, true_positions
+from experiments.solvers import crlb_rmse, make
+from experiments.trajectory import KnownPathPredictor, WaveTrajectory
 from solver.api import Angles, Measurements, Solver, SolveResult
 from solver.body import Body, builtin_body
-from solver.experiments import ExperimentError, config
-from solver.experiments.config import Settings
-from solver.experiments.progress import Progress
-from solver.experiments.records import Row
-from solver.experiments.sampling import draw_trial, simulate_ranges, trial_rng, true_positions
-from solver.experiments.solvers import crlb_rmse, make
-from solver.experiments.trajectory import KnownPathPredictor, WaveTrajectory
 
 #: Names accepted on the command line.
 FIGURES = ("fig2", "fig3", "fig4", "iterations")

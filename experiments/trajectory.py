@@ -21,10 +21,10 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
+from experiments import ExperimentError
 from solver import kinematics
 from solver.api import Angles
 from solver.body import Body
-from solver.experiments import ExperimentError
 
 FloatArray = NDArray[np.float64]
 

@@ -4,7 +4,7 @@
 built-in bodies, solves every frame with the registered solvers (``ml``, ``paper``,
 ``production``), writes one CSV row per trial, agent and method, and draws the CDF
 plots with the CRLB (matplotlib is an optional extra). Every choice the paper leaves
-open is a named constant in :mod:`solver.experiments.config` and is documented in
+open is a named constant in :mod:`experiments.config` and is documented in
 ``docs/experiments.md``.
 
 Modules: ``config`` (sizes and settings), ``sampling`` (poses, noise, offsets, starts),

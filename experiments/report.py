@@ -16,9 +16,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from solver.experiments import config
-from solver.experiments.records import Row
-from solver.experiments.stats import failure_fraction, percentile
+from experiments import config
+from experiments.records import Row
+from experiments.stats import failure_fraction, percentile
 
 #: "Close" (findings 1, 6): the larger median is at most this times the smaller one.
 CLOSE_RATIO = 1.25

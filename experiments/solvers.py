@@ -13,10 +13,10 @@ from typing import Any, cast
 import numpy as np
 from numpy.typing import NDArray
 
+from experiments import ExperimentError
 from solver.api import Angles, Solver
 from solver.body import Body
 from solver.errors import SolverError
-from solver.experiments import ExperimentError
 
 FloatArray = NDArray[np.float64]
 
