@@ -73,26 +73,29 @@ def settings_from_args(args: argparse.Namespace) -> Settings:
 
 
 def source_version() -> str:
-    """The commit the solvers come from and whether ``solver/`` has uncommitted edits.
+    """The commit the code comes from and whether ``solver/`` or ``experiments/`` has
+    uncommitted edits.
 
-    ``"<git describe> (solver/ clean)"``, ``"... (solver/ modified)"``, or "unknown"
-    outside a git checkout.
+    Both packages shape the numbers: ``solver/`` the estimators and the bound,
+    ``experiments/`` the sampling, noise and trajectory. ``"<git describe> (solver/ and
+    experiments/ clean)"``, ``"... (solver/ and experiments/ modified)"``, or "unknown"
+    outside a git checkout (or when the two packages are not in the same checkout).
     """
-    package = Path(solver.__file__).resolve().parent  # the solver package
+    packages = [Path(solver.__file__).resolve().parent, Path(__file__).resolve().parent]
     try:
         desc = subprocess.run(
-            ["git", "describe", "--always", "--dirty"], cwd=package, capture_output=True,
+            ["git", "describe", "--always", "--dirty"], cwd=packages[1], capture_output=True,
             text=True, timeout=10, check=True,
         ).stdout.strip()
         changed = subprocess.run(
-            ["git", "status", "--porcelain", "--", "."], cwd=package, capture_output=True,
-            text=True, timeout=10, check=True,
+            ["git", "status", "--porcelain", "--", *map(str, packages)], cwd=packages[1],
+            capture_output=True, text=True, timeout=10, check=True,
         ).stdout.strip()
     except (OSError, subprocess.SubprocessError):
         return "unknown"
     if not desc:
         return "unknown"
-    return f"{desc} (solver/ {'modified' if changed else 'clean'})"
+    return f"{desc} (solver/ and experiments/ {'modified' if changed else 'clean'})"
 
 
 #: Packages whose versions can change the numbers (seen: two rows of the paper method
