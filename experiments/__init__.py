@@ -7,6 +7,11 @@ plots with the CRLB (matplotlib is an optional extra). Every choice the paper le
 open is a named constant in :mod:`experiments.config` and is documented in
 ``docs/experiments.md``.
 
+Research beside the product, not part of it: the package uses the solvers only through
+their public interface (:mod:`solver.registry`, :mod:`solver.api`, :mod:`solver.crlb`,
+:mod:`solver.body`, :mod:`solver.kinematics`, :mod:`solver.errors`), and nothing in
+``solver/`` imports it.
+
 Modules: ``config`` (sizes and settings), ``sampling`` (poses, noise, offsets, starts),
 ``trajectory`` (the Fig. 4 arm motion and the known-path predictor), ``records`` (CSV),
 ``stats`` (CDFs, percentiles), ``runner`` (the experiments), ``report`` (tables and
