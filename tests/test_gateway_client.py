@@ -179,7 +179,7 @@ def test_status_fields_clients_use_are_typed_and_the_rest_kept() -> None:
     assert s.fields["new_field"] == [1, 2]
     with pytest.raises(TypeError):
         s.fields["x"] = 1  # type: ignore[index]
-    with pytest.raises(SampleError, match="decoder_errors.crc_error: expected an integer"):
+    with pytest.raises(SampleError, match=r"decoder_errors\.crc_error: expected an integer"):
         parse_status(json.dumps({**msg, "decoder_errors": {"crc_error": "many"}}))
     with pytest.raises(SampleError, match="serial: expected an object"):
         parse_status(json.dumps({**msg, "serial": "up"}))

@@ -22,7 +22,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "watch": ("gateway.cli.watch", "show live poses and health from Zenoh"),
     "check-config": ("gateway.cli.check_config", "validate a configuration file"),
     "demo": ("gateway.cli.demo", "simulated hub + daemon + watch, with a summary"),
-    "experiments": ("solver.experiments.cli", "reproduce the paper's experiments"),
+    "experiments": ("experiments.cli", "reproduce the paper's experiments"),
 }
 
 

@@ -24,12 +24,13 @@ import time
 from dataclasses import replace
 from pathlib import Path
 
-from solver.experiments import ExperimentError
-from solver.experiments.config import DEFAULT_SIZES, QUICK_SIZES, Settings
-from solver.experiments.progress import Progress
-from solver.experiments.records import read_csv, write_csv
-from solver.experiments.report import render_markdown
-from solver.experiments.runner import FIGURES, run_figures
+import solver
+from experiments import ExperimentError
+from experiments.config import DEFAULT_SIZES, QUICK_SIZES, Settings
+from experiments.progress import Progress
+from experiments.records import read_csv, write_csv
+from experiments.report import render_markdown
+from experiments.runner import FIGURES, run_figures
 
 CHOICES = (*FIGURES, "all", "report")
 CSV_NAME = "trials.csv"
@@ -72,26 +73,29 @@ def settings_from_args(args: argparse.Namespace) -> Settings:
 
 
 def source_version() -> str:
-    """The commit the solvers come from and whether ``solver/`` has uncommitted edits.
+    """The commit the code comes from and whether ``solver/`` or ``experiments/`` has
+    uncommitted edits.
 
-    ``"<git describe> (solver/ clean)"``, ``"... (solver/ modified)"``, or "unknown"
-    outside a git checkout.
+    Both packages shape the numbers: ``solver/`` the estimators and the bound,
+    ``experiments/`` the sampling, noise and trajectory. ``"<git describe> (solver/ and
+    experiments/ clean)"``, ``"... (solver/ and experiments/ modified)"``, or "unknown"
+    outside a git checkout (or when the two packages are not in the same checkout).
     """
-    package = Path(__file__).resolve().parent.parent  # the solver package
+    packages = [Path(solver.__file__).resolve().parent, Path(__file__).resolve().parent]
     try:
         desc = subprocess.run(
-            ["git", "describe", "--always", "--dirty"], cwd=package, capture_output=True,
+            ["git", "describe", "--always", "--dirty"], cwd=packages[1], capture_output=True,
             text=True, timeout=10, check=True,
         ).stdout.strip()
         changed = subprocess.run(
-            ["git", "status", "--porcelain", "--", "."], cwd=package, capture_output=True,
-            text=True, timeout=10, check=True,
+            ["git", "status", "--porcelain", "--", *map(str, packages)], cwd=packages[1],
+            capture_output=True, text=True, timeout=10, check=True,
         ).stdout.strip()
     except (OSError, subprocess.SubprocessError):
         return "unknown"
     if not desc:
         return "unknown"
-    return f"{desc} (solver/ {'modified' if changed else 'clean'})"
+    return f"{desc} (solver/ and experiments/ {'modified' if changed else 'clean'})"
 
 
 #: Packages whose versions can change the numbers (seen: two rows of the paper method
@@ -171,7 +175,7 @@ def _main(args: argparse.Namespace) -> int:
         raise ExperimentError(f"{summary}: cannot write: {exc.strerror or exc}") from exc
     print(f"wrote {summary}")
     if not args.no_plots:
-        from solver.experiments.plots import plot_all
+        from experiments.plots import plot_all
 
         try:
             for path in plot_all(rows, out):
