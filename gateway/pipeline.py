@@ -55,6 +55,11 @@ class Pipeline:
             predictor = make_predictor(cfg.predictor.name, cfg.body)
         self.solver = solver
         self.predictor = predictor
+        # A body with a mirror plane: each round's twin enters its position_std.
+        from solver.observability import MirrorCheck, body_geometry
+
+        geometry = body_geometry(cfg.body)
+        self._mirror = MirrorCheck(cfg.body, geometry) if geometry.has_mirror else None
         # Only a filter has an estimate of its own; the others' would repeat the solve's.
         self._smoothed = (cfg.predictor.publish_smoothed
                           and getattr(predictor, "name", None) in SMOOTHING_PREDICTORS)
@@ -177,11 +182,16 @@ class Pipeline:
         else:
             self._invalid_run += 1
         self._last_t = t
+        twin = None
+        if self._mirror is not None:
+            twin = self._mirror.extra_mse_m2(meas, result.angles.azimuth,
+                                             result.angles.polar)
         return RoundResult(
             seq=int(rr.seq), hub_time_s=float(t),
             received_unix_s=time.time() if received_unix_s is None else received_unix_s,
             solution=result, warm_start=initial is not None, solve_s=solve_s,
-            predictor_reset=reset, smoothed=smoothed)
+            predictor_reset=reset, smoothed=smoothed, twin_mse_m2=twin)
+
 
     def _smoothed_estimate(self, result: SolveResult) -> Smoothed | None:
         """The filter's estimate at this round (just updated with it), carried by every

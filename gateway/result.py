@@ -51,6 +51,9 @@ class RoundResult:
             "gap", "lost_track"), or None.
         smoothed: the filter's estimate, when the configuration publishes one and the
             filter took this round; None otherwise.
+        twin_mse_m2: per agent, the extra mean squared position error of a mirror twin
+            that fits the round nearly as well (:class:`solver.observability.MirrorCheck`,
+            bodies with near-coplanar anchors only), m²; None when the body has none.
     """
 
     seq: int
@@ -61,6 +64,7 @@ class RoundResult:
     solve_s: float
     predictor_reset: str | None = None
     smoothed: Smoothed | None = None
+    twin_mse_m2: FloatArray | None = None
 
     @property
     def valid(self) -> BoolArray:
@@ -74,12 +78,16 @@ class RoundResult:
         return int(v.size - np.count_nonzero(v))
 
     def position_std_m(self) -> list[float]:
-        """Per agent √trace of the position covariance, m (NaN where it is unknown)."""
+        """Per agent √ of the position covariance's trace plus a mirror twin's mean
+        squared error, m (NaN where it is unknown)."""
         cov = np.asarray(self.solution.covariance_m2, dtype=np.float64)
         n = self.solution.valid.shape[0]
         if cov.ndim != 3 or cov.shape[0] != n or cov.shape[1] < 3 or cov.shape[2] < 3:
             return [math.nan] * n
-        tr = (cov[:, 0, 0] + cov[:, 1, 1] + cov[:, 2, 2]).tolist()
+        trace = cov[:, 0, 0] + cov[:, 1, 1] + cov[:, 2, 2]
+        if self.twin_mse_m2 is not None:
+            trace = trace + self.twin_mse_m2
+        tr = trace.tolist()
         # a negative trace is round-off of a zero covariance
         return [(math.sqrt(t) if t > 0.0 else 0.0) if math.isfinite(t) else math.nan
                 for t in tr]

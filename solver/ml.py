@@ -196,7 +196,7 @@ class MlSolver:
             if np.all(np.isfinite(az)) and np.all(np.isfinite(po)):
                 x0 = np.empty(2 * body.n_agents)
                 x0[0::2], x0[1::2] = az, po
-                x, cost, nfev, ok = _refine(body, ranges, weights, x0, self.tol, max_iterations)
+                x, cost, nfev, ok = refine_fit(body, ranges, weights, x0, self.tol, max_iterations)
                 return summarize_fit(
                     body, ranges, weights, x[0::2], x[1::2], iterations=nfev,
                     converged=ok and np.isfinite(cost),
@@ -212,7 +212,7 @@ class MlSolver:
                 az, po = kinematics.angles_from_vectors(u)
                 x0 = np.empty(2 * len(tree))
                 x0[0::2], x0[1::2] = az, po
-                x, cost, _, _ = _refine(sub, ranges[tree], weights[tree], x0, self.tol,
+                x, cost, _, _ = refine_fit(sub, ranges[tree], weights[tree], x0, self.tol,
                                         max_iterations)
                 scored.append((cost, x))
             scored.sort(key=lambda cx: cx[0])
@@ -248,7 +248,7 @@ class MlSolver:
                 break
             if single and 0 < k < len(per_tree[0]):
                 continue  # already refined with the full model in the tree step
-            x, cost, nfev, ok = _refine(body, ranges, weights, x0, self.tol, max_iterations)
+            x, cost, nfev, ok = refine_fit(body, ranges, weights, x0, self.tol, max_iterations)
             if cost < best_cost:
                 best_x, best_cost, best_nfev, best_ok = x, cost, nfev, ok
         if single:
@@ -272,9 +272,23 @@ def _cols(tree: NDArray[np.int64]) -> NDArray[np.int64]:
     return np.stack([2 * tree, 2 * tree + 1], axis=1).reshape(-1)
 
 
-def _refine(body: Body, ranges: FloatArray, weights: FloatArray, x0: FloatArray, tol: float,
-            max_nfev: int | None) -> tuple[FloatArray, float, int, bool]:
-    """least_squares on the variable-projected residual from x0: (x, cost, nfev, success)."""
+def refine_fit(body: Body, ranges: FloatArray, weights: FloatArray, x0: FloatArray, tol: float,
+               max_nfev: int | None) -> tuple[FloatArray, float, int, bool]:
+    """The local minimum of the ML cost nearest ``x0``: ``least_squares`` on the
+    variable-projected residual (offsets eliminated).
+
+    Args:
+        body: the body model.
+        ranges: (n_agents, n_anchors) pseudo-ranges, m.
+        weights: (n_agents, n_anchors) 1/σ², 1/m², 0 for missing.
+        x0: the start, [θ_1, φ_1, θ_2, …], rad.
+        tol: ``xtol``/``ftol``/``gtol`` of the fit.
+        max_nfev: evaluation cap (None: scipy's default).
+
+    Returns:
+        ``(x, cost, nfev, success)``, cost the χ² (dimensionless); inf for a degenerate
+        start or no measurement.
+    """
     used = weights.reshape(-1) > 0
     sqrt_w = np.sqrt(weights.reshape(-1))[used]
     gi, ng = body.group_index, body.n_groups

@@ -274,3 +274,36 @@ def test_a_round_that_breaks_the_loop_costs_only_itself(
     assert d.loop.published == 1 and d.handoff.taken == 2
     assert d.loop.not_converged >= 1
     assert any("round 7 failed" in r.getMessage() for r in caplog.records)
+
+
+def test_a_pose_with_a_mirror_twin_does_not_claim_a_small_position_std() -> None:
+    """The hardening report's coplanar harness: four anchors in one plane with the
+    shoulder in it. Many estimates land on the mirror image; each published
+    position_std must then cover that error instead of the 1-2 cm of the local fit."""
+    from solver.kinematics import distances, positions
+
+    base = default_config()
+    flat = replace(base.body, anchors=tuple(
+        replace(a, position_m=(a.position_m[0], a.position_m[1], 0.0))
+        for a in base.body.anchors))
+    pipe = Pipeline(replace(base, body=flat))
+    rng = np.random.default_rng(11)
+    sigma = flat.sigma_matrix
+    errs, stds = [], []
+    for k in range(120):
+        az = rng.uniform(-np.pi, np.pi, 2)
+        po = np.arccos(rng.uniform(-1, 1, 2))
+        truth = positions(flat, az, po)
+        d = distances(flat, truth) + rng.normal(0.0, 1.0, sigma.shape) * sigma
+        rr = RoundRanges(seq=k, hub_time_s=1.0 * k, agent_ids=flat.radio_ids, ranges_m=d,
+                         quality=np.full(d.shape, 200, dtype=np.uint8),
+                         groups=tuple(None for _ in flat.radio_ids))
+        out = pipe.process(rr)  # 1 s apart: every round a cold start
+        est = np.asarray(out.solution.positions_m)
+        errs.append(np.linalg.norm(est - truth, axis=1))
+        stds.append(out.position_std_m())
+    err, std = np.array(errs), np.array(stds, dtype=float)
+    wrong = err > 0.05  # in the mirror's basin
+    assert wrong.sum() > 20  # the case is real
+    # honest: the claimed std is of the order of the error it makes
+    assert np.mean(std[wrong] >= 0.3 * err[wrong]) > 0.9
