@@ -46,11 +46,12 @@ import numpy as np
 
 from solver.api import Angles, SolveResult
 from solver.body import Body
-from solver.errors import SolverError, UnknownSolverError
+from solver.errors import SolverError
 from solver.paper import FIXED_GUESS_RAD
+from solver.registry import PREDICTOR_REGISTRY
 
-#: Names accepted by :func:`make_predictor`.
-PREDICTORS = ("previous", "constant_velocity", "alpha_beta", "kalman")
+#: Names accepted by :func:`make_predictor` (those of ``solver.registry.PREDICTORS``).
+PREDICTORS = PREDICTOR_REGISTRY.names()
 #: Result statuses whose valid agents are used for tracking ("reinitialised" is the
 #: production solver's fresh global solve after a failed warm start; "lost", "no_data",
 #: "diverged", "failed" and anything unknown are ignored).
@@ -477,22 +478,17 @@ class KalmanPredictor(AlphaBetaPredictor):
 
 
 def make_predictor(name: str, body: Body, **options: float | bool) -> Predictor:
-    """A predictor by name (one of :data:`PREDICTORS`) for ``body``.
+    """A predictor by name (one of :data:`PREDICTORS`) for ``body``, looked up in
+    ``solver.registry.PREDICTORS`` the same way solvers are.
 
     Options: ``max_gap_s`` (s, default 0.25), ``accept_unconverged`` (default True);
     ``pole_margin_rad`` for ``constant_velocity``; ``alpha``, ``beta`` for ``alpha_beta``;
     ``accel_sigma_rad_s2``, ``meas_sigma_rad``, ``init_rate_sigma_rad_s`` for ``kalman``.
 
     Raises:
-        UnknownSolverError: unknown name.
+        UnknownSolverError: unknown name (the message lists the registered ones).
         SolverError: an option is out of range.
-        TypeError: an option the predictor does not take.
+        ValueError: an option the predictor does not take (named).
     """
-    classes: dict[str, type[PreviousPredictor | ConstantVelocityPredictor | AlphaBetaPredictor]]
-    classes = {"previous": PreviousPredictor, "constant_velocity": ConstantVelocityPredictor,
-               "alpha_beta": AlphaBetaPredictor, "kalman": KalmanPredictor}
-    if name not in classes:
-        raise UnknownSolverError(
-            f"no predictor named {name!r}; choose one of {', '.join(PREDICTORS)}"
-        )
-    return classes[name](body, **options)  # type: ignore[arg-type]
+    predictor: Predictor = PREDICTOR_REGISTRY.build(name, body, **options)
+    return predictor

@@ -1,15 +1,19 @@
-"""Solvers by name.
+"""Solvers and predictors by name: one lookup mechanism for both.
 
-``make_solver("production", body)`` is the daemon's default. Implementations are
-imported lazily by module path, so the registry works even when an optional solver's
-module is absent (asking for it then raises :class:`UnknownSolverError` naming it) and
-importing the registry compiles and imports nothing heavy.
+``make_solver("production", body)`` is the daemon's default solver and
+``make_predictor("previous", body)`` (in :mod:`solver.predict`) its default warm start.
+A :class:`Registry` maps names to ``"module:Class"`` and imports the class on first use,
+so the registry works even when an optional module is absent (asking for it then raises
+:class:`UnknownSolverError` naming it) and importing this module (as the configuration
+does, for the name lists) compiles and imports nothing heavy.
 """
 
 from __future__ import annotations
 
 import importlib
 import inspect
+from collections.abc import MutableMapping
+from dataclasses import dataclass
 from typing import Any
 
 from solver.api import Solver
@@ -23,40 +27,101 @@ SOLVERS: dict[str, str] = {
     "ml": "solver.ml:MlSolver",
 }
 
-#: The name used when none is configured.
+#: Registered predictor names → "module:Class", built as ``Class(body, **options)``.
+PREDICTORS: dict[str, str] = {
+    "previous": "solver.predict:PreviousPredictor",
+    "constant_velocity": "solver.predict:ConstantVelocityPredictor",
+    "alpha_beta": "solver.predict:AlphaBetaPredictor",
+    "kalman": "solver.predict:KalmanPredictor",
+}
+
+#: The names used when none is configured.
 DEFAULT_SOLVER = "production"
+DEFAULT_PREDICTOR = "previous"
+
+
+@dataclass(frozen=True)
+class Registry:
+    """Names of one kind of component (``kind``: "solver", "predictor") → "module:Class".
+
+    ``targets`` is the module-level table itself (not a copy), so a name registered
+    there later, e.g. by a test or a plug-in, is found too.
+    """
+
+    kind: str
+    targets: MutableMapping[str, str]
+
+    def names(self) -> tuple[str, ...]:
+        """The registered names, in registration order."""
+        return tuple(self.targets)
+
+    def load(self, name: str) -> type[Any]:
+        """The class registered under ``name`` (imported on first use).
+
+        Raises:
+            UnknownSolverError: no such name, or its module/class cannot be imported;
+                the message lists the registered names.
+        """
+        registered = ", ".join(sorted(self.targets))
+        try:
+            target = self.targets[name]
+        except KeyError:
+            raise UnknownSolverError(
+                f"no {self.kind} named {name!r}; choose one of {registered}"
+            ) from None
+        module_name, _, class_name = target.partition(":")
+        try:
+            module = importlib.import_module(module_name)
+        except ModuleNotFoundError as exc:
+            # Only the registered module (or a parent package) missing means "not
+            # available"; a missing dependency deeper inside it is a real bug: re-raise.
+            if exc.name is not None and module_name.startswith(exc.name):
+                raise UnknownSolverError(
+                    f"{self.kind} {name!r} ({target}) is not available: module "
+                    f"{exc.name!r} is missing; registered: {registered}"
+                ) from exc
+            raise
+        try:
+            cls: type[Any] = getattr(module, class_name)
+        except AttributeError as exc:
+            raise UnknownSolverError(
+                f"{self.kind} {name!r}: {module_name} has no class {class_name!r}"
+            ) from exc
+        return cls
+
+    def build(self, name: str, body: Body, **options: Any) -> Any:
+        """``Class(body, **options)`` for the class registered as ``name``.
+
+        Raises:
+            UnknownSolverError: ``name`` is not registered or not importable.
+            ValueError: an option the class does not accept (named), or options its
+                constructor refuses with a TypeError.
+            SolverError: whatever the constructor raises for a bad option value.
+        """
+        cls = self.load(name)
+        accepted = _keyword_options(cls)
+        if accepted is not None:
+            for key in options:
+                if key not in accepted:
+                    raise ValueError(
+                        f"{self.kind} {name!r} has no option {key!r}; options: "
+                        f"{', '.join(sorted(accepted)) or '(none)'}"
+                    )
+        try:
+            return cls(body, **options)
+        except TypeError as exc:
+            raise ValueError(
+                f"{self.kind} {name!r}: bad options {sorted(options)}: {exc}"
+            ) from exc
+
+
+SOLVER_REGISTRY = Registry("solver", SOLVERS)
+PREDICTOR_REGISTRY = Registry("predictor", PREDICTORS)
 
 
 def solver_class(name: str) -> type[Any]:
-    """The class registered under ``name`` (imported on first use).
-
-    Raises:
-        UnknownSolverError: no such name, or its module/class cannot be imported; the
-            message lists the registered names.
-    """
-    try:
-        target = SOLVERS[name]
-    except KeyError:
-        raise UnknownSolverError(
-            f"no solver named {name!r}; choose one of {', '.join(sorted(SOLVERS))}"
-        ) from None
-    module_name, _, class_name = target.partition(":")
-    try:
-        module = importlib.import_module(module_name)
-    except ModuleNotFoundError as exc:
-        if exc.name is not None and module_name.startswith(exc.name):
-            raise UnknownSolverError(
-                f"solver {name!r} ({target}) is not available: module {exc.name!r} is missing"
-                f"; registered: {', '.join(sorted(SOLVERS))}"
-            ) from exc
-        raise
-    try:
-        cls = getattr(module, class_name)
-    except AttributeError as exc:
-        raise UnknownSolverError(
-            f"solver {name!r}: {module_name} has no class {class_name!r}"
-        ) from exc
-    return cls
+    """The solver class registered under ``name`` (see :meth:`Registry.load`)."""
+    return SOLVER_REGISTRY.load(name)
 
 
 def make_solver(name: str, body: Body, **options: Any) -> Solver:
@@ -66,19 +131,7 @@ def make_solver(name: str, body: Body, **options: Any) -> Solver:
         UnknownSolverError: ``name`` is not registered or not importable.
         ValueError: an option the solver does not accept (named), or a bad option value.
     """
-    cls = solver_class(name)
-    accepted = _keyword_options(cls)
-    if accepted is not None:
-        for key in options:
-            if key not in accepted:
-                raise ValueError(
-                    f"solver {name!r} has no option {key!r}; options: "
-                    f"{', '.join(sorted(accepted)) or '(none)'}"
-                )
-    try:
-        solver: Solver = cls(body, **options)
-    except TypeError as exc:
-        raise ValueError(f"solver {name!r}: bad options {sorted(options)}: {exc}") from exc
+    solver: Solver = SOLVER_REGISTRY.build(name, body, **options)
     return solver
 
 
