@@ -1,101 +1,375 @@
 """Gateway configuration: one TOML file, validated on load, overridable from the command line.
 
-The schema (documented in ``docs/config.md``)::
+Sections (each key's type, range, default and meaning: ``docs/config.md``)::
 
-    [gateway]    id, status_period_s, stats_window, handoff_depth, handoff_max_wait,
-                 handoff_min_wait_s, handoff_catch_up_s
-    [body]       builtin = "paper_arm" (the default) | file = "arm.toml" | the body
-                 schema inline; clock_case (optional)
-    [clock_groups]   agent name -> clock group (overrides the body's grouping)
-    [serial]     port, baudrate, read_timeout_s
-    [antenna_delays] rx_ticks = [per anchor], tx_ticks = {agent name = ticks}
-    [solver]     name, max_iterations, deadline_fraction, deadline_min_s, deadline_max_s,
-                 initial_period_s, options = {...}
-    [predictor]  name, reset_gap_s, reset_after_invalid
-    [zenoh]      config_file, mode, listen, connect, multicast_scouting
-    [record]     dir, max_file_bytes, max_files
+    [gateway]  [body]  [clock_groups]  [serial]  [antenna_delays]  [solver]  [predictor]
+    [zenoh]  [record]
+
+Every key is declared once, as a field of the frozen dataclasses below:
+``name: type = setting(default, doc, lo=..., hi=..., unit=..., choices=...)`` keeps its TOML
+name, documentation, range and choices in the field's metadata. Derived from that one
+declaration are
+
+* parsing and the error messages (:func:`config_from_dict`: type from the annotation,
+  range and choices from the metadata, a ``parse`` hook where a key needs more),
+* the plain-data form :meth:`GatewayConfig.to_dict` (``check-config --print``, the
+  ``info`` queryable),
+* the key tables of ``docs/config.md`` (:func:`render_docs`), which sit between
+  ``<!-- keys of [section] ... -->`` and ``<!-- end of generated keys -->`` markers;
+  ``tests/test_gateway_config_docs.py`` fails when they differ. Regenerate them with
+  ``python -m gateway.config --write-docs docs/config.md``.
+
+The sections that are not a set of scalars ([body], [clock_groups], [antenna_delays],
+which all modify the body) are declared as :class:`Key` lists and parsed by dedicated
+code (:func:`_body`) that takes the ranges and choices from those declarations.
 
 Every error is a :class:`~gateway.errors.ConfigError` whose message begins with the
 dotted key at fault (``serial.baudrate: ...``), prefixed by the file name when loading.
+
+A dataclass-metadata schema rather than a decoding library (msgspec, pydantic): the TOML
+shape is not the attribute shape ([gateway] keys live on :class:`GatewayConfig` itself,
+``id`` is ``gateway_id``, three sections fold into the body), the messages must stay in
+this dotted-key form, and the CLI imports this module on every command, so it costs no
+dependency and no import time beyond the standard library.
 """
 
 from __future__ import annotations
 
 import math
 import re
+import sys
 import tomllib
-from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, field, replace
+import typing
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import MISSING, dataclass, field, fields, replace
 from importlib import resources
 from pathlib import Path
 from typing import Any
 
 from drivers.transport import BAUD_MAX, BAUD_MIN
 from gateway.errors import ConfigError
-from solver.body import ANCHOR_CLOCK, CLOCK_CASES, Body, body_from_dict, builtin_body, load_body
+from solver.body import (
+    ANCHOR_CLOCK,
+    BUILTIN_BODIES,
+    CLOCK_CASES,
+    Body,
+    body_from_dict,
+    builtin_body,
+    load_body,
+)
 from solver.errors import BodyError
+from solver.registry import DEFAULT_PREDICTOR, DEFAULT_SOLVER, PREDICTORS, SOLVERS
 
-#: Solver names the registry is expected to provide (checked again when the solver is built).
-KNOWN_SOLVERS = ("production", "paper", "ml")
-#: Predictor names of ``solver.predict.make_predictor``.
-KNOWN_PREDICTORS = ("previous", "constant_velocity", "alpha_beta", "kalman")
+#: Solver names of the registry (``solver.registry.SOLVERS``).
+KNOWN_SOLVERS = tuple(SOLVERS)
+#: Predictor names of the registry (``solver.registry.PREDICTORS``).
+KNOWN_PREDICTORS = tuple(PREDICTORS)
 ZENOH_MODES = ("peer", "client", "router")
 #: Default Zenoh listen endpoint of a gateway in peer mode.
 DEFAULT_LISTEN = ("tcp/127.0.0.1:7447",)
 _ID_RE = re.compile(r"^[A-Za-z0-9_.-]+$")
 
+#: A key's parser: (its declaration, the TOML value or the default when absent, the
+#: directory relative paths are resolved against) → the validated value.
+Parser = Callable[["Key", Any, Path], Any]
+
+_META = "gateway.config"
+
+
+@dataclass(frozen=True)
+class Key:
+    """The declaration of one TOML key: what parsing, errors and the docs need of it.
+
+    ``lo``/``hi`` bound numbers (inclusive, in ``unit``); ``choices`` lists the allowed
+    strings; ``shown`` replaces the TOML literal of ``default`` in the docs where the
+    default is not a plain value ("unset", "the body's"); ``attr`` is the dataclass
+    attribute the value goes to (None for the keys of the special sections).
+    """
+
+    section: str
+    name: str
+    kind: str
+    doc: str
+    default: Any = None
+    lo: float | None = None
+    hi: float | None = None
+    unit: str = ""
+    choices: tuple[str, ...] = ()
+    shown: str | None = None
+    attr: str | None = None
+    parse: Parser | None = None
+
+    @property
+    def dotted(self) -> str:
+        """``section.name``, as error messages name the key."""
+        return f"{self.section}.{self.name}"
+
+    def value(self, table: Mapping[str, Any], base: Path) -> Any:
+        """This key's validated value in ``table`` (its default when absent).
+
+        Raises:
+            ConfigError: the value is invalid; the message starts with the dotted key.
+        """
+        if self.parse is None:
+            raise TypeError(f"{self.dotted}: has no parser (parsed by dedicated code)")
+        return self.parse(self, table.get(self.name, self.default), base)
+
+
+def setting(default: Any = MISSING, doc: str = "", *, toml: str | None = None,
+            lo: float | None = None, hi: float | None = None, unit: str = "",
+            choices: Sequence[str] = (), shown: str | None = None,
+            parse: Parser | None = None, kind: str | None = None,
+            factory: Callable[[], Any] | None = None) -> Any:
+    """A dataclass field that is a TOML key: its default and its declaration.
+
+    ``toml``: the TOML name when it is not the attribute's; ``parse``/``kind``: a parser
+    and its docs type name for values that the annotation alone does not describe;
+    ``factory``: a default factory for mutable defaults. The other arguments are those
+    of :class:`Key`. The metadata is a :class:`Key` that :func:`_keys_of` completes with
+    the section, the attribute, the default and (from the annotation) parser and kind.
+    """
+    meta = {_META: Key(section="", name=toml or "", kind=kind or "", doc=doc, lo=lo, hi=hi,
+                       unit=unit, choices=tuple(choices), shown=shown, parse=parse)}
+    if factory is not None:
+        return field(default_factory=factory, metadata=meta)
+    return field(default=default, metadata=meta)
+
+
+# --- parsers: the annotation's type, then the declared range and choices -------------------
+
+def _choice(k: Key, v: str) -> str:
+    if k.choices and v not in k.choices:
+        raise ConfigError(f"{k.dotted}: {v!r} is not one of {', '.join(k.choices)}")
+    return v
+
+
+def _parse_str(k: Key, v: Any, base: Path) -> str:
+    if not isinstance(v, str) or not v:
+        raise ConfigError(f"{k.dotted}: {v!r} must be a non-empty string")
+    return _choice(k, v)
+
+
+def _parse_opt_str(k: Key, v: Any, base: Path) -> str | None:
+    if v is None:  # absent (TOML has no null)
+        return None
+    if not isinstance(v, str):
+        raise ConfigError(f"{k.dotted}: {v!r} must be a string")
+    return _choice(k, v)
+
+
+def _parse_bool(k: Key, v: Any, base: Path) -> bool:
+    if not isinstance(v, bool):
+        raise ConfigError(f"{k.dotted}: {v!r} must be true or false")
+    return v
+
+
+def _parse_int(k: Key, v: Any, base: Path) -> int:
+    if isinstance(v, bool) or not isinstance(v, int):
+        raise ConfigError(f"{k.dotted}: {v!r} must be an integer")
+    if k.lo is not None and k.hi is not None and not k.lo <= v <= k.hi:
+        raise ConfigError(f"{k.dotted}: {v} outside {k.lo}..{k.hi}")
+    return v
+
+
+def _parse_float(k: Key, v: Any, base: Path) -> float:
+    return _number(v, k.dotted, k.lo, k.hi)
+
+
+def _number(v: Any, dotted: str, lo: float | None, hi: float | None) -> float:
+    """A finite TOML number (an integer is accepted) within [lo, hi], as a float."""
+    if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
+        raise ConfigError(f"{dotted}: {v!r} must be a finite number")
+    if lo is not None and hi is not None and not lo <= v <= hi:
+        raise ConfigError(f"{dotted}: {v} outside {float(lo)}..{float(hi)}")
+    return float(v)
+
+
+#: Parser and docs type name of each annotation a plain key may have.
+_BY_TYPE: dict[object, tuple[Parser, str]] = {
+    str: (_parse_str, "string"),
+    str | None: (_parse_opt_str, "string"),
+    bool: (_parse_bool, "boolean"),
+    int: (_parse_int, "integer"),
+    float: (_parse_float, "number"),
+}
+
+
+def _parse_gateway_id(k: Key, v: Any, base: Path) -> str:
+    v = _parse_str(k, v, base)
+    if not _ID_RE.match(v):
+        raise ConfigError(
+            f"{k.dotted}: {v!r} must be letters, digits, '_', '-' or '.' "
+            "(it is a Zenoh key segment)"
+        )
+    return v
+
+
+def _resolve(base: Path, value: str) -> Path:
+    p = Path(value).expanduser()
+    return p if p.is_absolute() else base / p
+
+
+def _parse_path(k: Key, v: Any, base: Path) -> str | None:
+    """A path relative to the configuration file's directory; None when absent."""
+    s = _parse_opt_str(k, v, base)
+    return None if s is None else str(_resolve(base, s))
+
+
+def _parse_dir_or_off(k: Key, v: Any, base: Path) -> str | None:
+    """Like :func:`_parse_path`, and an empty string also means "off"."""
+    s = _parse_opt_str(k, v, base)
+    return None if not s else str(_resolve(base, s))
+
+
+def _parse_endpoints(k: Key, v: Any, base: Path) -> tuple[str, ...] | None:
+    if v is None:
+        return None
+    if isinstance(v, str):
+        v = [v]
+    if not isinstance(v, list):
+        raise ConfigError(f"{k.dotted}: must be a list of endpoints like 'tcp/127.0.0.1:7447'")
+    return tuple(_check_endpoint(e, f"{k.dotted}[{i}]") for i, e in enumerate(v))
+
+
+#: Zenoh link protocols whose address is host:port.
+_HOST_PORT_PROTOCOLS = ("tcp", "udp", "tls", "quic", "ws")
+
+
+def _check_endpoint(e: Any, key: str) -> str:
+    """A Zenoh endpoint, ``protocol/address[?metadata][#config]``, checked as far as it
+    can be without opening it: for the IP protocols the address must be host:port with a
+    port in 0..65535, so a typo is a configuration error instead of a failed session
+    (listen) or a silently unreachable router (connect)."""
+    example = "protocol/address, e.g. tcp/127.0.0.1:7447"
+    if not isinstance(e, str) or "/" not in e or e.startswith("/") or e.endswith("/"):
+        raise ConfigError(f"{key}: {e!r} is not a Zenoh endpoint ({example})")
+    proto, _, rest = e.partition("/")
+    addr = rest.split("?", 1)[0].split("#", 1)[0]
+    if proto in _HOST_PORT_PROTOCOLS:
+        host, sep, port = addr.rpartition(":")
+        if not sep or not host or not port.isdigit() or int(port) > 65535:
+            raise ConfigError(f"{key}: {e!r}: a {proto} address is host:port with a port in "
+                              f"0..65535 ({example})")
+    return e
+
+
+def _parse_solver_options(k: Key, v: Any, base: Path) -> dict[str, Any]:
+    """The solver's keyword options. A [solver] key is refused here: the daemon passes
+    ``solver.max_iterations`` to every solve, which overrides a constructor value, so a
+    second place to set it would be silently ignored."""
+    if not isinstance(v, Mapping):
+        raise ConfigError(f"{k.dotted}: must be a table of keyword options for the solver")
+    for name in v:
+        if name in _SOLVER_KEY_NAMES:
+            raise ConfigError(f"{k.dotted}.{name}: not a solver option here; set "
+                              f"{k.section}.{name} (the one place for it)")
+    return dict(v)
+
+
+# --- the declaration: one field per key -------------------------------------------------------
 
 @dataclass(frozen=True)
 class SerialConfig:
-    """Serial link. ``port``: device path, /dev/serial/by-id link or pyserial URL."""
+    """Serial link ([serial])."""
 
-    port: str = "/dev/uwb-hub0"
-    baudrate: int = 921600
-    read_timeout_s: float = 0.5
+    port: str = setting(
+        "/dev/uwb-hub0",
+        "device path, `/dev/serial/by-id/...` link, or pyserial URL "
+        "(`socket://127.0.0.1:9000`, `spy://...`)")
+    baudrate: int = setting(
+        921600,
+        "a rate the port supports; the hub's must match. The status reports the share of it "
+        "in use (`serial.line_use`); the full body (16 agents, 8 anchors, ≈ 900 bytes per "
+        "round) fills 98 % of 921,600 baud at 100 Hz, so it needs a faster link for more",
+        lo=BAUD_MIN, hi=BAUD_MAX, unit="baud")
+    read_timeout_s: float = setting(
+        0.5,
+        "longest wait of one serial read: how often a quiet line is checked for a removed "
+        "device; the reader wakes only for data or this timeout (shutdown closes the port, "
+        "so it does not wait for it)",
+        lo=0.001, hi=1.0, unit="s")
 
 
 @dataclass(frozen=True)
 class SolverConfig:
-    """Solver choice and the real-time budget.
+    """Solver choice and the real-time budget ([solver]).
 
     The deadline of one solve is ``deadline_fraction`` × the measured update period,
     clamped to [``deadline_min_s``, ``deadline_max_s``]; ``initial_period_s`` is used
     until the period has been measured.
     """
 
-    name: str = "production"
-    max_iterations: int = 20
-    deadline_fraction: float = 0.5
-    deadline_min_s: float = 0.0002
-    deadline_max_s: float = 0.05
-    initial_period_s: float = 0.01
-    options: Mapping[str, Any] = field(default_factory=dict)
+    name: str = setting(DEFAULT_SOLVER, "the solver (`solver.registry`)",
+                        choices=KNOWN_SOLVERS)
+    max_iterations: int = setting(
+        20,
+        "LM iteration cap per round and solver component (a clock group with the agents "
+        "that depend on it); a round's reported `iterations` is its largest component's, "
+        "and includes the global search's iterations (`init_iterations`, 30 per candidate) "
+        "on a cold start or lost track, so it can exceed this cap. The only place to set "
+        "it: `options.max_iterations` is refused",
+        lo=1, hi=10_000)
+    deadline_fraction: float = setting(
+        0.5, "a round's solve budget is this fraction of the measured round period ...",
+        lo=0.01, hi=10.0)
+    deadline_min_s: float = setting(0.0002, "... clamped to at least this ...",
+                                    lo=0.0, hi=10.0, unit="s")
+    deadline_max_s: float = setting(0.05, "... and at most this (not below `deadline_min_s`)",
+                                    lo=1e-5, hi=10.0, unit="s")
+    initial_period_s: float = setting(
+        0.01,
+        "period assumed until it has been measured (the first 3 rounds; the 4th has a "
+        "measured period)",
+        lo=1e-5, hi=10.0, unit="s")
+    options: Mapping[str, Any] = setting(
+        doc="keyword options passed to the solver's constructor, e.g. `{ robust = \"huber\" }`; "
+            "an unknown option or bad value is an error. Keys of `[solver]` itself "
+            "(`max_iterations`) are refused here",
+        factory=dict, kind="table", parse=_parse_solver_options)
 
 
 @dataclass(frozen=True)
 class PredictorConfig:
-    """Warm-start predictor. It is reset after a hub reboot, after a gap in hub time longer
-    than ``reset_gap_s`` and after ``reset_after_invalid`` consecutive rounds without a
-    valid agent; shorter gaps (lost frames) are coasted through by prediction."""
+    """Warm-start predictor ([predictor]). It is reset after a hub reboot, after a gap in
+    hub time longer than ``reset_gap_s`` and after ``reset_after_invalid`` consecutive
+    rounds without a valid agent; shorter gaps (lost frames) are coasted through by
+    prediction."""
 
-    name: str = "previous"
-    reset_gap_s: float = 0.5
-    reset_after_invalid: int = 5
-    #: with a filtering predictor (alpha_beta, kalman), publish its estimate per agent too
-    publish_smoothed: bool = True
+    name: str = setting(DEFAULT_PREDICTOR, "warm start (`solver.predict`)",
+                        choices=KNOWN_PREDICTORS)
+    reset_gap_s: float = setting(0.5, "a gap in hub time longer than this restarts cold",
+                                 lo=0.0, hi=3600.0, unit="s")
+    reset_after_invalid: int = setting(
+        5, "this many rounds in a row without a valid agent restart cold",
+        lo=1, hi=1_000_000, unit="rounds")
+    publish_smoothed: bool = setting(
+        True,
+        "with `alpha_beta` or `kalman`, each valid agent of `uwb/<id>/pose` also carries "
+        "the filter's estimate (`smoothed`, see `docs/zenoh-api.md`)")
 
 
 @dataclass(frozen=True)
 class ZenohConfig:
-    """Zenoh session settings. ``None`` means "not set here": the user's Zenoh config
-    file decides, or without one the gateway default (peer, listening on
+    """Zenoh session settings ([zenoh]). ``None`` means "not set here": the user's Zenoh
+    config file decides, or without one the gateway default (peer, listening on
     tcp/127.0.0.1:7447). Multicast scouting is off unless enabled here."""
 
-    config_file: str | None = None
-    mode: str | None = None
-    listen: tuple[str, ...] | None = None
-    connect: tuple[str, ...] | None = None
-    multicast_scouting: bool = False
+    config_file: str | None = setting(
+        None, "Zenoh's own configuration (JSON5): routers, TLS, access control",
+        kind="path", parse=_parse_path)
+    mode: str | None = setting(None, "the session's mode", choices=ZENOH_MODES,
+                               shown="unset → `peer`")
+    listen: tuple[str, ...] | None = setting(
+        None, "listen endpoints (a single string is one endpoint)",
+        kind="endpoint list", parse=_parse_endpoints,
+        shown="unset → `[" + ", ".join(f'"{e}"' for e in DEFAULT_LISTEN) + "]` in peer/router mode")
+    connect: tuple[str, ...] | None = setting(
+        None, "endpoints to connect to (routers, other peers)",
+        kind="endpoint list", parse=_parse_endpoints)
+    multicast_scouting: bool = setting(
+        False,
+        "multicast discovery; off so nothing leaves the machine uninvited. Applied over the "
+        "Zenoh config file too (the one key that is: Zenoh's own default is on)")
 
     def effective_mode(self) -> str:
         """The mode the session is opened in when no config file overrides it."""
@@ -104,26 +378,58 @@ class ZenohConfig:
 
 @dataclass(frozen=True)
 class RecordConfig:
-    """Raw-byte recording. ``dir`` None = off. Files rotate at ``max_file_bytes``; the
-    oldest are deleted beyond ``max_files`` (0 = keep all)."""
+    """Raw-byte recording ([record]). ``dir`` None = off. Files rotate at
+    ``max_file_bytes``; the oldest are deleted beyond ``max_files`` (0 = keep all)."""
 
-    dir: str | None = None
-    max_file_bytes: int = 64 * 1024 * 1024
-    max_files: int = 100
+    dir: str | None = setting(
+        None,
+        "keep the raw bytes received, in rotating files `<id>-<UTC time>-<n>.bin` "
+        "(`\"\"` = off too)",
+        kind="path", parse=_parse_dir_or_off, shown="unset (off)")
+    max_file_bytes: int = setting(64 * 1024 * 1024, "rotate at this size",
+                                  lo=4096, hi=1 << 40, unit="bytes")
+    max_files: int = setting(
+        100, "keep at most this many files (oldest deleted; `0` = keep all)",
+        lo=0, hi=1_000_000)
 
 
 @dataclass(frozen=True)
 class GatewayConfig:
-    """The whole validated configuration of one gateway instance."""
+    """The whole validated configuration of one gateway instance.
+
+    Its own keys are those of [gateway]; the other sections are its dataclass
+    attributes, except [body], [clock_groups] and [antenna_delays], which make ``body``.
+    """
 
     body: Body
-    gateway_id: str = "hub0"
-    status_period_s: float = 1.0
-    stats_window: int = 2000
-    handoff_depth: int = 8
-    handoff_max_wait: float = 3.0
-    handoff_min_wait_s: float = 0.01
-    handoff_catch_up_s: float = 0.05
+    gateway_id: str = setting(
+        "hub0",
+        "gateway id, the Zenoh key segment `uwb/<id>/...` (letters, digits, `_ - .`)",
+        toml="id", parse=_parse_gateway_id)
+    status_period_s: float = setting(1.0, "period of `uwb/<id>/status`",
+                                     lo=0.05, hi=3600.0, unit="s")
+    stats_window: int = setting(
+        2000, "rounds in the sliding window of the latency / solve-time / iteration percentiles",
+        lo=10, hi=10_000_000, unit="rounds")
+    handoff_depth: int = setting(
+        8,
+        "rounds the reader may queue for the solver at least (the queue grows to hold every "
+        "round within the wait below); when full the oldest is skipped (`1` = newest only, "
+        "no queue)",
+        lo=1, hi=1000, unit="rounds")
+    handoff_max_wait: float = setting(
+        3.0,
+        "a queued round that has waited longer than this many round periods is skipped when "
+        "a newer one is waiting ...",
+        lo=0.0, hi=1000.0, unit="periods")
+    handoff_min_wait_s: float = setting(
+        0.01, "... but not before it has waited this long (`0` = periods only)",
+        lo=0.0, hi=10.0, unit="s")
+    handoff_catch_up_s: float = setting(
+        0.05,
+        "while the loop keeps up, a queued round may wait this long instead (`0` = never "
+        "longer than the two above)",
+        lo=0.0, hi=10.0, unit="s")
     serial: SerialConfig = field(default_factory=SerialConfig)
     solver: SolverConfig = field(default_factory=SolverConfig)
     predictor: PredictorConfig = field(default_factory=PredictorConfig)
@@ -132,51 +438,114 @@ class GatewayConfig:
     source: str = "<defaults>"
 
     def to_dict(self) -> dict[str, Any]:
-        """Plain-data form (as published by the ``info`` queryable)."""
-        return {
-            "source": self.source,
-            "gateway": {"id": self.gateway_id, "status_period_s": self.status_period_s,
-                        "stats_window": self.stats_window, "handoff_depth": self.handoff_depth,
-                        "handoff_max_wait": self.handoff_max_wait,
-                        "handoff_min_wait_s": self.handoff_min_wait_s,
-                        "handoff_catch_up_s": self.handoff_catch_up_s},
-            "body": self.body.to_dict(),
-            "serial": {"port": self.serial.port, "baudrate": self.serial.baudrate,
-                       "read_timeout_s": self.serial.read_timeout_s},
-            "solver": {"name": self.solver.name, "max_iterations": self.solver.max_iterations,
-                       "deadline_fraction": self.solver.deadline_fraction,
-                       "deadline_min_s": self.solver.deadline_min_s,
-                       "deadline_max_s": self.solver.deadline_max_s,
-                       "initial_period_s": self.solver.initial_period_s,
-                       "options": dict(self.solver.options)},
-            "predictor": {"name": self.predictor.name, "reset_gap_s": self.predictor.reset_gap_s,
-                          "reset_after_invalid": self.predictor.reset_after_invalid,
-                          "publish_smoothed": self.predictor.publish_smoothed},
-            "zenoh": {"config_file": self.zenoh.config_file, "mode": self.zenoh.mode,
-                      "listen": None if self.zenoh.listen is None else list(self.zenoh.listen),
-                      "connect": None if self.zenoh.connect is None else list(self.zenoh.connect),
-                      "multicast_scouting": self.zenoh.multicast_scouting},
-            "record": {"dir": self.record.dir, "max_file_bytes": self.record.max_file_bytes,
-                       "max_files": self.record.max_files},
-        }
+        """Plain-data form (as published by the ``info`` queryable and printed by
+        ``check-config --print``): every declared key of every section, by TOML name."""
+        out: dict[str, Any] = {"source": self.source}
+        for sec in SECTIONS:
+            if sec.name == "body":
+                out["body"] = self.body.to_dict()
+            elif sec.cls is not None:
+                obj = self if sec.attr is None else getattr(self, sec.attr)
+                out[sec.name] = {k.name: _plain(getattr(obj, str(k.attr))) for k in sec.keys}
+        return out
 
 
-# --- loading ----------------------------------------------------------------------------
+def _plain(v: Any) -> Any:
+    """JSON-able form of a value: tuples as lists, tables as dicts."""
+    if isinstance(v, tuple):
+        return list(v)
+    if isinstance(v, Mapping):
+        return dict(v)
+    return v
 
-_SECTIONS: dict[str, set[str]] = {
-    "gateway": {"id", "status_period_s", "stats_window", "handoff_depth", "handoff_max_wait",
-                "handoff_min_wait_s", "handoff_catch_up_s"},
-    "body": set(),  # checked by the body loader
-    "clock_groups": set(),
-    "serial": {"port", "baudrate", "read_timeout_s"},
-    "antenna_delays": {"rx_ticks", "tx_ticks"},
-    "solver": {"name", "max_iterations", "deadline_fraction", "deadline_min_s",
-               "deadline_max_s", "initial_period_s", "options"},
-    "predictor": {"name", "reset_gap_s", "reset_after_invalid", "publish_smoothed"},
-    "zenoh": {"config_file", "mode", "listen", "connect", "multicast_scouting"},
-    "record": {"dir", "max_file_bytes", "max_files"},
-}
 
+# --- sections ---------------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class Section:
+    """One TOML table: its declared keys and where its values go.
+
+    ``cls``: the dataclass built from the keys (None: a special section, parsed by
+    :func:`_body`); ``attr``: the :class:`GatewayConfig` attribute holding it (None:
+    GatewayConfig itself); ``closed``: a key not declared is an error (the body's own
+    schema and the agent names of [clock_groups] are checked by their parsers instead).
+    """
+
+    name: str
+    keys: tuple[Key, ...]
+    cls: type[Any] | None = None
+    attr: str | None = None
+    closed: bool = True
+
+
+def _keys_of(section: str, cls: type[Any]) -> tuple[Key, ...]:
+    """The :class:`Key` of every :func:`setting` field of ``cls``, in field order."""
+    hints = typing.get_type_hints(cls)
+    keys = []
+    for f in fields(cls):
+        meta = f.metadata.get(_META)
+        if meta is None:
+            continue  # not a TOML key (a sub-section, the body, the source)
+        default = f.default
+        if f.default_factory is not MISSING:
+            default = f.default_factory()
+        parse, kind = meta.parse, meta.kind
+        if parse is None or not kind:
+            by_type = _BY_TYPE.get(hints[f.name])
+            if by_type is None:
+                raise TypeError(f"{cls.__name__}.{f.name}: no parser for {hints[f.name]}")
+            parse, kind = parse or by_type[0], kind or by_type[1]
+        keys.append(replace(meta, section=section, name=meta.name or f.name, kind=kind,
+                            default=default, attr=f.name, parse=parse))
+    return tuple(keys)
+
+
+#: [body]: where the body comes from (parsed by :func:`_body`).
+_BODY = Section("body", (
+    Key("body", "builtin", "string", "a body shipped with the package",
+        default="paper_arm", choices=BUILTIN_BODIES,
+        shown='`"paper_arm"` when `[body]` is absent'),
+    Key("body", "file", "path", "a body file in the schema of `docs/body.md`"),
+    Key("body", "clock_case", "string",
+        "regroups the agents' clocks as in the paper (`partial` = as the body defines them)",
+        choices=CLOCK_CASES, shown="the body's"),
+), closed=False)
+#: [clock_groups]: per-agent clock group (parsed by :func:`_body`).
+_CLOCK_GROUPS = Section("clock_groups", (
+    Key("clock_groups", "<agent>", "string",
+        f"the agent's clock group, e.g. `wrist = \"left_arm\"`; `\"{ANCHOR_CLOCK}\"` = "
+        "synchronised with the anchors (no offset)",
+        shown="the body's"),
+), closed=False)
+#: [antenna_delays]: calibration overriding the body's (parsed by :func:`_body`).
+_ANTENNA_DELAYS = Section("antenna_delays", (
+    Key("antenna_delays", "rx_ticks", "list of numbers",
+        "one per anchor, in the hub's anchor order", lo=-1e6, hi=1e6, unit="ticks",
+        shown="the body's"),
+    Key("antenna_delays", "tx_ticks", "table agent = number",
+        "per agent, e.g. `{ elbow = 12.0 }`", lo=-1e6, hi=1e6, unit="ticks",
+        shown="the body's"),
+))
+
+#: Every section, in the order of the shipped file (and of errors and ``to_dict``).
+SECTIONS: tuple[Section, ...] = (
+    Section("gateway", _keys_of("gateway", GatewayConfig), GatewayConfig),
+    _BODY,
+    _CLOCK_GROUPS,
+    Section("serial", _keys_of("serial", SerialConfig), SerialConfig, "serial"),
+    _ANTENNA_DELAYS,
+    Section("solver", _keys_of("solver", SolverConfig), SolverConfig, "solver"),
+    Section("predictor", _keys_of("predictor", PredictorConfig), PredictorConfig, "predictor"),
+    Section("zenoh", _keys_of("zenoh", ZenohConfig), ZenohConfig, "zenoh"),
+    Section("record", _keys_of("record", RecordConfig), RecordConfig, "record"),
+)
+#: Every declared key by its dotted name (``"serial.baudrate"``).
+KEYS: dict[str, Key] = {k.dotted: k for s in SECTIONS for k in s.keys}
+_SOLVER_KEY_NAMES = frozenset(k.name for k in KEYS.values()
+                              if k.section == "solver" and k.name != "options")
+
+
+# --- loading ----------------------------------------------------------------------------------
 
 def default_config_text() -> str:
     """The TOML text of the configuration shipped for the paper's arm."""
@@ -216,6 +585,9 @@ def config_from_dict(data: Mapping[str, Any], where: str = "config",
                      base_dir: Path | None = None) -> GatewayConfig:
     """Validate plain data (the TOML schema) into a :class:`GatewayConfig`.
 
+    Sections are checked in the order of :data:`SECTIONS`, after the section and key
+    names of the whole file.
+
     Raises:
         ConfigError: ``"<where>: <key>: <problem>"`` for the first problem found.
     """
@@ -226,127 +598,41 @@ def config_from_dict(data: Mapping[str, Any], where: str = "config",
 
 
 def _build(data: Mapping[str, Any], base: Path, where: str) -> GatewayConfig:
-    unknown = sorted(set(data) - set(_SECTIONS))
+    names = [s.name for s in SECTIONS]
+    unknown = sorted(set(data) - set(names))
     if unknown:
-        raise ConfigError(f"{unknown[0]}: unknown section (allowed: {', '.join(_SECTIONS)})")
-    sec = {name: _table(data, name) for name in _SECTIONS}
-    for name, allowed in _SECTIONS.items():
-        if allowed:
-            _check_keys(sec[name], allowed, name)
+        raise ConfigError(f"{unknown[0]}: unknown section (allowed: {', '.join(names)})")
+    tables = {s.name: _table(data, s.name) for s in SECTIONS}
+    for s in SECTIONS:
+        if s.closed:
+            _check_keys(tables[s.name], {k.name for k in s.keys}, s.name)
 
-    g = sec["gateway"]
-    gateway_id = _str(g, "id", "gateway", "hub0")
-    if not _ID_RE.match(gateway_id):
-        raise ConfigError(
-            f"gateway.id: {gateway_id!r} must be letters, digits, '_', '-' or '.' "
-            "(it is a Zenoh key segment)"
-        )
+    values: dict[str, Any] = {}
+    for s in SECTIONS:
+        if s.name == "body":
+            values["body"] = _body(tables["body"], tables["clock_groups"],
+                                   tables["antenna_delays"], base)
+        elif s.cls is not None:
+            kw = {str(k.attr): k.value(tables[s.name], base) for k in s.keys}
+            if s.attr is None:
+                values.update(kw)  # [gateway]: GatewayConfig's own keys
+            else:
+                values[s.attr] = s.cls(**kw)
+                if s.attr == "solver":
+                    _check_solver(values["solver"], values["body"])
+    return GatewayConfig(**values, source=where)
 
-    body = _body(sec["body"], sec["clock_groups"], sec["antenna_delays"], base)
 
-    s = sec["serial"]
-    serial = SerialConfig(
-        port=_str(s, "port", "serial", SerialConfig.port),
-        baudrate=_int(s, "baudrate", "serial", SerialConfig.baudrate, lo=BAUD_MIN,
-                      hi=BAUD_MAX),
-        read_timeout_s=_float(s, "read_timeout_s", "serial", SerialConfig.read_timeout_s,
-                              lo=0.001, hi=1.0),
-    )
-
-    v = sec["solver"]
-    name = _str(v, "name", "solver", SolverConfig.name)
-    if name not in KNOWN_SOLVERS:
-        raise ConfigError(f"solver.name: {name!r} is not one of {', '.join(KNOWN_SOLVERS)}")
-    options = v.get("options", {})
-    if not isinstance(options, Mapping):
-        raise ConfigError("solver.options: must be a table of keyword options for the solver")
-    solver = SolverConfig(
-        name=name,
-        max_iterations=_int(v, "max_iterations", "solver", SolverConfig.max_iterations,
-                            lo=1, hi=10_000),
-        deadline_fraction=_float(v, "deadline_fraction", "solver",
-                                 SolverConfig.deadline_fraction, lo=0.01, hi=10.0),
-        deadline_min_s=_float(v, "deadline_min_s", "solver", SolverConfig.deadline_min_s,
-                              lo=0.0, hi=10.0),
-        deadline_max_s=_float(v, "deadline_max_s", "solver", SolverConfig.deadline_max_s,
-                              lo=1e-5, hi=10.0),
-        initial_period_s=_float(v, "initial_period_s", "solver", SolverConfig.initial_period_s,
-                                lo=1e-5, hi=10.0),
-        options=dict(options),
-    )
+def _check_solver(solver: SolverConfig, body: Body) -> None:
+    """The checks across [solver] keys, and building the solver once, so that a bad
+    ``[solver] options`` entry (an unknown option or a bad value) is a configuration
+    error, not a failure at start-up. Cheap: building compiles nothing (the production
+    solver compiles on first use)."""
     if solver.deadline_min_s > solver.deadline_max_s:
         raise ConfigError(
             f"solver.deadline_min_s: {solver.deadline_min_s} exceeds solver.deadline_max_s "
             f"{solver.deadline_max_s}"
         )
-    _check_solver_options(solver, body)
-
-    pr = sec["predictor"]
-    pname = _str(pr, "name", "predictor", PredictorConfig.name)
-    if pname not in KNOWN_PREDICTORS:
-        raise ConfigError(
-            f"predictor.name: {pname!r} is not one of {', '.join(KNOWN_PREDICTORS)}"
-        )
-    predictor = PredictorConfig(
-        name=pname,
-        reset_gap_s=_float(pr, "reset_gap_s", "predictor", PredictorConfig.reset_gap_s,
-                           lo=0.0, hi=3600.0),
-        reset_after_invalid=_int(pr, "reset_after_invalid", "predictor",
-                                 PredictorConfig.reset_after_invalid, lo=1, hi=1_000_000),
-        publish_smoothed=_bool(pr, "publish_smoothed", "predictor",
-                               PredictorConfig.publish_smoothed),
-    )
-
-    z = sec["zenoh"]
-    zfile = _opt_str(z, "config_file", "zenoh")
-    mode = _opt_str(z, "mode", "zenoh")
-    if mode is not None and mode not in ZENOH_MODES:
-        raise ConfigError(f"zenoh.mode: {mode!r} is not one of {', '.join(ZENOH_MODES)}")
-    zenoh = ZenohConfig(
-        config_file=None if zfile is None else str(_resolve(base, zfile)),
-        mode=mode,
-        listen=_endpoints(z, "listen"),
-        connect=_endpoints(z, "connect"),
-        multicast_scouting=_bool(z, "multicast_scouting", "zenoh", False),
-    )
-
-    r = sec["record"]
-    rdir = _opt_str(r, "dir", "record")
-    record = RecordConfig(
-        dir=None if not rdir else str(_resolve(base, rdir)),
-        max_file_bytes=_int(r, "max_file_bytes", "record", RecordConfig.max_file_bytes,
-                            lo=4096, hi=1 << 40),
-        max_files=_int(r, "max_files", "record", RecordConfig.max_files, lo=0, hi=1_000_000),
-    )
-
-    return GatewayConfig(
-        body=body,
-        gateway_id=gateway_id,
-        status_period_s=_float(g, "status_period_s", "gateway", GatewayConfig.status_period_s,
-                               lo=0.05, hi=3600.0),
-        stats_window=_int(g, "stats_window", "gateway", GatewayConfig.stats_window,
-                          lo=10, hi=10_000_000),
-        handoff_depth=_int(g, "handoff_depth", "gateway", GatewayConfig.handoff_depth,
-                           lo=1, hi=1000),
-        handoff_max_wait=_float(g, "handoff_max_wait", "gateway",
-                                GatewayConfig.handoff_max_wait, lo=0.0, hi=1000.0),
-        handoff_min_wait_s=_float(g, "handoff_min_wait_s", "gateway",
-                                  GatewayConfig.handoff_min_wait_s, lo=0.0, hi=10.0),
-        handoff_catch_up_s=_float(g, "handoff_catch_up_s", "gateway",
-                                  GatewayConfig.handoff_catch_up_s, lo=0.0, hi=10.0),
-        serial=serial,
-        solver=solver,
-        predictor=predictor,
-        zenoh=zenoh,
-        record=record,
-        source=where,
-    )
-
-
-def _check_solver_options(solver: SolverConfig, body: Body) -> None:
-    """Build the solver once, so that a bad ``[solver] options`` entry (an unknown
-    option or a bad value) is a configuration error, not a failure at start-up.
-    Cheap: building compiles nothing (the production solver compiles on first use)."""
     from solver.errors import SolverError
     from solver.registry import make_solver
 
@@ -358,10 +644,11 @@ def _check_solver_options(solver: SolverConfig, body: Body) -> None:
 
 def _body(b: Mapping[str, Any], groups: Mapping[str, Any], delays: Mapping[str, Any],
           base: Path) -> Body:
+    """The body of [body], regrouped by [clock_groups], calibrated by [antenna_delays]."""
     spec = dict(b)
     clock_case = spec.pop("clock_case", None)
     if not spec:
-        spec = {"builtin": "paper_arm"}  # the paper's arm unless told otherwise
+        spec = {"builtin": KEYS["body.builtin"].default}  # the paper's arm unless told otherwise
     builtin = spec.pop("builtin", None)
     file = spec.pop("file", None)
     given = [k for k, v in (("builtin", builtin), ("file", file)) if v is not None]
@@ -380,7 +667,7 @@ def _body(b: Mapping[str, Any], groups: Mapping[str, Any], delays: Mapping[str, 
         if builtin is not None:
             if not isinstance(builtin, str):
                 raise ConfigError(f"body.builtin: {builtin!r} must be a string")
-            body = builtin_body(builtin)
+            body = builtin_body(builtin)  # its error lists the names, as the docs do
         elif file is not None:
             if not isinstance(file, str):
                 raise ConfigError(f"body.file: {file!r} must be a string")
@@ -391,11 +678,7 @@ def _body(b: Mapping[str, Any], groups: Mapping[str, Any], delays: Mapping[str, 
         msg = str(exc)
         raise ConfigError(msg if msg.startswith("body") else f"body: {msg}") from exc
     if clock_case is not None:
-        if clock_case not in CLOCK_CASES:
-            raise ConfigError(
-                f"body.clock_case: {clock_case!r} is not one of {', '.join(CLOCK_CASES)}"
-            )
-        body = body.with_clock_case(str(clock_case))
+        body = body.with_clock_case(_choice(KEYS["body.clock_case"], clock_case))
     names = {a.name: k for k, a in enumerate(body.agents)}
     agents = list(body.agents)
     for agent, group in groups.items():
@@ -410,26 +693,27 @@ def _body(b: Mapping[str, Any], groups: Mapping[str, Any], delays: Mapping[str, 
             )
         agents[names[agent]] = replace(agents[names[agent]], clock_group=group)
     anchors = list(body.anchors)
+    rx_key, tx_key = KEYS["antenna_delays.rx_ticks"], KEYS["antenna_delays.tx_ticks"]
     if "rx_ticks" in delays:
         rx = delays["rx_ticks"]
         if not isinstance(rx, list) or len(rx) != len(anchors):
             raise ConfigError(
-                f"antenna_delays.rx_ticks: must be a list of {len(anchors)} numbers "
+                f"{rx_key.dotted}: must be a list of {len(anchors)} numbers "
                 "(one per anchor, ticks)"
             )
         for i, value in enumerate(rx):
             anchors[i] = replace(anchors[i], rx_delay_ticks=_number(
-                value, f"antenna_delays.rx_ticks[{i}]", -1e6, 1e6))
+                value, f"{rx_key.dotted}[{i}]", rx_key.lo, rx_key.hi))
     tx = delays.get("tx_ticks", {})
     if not isinstance(tx, Mapping):
-        raise ConfigError("antenna_delays.tx_ticks: must be a table {agent name = ticks}")
+        raise ConfigError(f"{tx_key.dotted}: must be a table {{agent name = ticks}}")
     for agent, value in tx.items():
         if agent not in names:
             raise ConfigError(
-                f"antenna_delays.tx_ticks.{agent}: no such agent (agents: {', '.join(names)})"
+                f"{tx_key.dotted}.{agent}: no such agent (agents: {', '.join(names)})"
             )
         agents[names[agent]] = replace(agents[names[agent]], tx_delay_ticks=_number(
-            value, f"antenna_delays.tx_ticks.{agent}", -1e6, 1e6))
+            value, f"{tx_key.dotted}.{agent}", tx_key.lo, tx_key.hi))
     try:
         return replace(body, anchors=tuple(anchors), agents=tuple(agents))
     except BodyError as exc:
@@ -477,8 +761,6 @@ def with_overrides(cfg: GatewayConfig, *, port: str | None = None, gateway_id: s
     return out
 
 
-# --- small validators -----------------------------------------------------------------------
-
 def _table(data: Mapping[str, Any], name: str) -> Mapping[str, Any]:
     t = data.get(name, {})
     if not isinstance(t, Mapping):
@@ -494,85 +776,127 @@ def _check_keys(t: Mapping[str, Any], allowed: set[str], section: str) -> None:
         )
 
 
-def _resolve(base: Path, value: str) -> Path:
-    p = Path(value).expanduser()
-    return p if p.is_absolute() else base / p
+# --- the key tables of docs/config.md, derived from the declaration ---------------------------
+
+_DOCS_BLOCK = re.compile(
+    r"(?P<begin><!-- keys of \[(?P<section>\w+)\]: generated[^\n]*-->\n)(?P<table>.*?)"
+    r"(?P<end><!-- end of generated keys -->)",
+    re.DOTALL,
+)
+_DOCS_BEGIN = ("<!-- keys of [{name}]: generated from gateway/config.py; regenerate with "
+               "`python -m gateway.config --write-docs docs/config.md` -->")
+_DOCS_END = "<!-- end of generated keys -->"
+_SUPERSCRIPT = str.maketrans("0123456789", "⁰¹²³⁴⁵⁶⁷⁸⁹")
 
 
-def _str(t: Mapping[str, Any], key: str, section: str, default: str) -> str:
-    v = t.get(key, default)
-    if not isinstance(v, str) or not v:
-        raise ConfigError(f"{section}.{key}: {v!r} must be a non-empty string")
-    return v
+def _number_text(v: float) -> str:
+    """A range bound as the docs write it: 10⁶, 2⁴⁰, 20,000,000, 0.001, 1e-5."""
+    if isinstance(v, int):
+        if v >= 10**6 and str(v).rstrip("0") == "1":
+            return "10" + str(len(str(v)) - 1).translate(_SUPERSCRIPT)
+        if v >= 1 << 20 and v & (v - 1) == 0:
+            return "2" + str(v.bit_length() - 1).translate(_SUPERSCRIPT)
+        return f"{v:,}"
+    if v.is_integer() and abs(v) < 1e6:
+        return f"{int(v):,}"
+    return re.sub(r"e([+-])0*(\d)", lambda m: "e" + m[1].replace("+", "") + m[2], f"{v:g}")
 
 
-def _opt_str(t: Mapping[str, Any], key: str, section: str) -> str | None:
-    if key not in t:
-        return None
-    v = t[key]
-    if not isinstance(v, str):
-        raise ConfigError(f"{section}.{key}: {v!r} must be a string")
-    return v
-
-
-def _bool(t: Mapping[str, Any], key: str, section: str, default: bool) -> bool:
-    v = t.get(key, default)
-    if not isinstance(v, bool):
-        raise ConfigError(f"{section}.{key}: {v!r} must be true or false")
-    return v
-
-
-def _int(t: Mapping[str, Any], key: str, section: str, default: int, *, lo: int,
-         hi: int) -> int:
-    v = t.get(key, default)
-    if isinstance(v, bool) or not isinstance(v, int):
-        raise ConfigError(f"{section}.{key}: {v!r} must be an integer")
-    if not lo <= v <= hi:
-        raise ConfigError(f"{section}.{key}: {v} outside {lo}..{hi}")
-    return v
-
-
-def _float(t: Mapping[str, Any], key: str, section: str, default: float, *, lo: float,
-           hi: float) -> float:
-    return _number(t.get(key, default), f"{section}.{key}", lo, hi)
-
-
-def _number(v: Any, key: str, lo: float, hi: float) -> float:
-    if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
-        raise ConfigError(f"{key}: {v!r} must be a finite number")
-    if not lo <= v <= hi:
-        raise ConfigError(f"{key}: {v} outside {lo}..{hi}")
-    return float(v)
-
-
-def _endpoints(t: Mapping[str, Any], key: str) -> tuple[str, ...] | None:
-    if key not in t:
-        return None
-    v = t[key]
+def _literal(v: Any) -> str:
+    """A default as TOML writes it."""
+    if isinstance(v, bool):
+        return "true" if v else "false"
     if isinstance(v, str):
-        v = [v]
-    if not isinstance(v, list):
-        raise ConfigError(f"zenoh.{key}: must be a list of endpoints like 'tcp/127.0.0.1:7447'")
-    return tuple(_check_endpoint(e, f"zenoh.{key}[{i}]") for i, e in enumerate(v))
+        import json  # a TOML basic string is a JSON string; only the docs tool needs it
+
+        return json.dumps(v)
+    if isinstance(v, Mapping):
+        items = ", ".join(f"{k} = {_literal(x)}" for k, x in v.items())
+        return f"{{ {items} }}" if items else "{}"
+    if isinstance(v, tuple | list):
+        return "[" + ", ".join(_literal(x) for x in v) + "]"
+    return repr(v)
 
 
-#: Zenoh link protocols whose address is host:port.
-_HOST_PORT_PROTOCOLS = ("tcp", "udp", "tls", "quic", "ws")
+def _type_text(k: Key) -> str:
+    text = k.kind
+    if k.choices:
+        text += ": " + ", ".join(f"`{c}`" for c in k.choices)
+    if k.lo is not None and k.hi is not None:
+        text += f", {_number_text(k.lo)}..{_number_text(k.hi)}"
+    if k.unit:
+        text += f" {k.unit}" if k.lo is not None else f", {k.unit}"
+    return text
 
 
-def _check_endpoint(e: Any, key: str) -> str:
-    """A Zenoh endpoint, ``protocol/address[?metadata][#config]``, checked as far as it
-    can be without opening it: for the IP protocols the address must be host:port with a
-    port in 0..65535, so a typo is a configuration error instead of a failed session
-    (listen) or a silently unreachable router (connect)."""
-    example = "protocol/address, e.g. tcp/127.0.0.1:7447"
-    if not isinstance(e, str) or "/" not in e or e.startswith("/") or e.endswith("/"):
-        raise ConfigError(f"{key}: {e!r} is not a Zenoh endpoint ({example})")
-    proto, _, rest = e.partition("/")
-    addr = rest.split("?", 1)[0].split("#", 1)[0]
-    if proto in _HOST_PORT_PROTOCOLS:
-        host, sep, port = addr.rpartition(":")
-        if not sep or not host or not port.isdigit() or int(port) > 65535:
-            raise ConfigError(f"{key}: {e!r}: a {proto} address is host:port with a port in "
-                              f"0..65535 ({example})")
-    return e
+def _default_text(k: Key) -> str:
+    if k.shown is not None:
+        return k.shown
+    return "unset" if k.default is None else f"`{_literal(k.default)}`"
+
+
+def render_table(section: Section) -> str:
+    """The Markdown table of ``section``'s keys: type (with range, choices, unit),
+    default and meaning, each from the key's declaration."""
+    rows = ["| key | type | default | meaning |", "|---|---|---|---|"]
+    for k in section.keys:
+        cells = (f"`{k.name}`", _type_text(k), _default_text(k), k.doc)
+        rows.append("| " + " | ".join(c.replace("|", "\\|") for c in cells) + " |")
+    return "\n".join(rows) + "\n"
+
+
+def render_docs(text: str) -> str:
+    """``text`` (docs/config.md) with every generated key table rendered anew.
+
+    Raises:
+        ConfigError: a section has no generated table in ``text``, or a table names a
+            section that is not declared.
+    """
+    by_name = {s.name: s for s in SECTIONS}
+    seen: set[str] = set()
+
+    def table(m: re.Match[str]) -> str:
+        name = m["section"]
+        if name not in by_name:
+            raise ConfigError(f"a generated table for [{name}], which is not a section")
+        seen.add(name)
+        return m["begin"] + render_table(by_name[name]) + m["end"]
+
+    out = _DOCS_BLOCK.sub(table, text)
+    missing = [n for n in by_name if n not in seen]
+    if missing:
+        raise ConfigError(f"no generated key table for [{missing[0]}]; add "
+                          f"{_DOCS_BEGIN.format(name=missing[0])} ... {_DOCS_END}")
+    return out
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """``python -m gateway.config --write-docs|--check-docs docs/config.md``: rewrite (or
+    check, exit 1 when stale) the generated key tables of the configuration docs."""
+    import argparse  # here, not at the top: the CLI imports this module on every command
+
+    p = argparse.ArgumentParser(prog="python -m gateway.config", description=main.__doc__)
+    g = p.add_mutually_exclusive_group(required=True)
+    g.add_argument("--write-docs", metavar="MD", help="rewrite the tables in this file")
+    g.add_argument("--check-docs", metavar="MD", help="exit 1 when its tables are stale")
+    args = p.parse_args(argv)
+    path = Path(args.write_docs or args.check_docs)
+    text = path.read_text(encoding="utf-8")
+    try:
+        new = render_docs(text)
+    except ConfigError as exc:
+        print(f"{path}: {exc}", file=sys.stderr)
+        return 2
+    if args.write_docs:
+        if new != text:
+            path.write_text(new, encoding="utf-8")
+        return 0
+    if new != text:
+        print(f"{path}: generated key tables are stale; run python -m gateway.config "
+              f"--write-docs {path}", file=sys.stderr)
+        return 1
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -4,7 +4,13 @@ from __future__ import annotations
 
 import argparse
 
-from gateway.config import GatewayConfig, default_config, load_config, with_overrides
+from gateway.config import (
+    ZENOH_MODES,
+    GatewayConfig,
+    default_config,
+    load_config,
+    with_overrides,
+)
 
 
 def add_config_options(p: argparse.ArgumentParser, *, serial: bool = True) -> None:
@@ -22,7 +28,7 @@ def add_zenoh_options(p: argparse.ArgumentParser) -> None:
     """Zenoh session options."""
     p.add_argument("--zenoh-config", metavar="FILE.json5",
                    help="Zenoh's own configuration file (routers, TLS, access control)")
-    p.add_argument("--mode", choices=("peer", "client", "router"), help="Zenoh mode")
+    p.add_argument("--mode", choices=ZENOH_MODES, help="Zenoh mode")
     p.add_argument("--listen", action="append", metavar="ENDPOINT",
                    help="Zenoh listen endpoint, e.g. tcp/127.0.0.1:7447 (repeatable)")
     p.add_argument("--connect", action="append", metavar="ENDPOINT",

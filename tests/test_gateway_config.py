@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
+import subprocess
 import tomllib
 from pathlib import Path
 
 import pytest
+from gateway_helpers import gateway_argv, subprocess_env
 
 from gateway.config import (
     config_from_dict,
@@ -147,3 +149,51 @@ def test_overrides() -> None:
         with_overrides(cfg, connect=["7448"])
     with pytest.raises(ConfigError, match="--id"):
         with_overrides(cfg, gateway_id="a b")
+
+
+def test_max_iterations_is_set_in_solver_only(tmp_path: Path) -> None:
+    data = _default_data()
+    data["solver"]["options"] = {"max_iterations": 5}
+    with pytest.raises(ConfigError) as err:
+        config_from_dict(data, where="cfg.toml")
+    assert str(err.value) == ("cfg.toml: solver.options.max_iterations: not a solver option "
+                              "here; set solver.max_iterations (the one place for it)")
+    f = tmp_path / "gw.toml"
+    f.write_text("[solver]\nmax_iterations = 7\noptions = { max_iterations = 5 }\n")
+    with pytest.raises(ConfigError, match=rf"^{f}: solver\.options\.max_iterations: .*"
+                                          r"set solver\.max_iterations"):
+        load_config(f)
+    f.write_text("[solver]\nmax_iterations = 7\n")
+    assert load_config(f).solver.max_iterations == 7
+
+
+def test_solver_options_refuse_every_solver_key_and_pass_the_others() -> None:
+    data = _default_data()
+    data["solver"]["options"] = {"deadline_fraction": 0.3}
+    with pytest.raises(ConfigError, match=r"^config: solver\.options\.deadline_fraction: .*"
+                                          r"set solver\.deadline_fraction"):
+        config_from_dict(data)
+    data["solver"]["options"] = {"robust": "huber"}
+    assert dict(config_from_dict(data).solver.options) == {"robust": "huber"}
+
+
+def test_the_first_error_is_that_of_the_first_section_in_file_order() -> None:
+    # Sections are validated in the order of the shipped file, [gateway] first.
+    data = _default_data()
+    data["serial"]["baudrate"] = 0
+    data["gateway"]["stats_window"] = 1
+    with pytest.raises(ConfigError, match=r"^config: gateway\.stats_window: 1 outside"):
+        config_from_dict(data)
+    # ... but unknown keys anywhere come before any value.
+    data["record"]["path"] = "x"
+    with pytest.raises(ConfigError, match=r"^config: record\.path: unknown key"):
+        config_from_dict(data)
+
+
+def test_check_config_refuses_max_iterations_in_options(tmp_path: Path) -> None:
+    f = tmp_path / "gw.toml"
+    f.write_text("[solver]\noptions = { max_iterations = 5 }\n")
+    r = subprocess.run(gateway_argv("check-config", str(f)), env=subprocess_env(),
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2
+    assert f"{f}: solver.options.max_iterations: not a solver option here" in r.stderr
