@@ -489,6 +489,8 @@ def _keys_of(section: str, cls: type[Any]) -> tuple[Key, ...]:
         default = f.default
         if f.default_factory is not MISSING:
             default = f.default_factory()
+        elif default is MISSING:
+            raise TypeError(f"{cls.__name__}.{f.name}: a key needs a default (absent = default)")
         parse, kind = meta.parse, meta.kind
         if parse is None or not kind:
             by_type = _BY_TYPE.get(hints[f.name])

@@ -167,9 +167,11 @@ def test_known_names_are_the_registries() -> None:
     assert KEYS["predictor.name"].default == registry.DEFAULT_PREDICTOR
 
 
-def test_importing_config_imports_no_solver_or_predictor_implementation() -> None:
-    code = ("import sys, gateway.config; print(sorted(m for m in ('numba', 'scipy', 'zenoh', "
-            "'solver.production', 'solver.predict', 'solver.paper', 'argparse') "
+@pytest.mark.parametrize("module", ["gateway.config", "solver.registry"])
+def test_importing_the_names_imports_no_implementation(module: str) -> None:
+    # The CLI imports the configuration (and so the registries) on every command.
+    code = (f"import sys, {module}; print(sorted(m for m in ('numba', 'scipy', 'zenoh', "
+            "'solver.production', 'solver.predict', 'solver.paper', 'solver.ml', 'argparse') "
             "if m in sys.modules))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                          check=True).stdout

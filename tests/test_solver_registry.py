@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
@@ -60,12 +58,3 @@ def test_a_missing_dependency_inside_a_registered_module_is_not_hidden(
     monkeypatch.setitem(registry.SOLVERS, "broken", "probe_broken_solver:X")
     with pytest.raises(ModuleNotFoundError, match="probe_absent_dependency"):
         registry.make_solver("broken", BODY)
-
-
-def test_importing_the_registry_imports_no_implementation() -> None:
-    code = ("import sys, solver.registry; "
-            "print(sorted(m for m in ('numba', 'solver.production', 'solver.predict', "
-            "'solver.paper', 'solver.ml') if m in sys.modules))")
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
-                         check=True).stdout
-    assert out.strip() == "[]"
