@@ -14,11 +14,13 @@ import importlib
 import inspect
 from collections.abc import MutableMapping
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-from solver.api import Solver
-from solver.body import Body
 from solver.errors import UnknownSolverError
+
+if TYPE_CHECKING:  # types only: the configuration imports this module on every command
+    from solver.api import Solver
+    from solver.body import Body
 
 #: Registered solver names → "module:Class"; each class is built as ``Class(body, **options)``.
 SOLVERS: dict[str, str] = {
