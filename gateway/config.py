@@ -29,8 +29,8 @@ dotted key at fault (``serial.baudrate: ...``), prefixed by the file name when l
 A dataclass-metadata schema rather than a decoding library (msgspec, pydantic): the TOML
 shape is not the attribute shape ([gateway] keys live on :class:`GatewayConfig` itself,
 ``id`` is ``gateway_id``, three sections fold into the body), the messages must stay in
-this dotted-key form, and the CLI imports this module on every command, so it costs no
-dependency and no import time beyond the standard library.
+this dotted-key form, and the CLI imports this module on every command: the schema adds
+no dependency, and a few ms of standard-library dataclass set-up to the import.
 """
 
 from __future__ import annotations
@@ -529,17 +529,22 @@ _ANTENNA_DELAYS = Section("antenna_delays", (
         shown="the body's"),
 ))
 
+def _plain_section(name: str, cls: type[Any], attr: str | None) -> Section:
+    """A section whose keys are the :func:`setting` fields of ``cls``."""
+    return Section(name, _keys_of(name, cls), cls, attr)
+
+
 #: Every section, in the order of the shipped file (and of errors and ``to_dict``).
 SECTIONS: tuple[Section, ...] = (
-    Section("gateway", _keys_of("gateway", GatewayConfig), GatewayConfig),
+    _plain_section("gateway", GatewayConfig, None),
     _BODY,
     _CLOCK_GROUPS,
-    Section("serial", _keys_of("serial", SerialConfig), SerialConfig, "serial"),
+    _plain_section("serial", SerialConfig, "serial"),
     _ANTENNA_DELAYS,
-    Section("solver", _keys_of("solver", SolverConfig), SolverConfig, "solver"),
-    Section("predictor", _keys_of("predictor", PredictorConfig), PredictorConfig, "predictor"),
-    Section("zenoh", _keys_of("zenoh", ZenohConfig), ZenohConfig, "zenoh"),
-    Section("record", _keys_of("record", RecordConfig), RecordConfig, "record"),
+    _plain_section("solver", SolverConfig, "solver"),
+    _plain_section("predictor", PredictorConfig, "predictor"),
+    _plain_section("zenoh", ZenohConfig, "zenoh"),
+    _plain_section("record", RecordConfig, "record"),
 )
 #: Every declared key by its dotted name (``"serial.baudrate"``).
 KEYS: dict[str, Key] = {k.dotted: k for s in SECTIONS for k in s.keys}
@@ -780,14 +785,15 @@ def _check_keys(t: Mapping[str, Any], allowed: set[str], section: str) -> None:
 
 # --- the key tables of docs/config.md, derived from the declaration ---------------------------
 
-_DOCS_BLOCK = re.compile(
-    r"(?P<begin><!-- keys of \[(?P<section>\w+)\]: generated[^\n]*-->\n)(?P<table>.*?)"
-    r"(?P<end><!-- end of generated keys -->)",
-    re.DOTALL,
-)
 _DOCS_BEGIN = ("<!-- keys of [{name}]: generated from gateway/config.py; regenerate with "
                "`python -m gateway.config --write-docs docs/config.md` -->")
 _DOCS_END = "<!-- end of generated keys -->"
+#: One generated table: the markers exactly as above, the table between them.
+_DOCS_BLOCK = re.compile(
+    re.escape(_DOCS_BEGIN).replace(re.escape("{name}"), r"(?P<section>\w+)")
+    + r"\n(?P<table>.*?)" + re.escape(_DOCS_END),
+    re.DOTALL,
+)
 _SUPERSCRIPT = str.maketrans("0123456789", "⁰¹²³⁴⁵⁶⁷⁸⁹")
 
 
@@ -862,7 +868,7 @@ def render_docs(text: str) -> str:
         if name not in by_name:
             raise ConfigError(f"a generated table for [{name}], which is not a section")
         seen.add(name)
-        return m["begin"] + render_table(by_name[name]) + m["end"]
+        return _DOCS_BEGIN.format(name=name) + "\n" + render_table(by_name[name]) + _DOCS_END
 
     out = _DOCS_BLOCK.sub(table, text)
     missing = [n for n in by_name if n not in seen]
