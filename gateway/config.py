@@ -722,9 +722,22 @@ def _body(b: Mapping[str, Any], groups: Mapping[str, Any], delays: Mapping[str, 
         agents[names[agent]] = replace(agents[names[agent]], tx_delay_ticks=_number(
             value, f"{tx_key.dotted}.{agent}", tx_key.lo, tx_key.hi))
     try:
-        return replace(body, anchors=tuple(anchors), agents=tuple(agents))
+        body = replace(body, anchors=tuple(anchors), agents=tuple(agents))
     except BodyError as exc:
         raise ConfigError(f"body: {exc}") from exc
+    _check_geometry(body)
+    return body
+
+
+def _check_geometry(body: Body) -> None:
+    """Refuse a body no solver can track (coinciding anchors, agents unobservable in
+    most of their poses: :func:`solver.observability.analyse_geometry`); its warnings
+    are for check-config and the daemon's start to show."""
+    from solver.observability import body_geometry  # scipy: not at import
+
+    errors = body_geometry(body).errors
+    if errors:
+        raise ConfigError("body: cannot be tracked: " + "; ".join(e.message for e in errors))
 
 
 def with_overrides(cfg: GatewayConfig, *, port: str | None = None, gateway_id: str | None = None,

@@ -256,6 +256,10 @@ class Daemon:
         cfg = self.cfg
         # Shorter GIL slices: the reader must get the interpreter quickly when bytes arrive.
         sys.setswitchinterval(0.0005)
+        from solver.observability import body_geometry
+
+        for finding in body_geometry(cfg.body).findings:  # errors refused by the config
+            _log.warning("body %s: %s", cfg.body.name, finding.message)
         # Compile / load the solver before anything is announced, so the first rounds
         # are not skipped behind the JIT. The first start compiles (no cache yet), which
         # can take longer than systemd's start timeout on a small box: keep extending it.

@@ -163,11 +163,15 @@ def _anchor_findings(body: Body, spread: FloatArray,
                      ) -> list[GeometryFinding]:
     names = [a.name for a in body.anchors]
     out: list[GeometryFinding] = []
-    for a, b, d in pairs:
+    same: dict[int, list[int]] = {}
+    for a, b, _ in pairs:
+        same.setdefault(a, [a]).append(b)
+    for group in same.values():
+        listed = ", ".join(names[k] for k in group[:-1]) + f" and {names[group[-1]]}"
         out.append(GeometryFinding(
             "error" if n_distinct < MIN_ANCHORS else "warning", "anchors_coincide",
-            f"anchors {names[a]} and {names[b]} are {d * 1e3:.1f} mm apart: the same point "
-            "(a copy-and-paste error in the body file?)"))
+            f"anchors {listed} are at the same point (within {COINCIDE_M * 1e3:.0f} mm: "
+            "a copy-and-paste error in the body file?)"))
     if n_distinct < MIN_ANCHORS:
         out.append(GeometryFinding(
             "error", "too_few_anchors",

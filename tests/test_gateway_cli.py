@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 import subprocess
 from pathlib import Path
 
@@ -140,3 +141,37 @@ def test_replay_of_a_simulated_capture(tmp_path: Path) -> None:
     summary = json.loads(next(ln for ln in r.stderr.splitlines() if ln.startswith("{")))
     assert summary["rounds"] == 0 and summary["range_errors"] >= len(intact) - 1
     assert "none of the capture's" in r.stderr
+
+
+def _body_toml(anchors: list[tuple[float, float, float]]) -> str:
+    lines = ["[body]", 'name = "test_harness"']
+    for k, p in enumerate(anchors):
+        lines += ["[[body.anchors]]", f'name = "R{k + 1}"', f"position_m = {list(p)}"]
+    lines += ["[[body.joints]]", 'name = "shoulder"', "position_m = [0.0, 0.0, 0.0]",
+              "[[body.agents]]", 'name = "elbow"', "radio_id = 1", 'parent = "shoulder"',
+              "length_m = 0.3", "[[body.agents]]", 'name = "wrist"', "radio_id = 2",
+              'parent = "elbow"', "length_m = 0.3"]
+    return "\n".join(lines) + "\n"
+
+
+def test_check_config_refuses_a_harness_whose_anchors_coincide(tmp_path: Path) -> None:
+    """The hardening report's four identical anchors: every round would be unobservable."""
+    f = tmp_path / "same.toml"
+    f.write_text(_body_toml([(0.0, 0.1, 0.05)] * 4))
+    r = _run("check-config", str(f))
+    assert r.returncode == 2, r.stderr
+    assert "body: cannot be tracked: anchors R1, R2, R3 and R4 are at the same point" \
+        in r.stderr
+    assert "agent wrist is unobservable in 100 %" in r.stderr
+    assert "Traceback" not in r.stderr
+
+
+def test_check_config_warns_of_coplanar_anchors_with_numbers(tmp_path: Path) -> None:
+    f = tmp_path / "flat.toml"
+    f.write_text(_body_toml([(0.1, 0.05, 0.0), (-0.1, 0.1, 0.0), (0.05, 0.25, 0.0),
+                             (-0.05, 0.35, 0.0)]))
+    r = _run("check-config", str(f))
+    assert r.returncode == 0, r.stderr
+    assert "warning: body: the anchors lie within 0.0 mm (RMS) of a plane" in r.stderr
+    assert re.search(r"agent wrist: \d+ % of its reachable poses have a mirror twin",
+                     r.stderr)

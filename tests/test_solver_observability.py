@@ -34,7 +34,8 @@ def test_identical_anchors_are_an_error_naming_them() -> None:
     r = analyse_geometry(same)
     codes = {(f.severity, f.code) for f in r.findings}
     assert ("error", "too_few_anchors") in codes and ("error", "unobservable") in codes
-    assert any("R1 and R2 are 0.0 mm apart" in f.message for f in r.errors)
+    assert any("anchors R1, R2, R3 and R4 are at the same point" in f.message
+               for f in r.errors)
     assert r.unobservable_share == {"elbow": 1.0, "wrist": 1.0}
 
 

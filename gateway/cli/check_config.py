@@ -34,6 +34,10 @@ def main(args: argparse.Namespace) -> int:
     except ConfigError as exc:
         print(f"uwb-gateway check-config: {exc}", file=sys.stderr)
         return 2
+    from solver.observability import body_geometry
+
+    for finding in body_geometry(cfg.body).findings:  # errors were refused above
+        print(f"{args.file}: warning: body: {finding.message}", file=sys.stderr)
     if args.print_config:
         print(json.dumps(cfg.to_dict(), indent=2))
     else:
