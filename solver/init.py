@@ -1,12 +1,13 @@
 """Global initialisation for cold starts and lost tracks, and the lost-track threshold.
 
-The search itself runs compiled (:func:`solver._kernels.init_comp`); this module holds
-the pieces that are plain numerics and the public entry point:
+The search itself runs compiled (:func:`solver.kernels.global_init.init_comp`); this
+module holds the pieces that are plain numerics:
 
 * :func:`fibonacci_sphere` — the grid of candidate limb directions;
 * :func:`chi2_quantile` — exact χ² quantiles (regularised incomplete gamma, no scipy at
-  start-up) for the residual test that declares a warm-started solution lost;
-* :func:`global_initial` — cold-start angles for one frame, without a warm start.
+  start-up) for the residual test that declares a warm-started solution lost.
+
+Cold-start angles for one frame are ``ProductionSolver(body).solve(Measurements(r))``.
 
 Method (details in ``docs/solver.md``): the body splits into independent components
 (agents linked by the kinematic chain or a shared clock). In each, agents are placed
@@ -25,6 +26,8 @@ from functools import lru_cache
 import numpy as np
 from numpy.typing import NDArray
 
+from solver.errors import OptionError
+
 FloatArray = NDArray[np.float64]
 
 
@@ -32,10 +35,10 @@ def fibonacci_sphere(n: int) -> FloatArray:
     """``n`` nearly uniform unit vectors (Fibonacci lattice), shape (n, 3).
 
     Raises:
-        ValueError: ``n`` < 2.
+        OptionError: ``n`` < 2 (a ``ValueError`` too).
     """
     if n < 2:
-        raise ValueError(f"fibonacci_sphere: n={n} must be at least 2")
+        raise OptionError(f"fibonacci_sphere: n={n} must be at least 2")
     i = np.arange(n, dtype=np.float64)
     z = 1.0 - (2.0 * i + 1.0) / n
     rho = np.sqrt(np.maximum(0.0, 1.0 - z * z))
@@ -95,12 +98,12 @@ def chi2_quantile(p: float, dof: int) -> float:
     Wilson–Hilferty start, safeguarded by bisection; relative accuracy ~1e-12.
 
     Raises:
-        ValueError: ``p`` not in (0, 1) or ``dof`` < 1.
+        OptionError: ``p`` not in (0, 1) or ``dof`` < 1 (a ``ValueError`` too).
     """
     if not 0.0 < p < 1.0:
-        raise ValueError(f"chi2_quantile: probability {p} must be in (0, 1)")
+        raise OptionError(f"chi2_quantile: probability {p} must be in (0, 1)")
     if dof < 1:
-        raise ValueError(f"chi2_quantile: dof={dof} must be at least 1")
+        raise OptionError(f"chi2_quantile: dof={dof} must be at least 1")
     k = float(dof)
     a = 0.5 * k
     # Wilson–Hilferty start, z from a rational approximation of the normal quantile.
@@ -134,18 +137,3 @@ def lost_threshold_table(p: float, max_dof: int) -> FloatArray:
     for k in range(1, max_dof + 1):
         out[k] = chi2_quantile(p, k) / k
     return out
-
-
-def global_initial(solver: object, ranges_m: FloatArray) -> tuple[FloatArray, FloatArray]:
-    """Cold-start (azimuth, polar) in rad for one frame from a :class:`ProductionSolver`.
-
-    A thin convenience over ``solver.solve(Measurements(ranges_m), None)``: the global
-    search plus refinement, returning just the angles.
-    """
-    from solver.api import Measurements
-    from solver.production import ProductionSolver
-
-    if not isinstance(solver, ProductionSolver):
-        raise TypeError("global_initial: solver must be a ProductionSolver")
-    res = solver.solve(Measurements(ranges_m=np.asarray(ranges_m, dtype=np.float64)), None)
-    return res.angles.azimuth, res.angles.polar
