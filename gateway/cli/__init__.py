@@ -21,6 +21,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "replay": ("gateway.cli.replay", "run the pipeline on a capture file"),
     "watch": ("gateway.cli.watch", "show live poses and health from Zenoh"),
     "check-config": ("gateway.cli.check_config", "validate a configuration file"),
+    "view": ("gateway.cli.view", "live view in the browser (HTTP on loopback)"),
     "demo": ("gateway.cli.demo", "simulated hub + daemon + watch, with a summary"),
     "experiments": ("experiments.cli", "reproduce the paper's experiments"),
 }
