@@ -5,7 +5,7 @@ VENV   ?= .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 
-.PHONY: demo test lint bench clean
+.PHONY: demo demo-view test lint bench clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -15,6 +15,10 @@ $(STAMP): pyproject.toml
 
 demo: $(STAMP)
 	$(VENV)/bin/uwb-gateway demo
+
+# The demo with the live view in the browser: prints its URL (loopback), Ctrl-C stops.
+demo-view: $(STAMP)
+	$(VENV)/bin/uwb-gateway demo --view
 
 test: $(STAMP)
 	$(PY) -m ruff check .

@@ -10,6 +10,7 @@ errors, uncaught exceptions and failed loads come in as events and are collected
 from __future__ import annotations
 
 import base64
+import fcntl
 import json
 import os
 import shutil
@@ -55,6 +56,16 @@ def find_or_install_chromium() -> str:
     pytest.skip(f"Chromium could not be installed with apt-get: {r.stderr.strip()[-500:]}")
 
 
+def _high_pipe() -> tuple[int, int]:
+    """A pipe whose ends are numbered 10 or more, so that moving them to fds 3 and 4 in
+    the child cannot overwrite one with the other."""
+    ends = []
+    for fd in os.pipe():
+        ends.append(fcntl.fcntl(fd, fcntl.F_DUPFD_CLOEXEC, 10))
+        os.close(fd)
+    return ends[0], ends[1]
+
+
 class Browser:
     """One headless Chromium with one page, driven over the DevTools pipe.
 
@@ -65,16 +76,17 @@ class Browser:
     """
 
     def __init__(self, exe: str, profile: Path, width: int = 1400, height: int = 1000) -> None:
-        cmd_r, self._cmd_w = os.pipe()      # we write commands; Chromium reads them (fd 3)
-        self._evt_r, evt_w = os.pipe()      # Chromium writes (fd 4); we read
+        cmd_r, self._cmd_w = _high_pipe()   # we write commands; Chromium reads them (fd 3)
+        self._evt_r, evt_w = _high_pipe()   # Chromium writes (fd 4); we read
         self.log_path = profile.parent / f"{profile.name}.stderr.log"
         self._log = open(self.log_path, "wb")  # noqa: SIM115 - closed in close()
         argv = [exe, *CHROMIUM_FLAGS, "--remote-debugging-pipe",
                 f"--user-data-dir={profile}", f"--window-size={width},{height}",
                 "about:blank"]
-        # The shell moves our pipe ends to fds 3 and 4, where Chromium expects them.
+        # bash (dash only knows fds 0-9) moves our pipe ends to fds 3 and 4, where
+        # Chromium expects them.
         self.proc = subprocess.Popen(
-            ["/bin/sh", "-c", f'exec "$0" "$@" 3<&{cmd_r} 4>&{evt_w} {cmd_r}<&- {evt_w}>&-',
+            ["/bin/bash", "-c", f'exec "$0" "$@" 3<&{cmd_r} 4>&{evt_w} {cmd_r}<&- {evt_w}>&-',
              *argv], pass_fds=(cmd_r, evt_w), stdin=subprocess.DEVNULL,
             stdout=self._log, stderr=self._log)
         os.close(cmd_r)

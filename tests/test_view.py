@@ -305,6 +305,17 @@ def test_cli_refuses_a_busy_port_and_a_bad_address() -> None:
     assert r.returncode == 2 and "expected HOST:PORT" in r.stderr, r.stderr
 
 
+def test_demo_view_on_a_busy_port_fails_before_starting_anything() -> None:
+    with socket.socket() as busy:
+        busy.bind(("127.0.0.1", 0))
+        busy.listen()
+        port = busy.getsockname()[1]
+        r = subprocess.run(gateway_argv("demo", "--view", f"127.0.0.1:{port}"),
+                           capture_output=True, text=True, timeout=60, env=subprocess_env())
+    assert r.returncode == 2 and f"127.0.0.1:{port}/ is in use" in r.stderr, r.stderr
+    assert "simulated hub" not in r.stdout
+
+
 def test_cli_stops_cleanly_on_sigterm() -> None:
     port = free_port()
     p = Proc(gateway_argv("view", "--http", f"127.0.0.1:{port}", "--connect",

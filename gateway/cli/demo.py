@@ -4,7 +4,9 @@ Starts ``uwb-sim`` on a pseudo-terminal (with its ground-truth file) and ``uwb-g
 run`` on that pty, both as subprocesses, on a free loopback Zenoh port; shows the live
 poses with their error against the simulator's truth for ``--duration`` seconds, then
 stops both (SIGTERM) and prints a summary: RMSE per agent next to its Cramér–Rao bound,
-iterations, latency and drops.
+iterations, latency and drops. With ``--view`` it also serves the browser view
+(:mod:`gateway.view`) on loopback, prints its URL and runs until Ctrl-C unless a
+``--duration`` is given.
 """
 
 from __future__ import annotations
@@ -20,16 +22,19 @@ from types import FrameType
 from typing import TYPE_CHECKING, Any
 
 from gateway.cli.child import ChildProcess
+from gateway.cli.view import DEFAULT_HTTP
 from gateway.config import KNOWN_PREDICTORS
 
 if TYPE_CHECKING:
+    from gateway.view.server import ViewServer
     from solver.body import Body
 
 
 def configure(p: argparse.ArgumentParser) -> None:
     """Options of ``demo``."""
-    p.add_argument("--duration", type=float, default=12.0,
-                   help="seconds of live view once poses flow (default 12)")
+    p.add_argument("--duration", type=float,
+                   help="seconds of live view once poses flow (default 12; with --view "
+                        "until Ctrl-C)")
     p.add_argument("--rate", type=float, default=100.0, help="round rate, Hz (default 100)")
     p.add_argument("--body", default="paper_arm", help="built-in body (default paper_arm)")
     p.add_argument("--motion", default="walk", help="simulated motion (default walk)")
@@ -42,7 +47,8 @@ def configure(p: argparse.ArgumentParser) -> None:
     p.add_argument("--startup-timeout", type=float, default=300.0,
                    help="seconds to wait for the first pose (the first start compiles "
                         "the solver)")
-
+    p.add_argument("--view", nargs="?", const=DEFAULT_HTTP, metavar="HOST:PORT",
+                   help=f"also serve the live view in the browser (default {DEFAULT_HTTP})")
 
 
 def _crlb_reference(body: Body, truth_file: Path, every: int = 10) -> dict[str, float]:
@@ -70,6 +76,25 @@ def _crlb_reference(body: Body, truth_file: Path, every: int = 10) -> dict[str, 
     return {n: float(np.sqrt(np.mean(np.square(v)))) for n, v in acc.items() if v}
 
 
+def _start_view(address: str, endpoint: str) -> ViewServer | None:
+    """The browser view of the demo's gateway, serving; None (reason printed) if it
+    cannot start, e.g. the address is in use."""
+    from gateway.errors import GatewayError
+    from gateway.view.server import ViewServer, parse_http_address
+    from gateway.zenoh_io import client_config
+
+    try:
+        host, port = parse_http_address(address)
+        view = ViewServer(host, port, ["demo"], client_config(connect=[endpoint],
+                                                              shared_memory=False))
+    except GatewayError as exc:
+        print(f"demo: {exc}", file=sys.stderr)
+        return None
+    view.start()
+    print(f"demo: live view at {view.url} (open it in a browser)", flush=True)
+    return view
+
+
 def main(args: argparse.Namespace) -> int:
     """Run the demo; 0 when poses flowed and everything stopped cleanly."""
     from gateway.cli.watcher import Watcher, format_summary
@@ -82,6 +107,10 @@ def main(args: argparse.Namespace) -> int:
 
     port = free_loopback_port()
     ep = f"tcp/127.0.0.1:{port}"
+    view = _start_view(args.view, ep) if args.view else None
+    if args.view and view is None:
+        return 2
+    duration = args.duration if args.duration is not None else (None if view else 12.0)
     env = dict(os.environ)
     env["PYTHONUNBUFFERED"] = "1"
     for k in ("NOTIFY_SOCKET", "WATCHDOG_USEC", "WATCHDOG_PID"):
@@ -138,7 +167,10 @@ def main(args: argparse.Namespace) -> int:
                 print(f"demo: no pose from the gateway:\n{gw.tail()}", file=sys.stderr)
                 return 1
             watcher.started = time.monotonic()
-            watcher.run(args.duration)
+            if view is not None:
+                print(f"demo: live view at {view.url}" + (" (Ctrl-C to stop)"
+                      if duration is None else f" for {duration:g} s"), flush=True)
+            watcher.run(duration)
             ok = True
         except KeyboardInterrupt:
             ok = any(v.poses for v in watcher.views.values()) if watcher else False
@@ -150,6 +182,8 @@ def main(args: argparse.Namespace) -> int:
             sim_rc = sim.stop()
             if watcher is not None:
                 watcher.close()
+            if view is not None:
+                view.close()
         print()
         print("summary")
         print(format_summary(summary))
@@ -161,6 +195,8 @@ def main(args: argparse.Namespace) -> int:
         except (OSError, ValueError) as exc:
             print(f"  (no CRLB reference: {exc})")
         print(f"  processes: gateway exit {gw_rc}, simulator exit {sim_rc}")
+        if view is None:
+            print("  (the same in the browser: uwb-gateway demo --view, or make demo-view)")
         if gw_rc != 0 and gw is not None:
             print(gw.tail(), file=sys.stderr)
     return 0 if ok and gw_rc == 0 and not interrupted["yes"] else 1

@@ -15,7 +15,8 @@ from gateway.cli.options import add_zenoh_options
 
 #: Where the page is served unless ``--http`` says otherwise: loopback only.
 DEFAULT_HTTP = "127.0.0.1:8080"
-#: Seconds between "still no gateway" notes while nothing arrives.
+#: When to note "still no gateway" while nothing arrives: after this many seconds, then
+#: every minute.
 WAITING_NOTE_S = 10.0
 
 
@@ -95,7 +96,7 @@ def main(args: argparse.Namespace) -> int:
             if args.duration is not None and waited >= args.duration:
                 break
             state = server.state()
-            if not state["gateways"] and waited % WAITING_NOTE_S == 0:
+            if not state["gateways"] and (waited == WAITING_NOTE_S or waited % 60 == 0):
                 where = ", ".join(args.connect or args.listen or ["the Zenoh config's"])
                 print(f"view: no gateway seen yet on {where} after {waited:.0f} s; "
                       "still listening", flush=True)

@@ -34,6 +34,10 @@ REJECTED_RANGE_KEYS: tuple[str, ...] = ("unknown_agents", "tx_invalid", "missing
                                         "implausible", "clock_rejects")
 
 
+#: Seconds without a pose after which a gateway's pose rate shows as 0.
+STALE_S = 2.0
+
+
 class InfoError(GatewayError):
     """An ``info`` reply without a usable body; the message names the field at fault."""
 
@@ -127,6 +131,8 @@ def health_from_status(st: Status) -> dict[str, Any]:
     ranges = {k: _count(_get(f, "ranges", k)) for k in REJECTED_RANGE_KEYS}
     counted = [v for v in ranges.values() if v is not None]
     range_errors = _count(f.get("range_errors"))
+    known = [*counted, *([] if range_errors is None else [range_errors])]
+    rejected = sum(known) if known else None
     hub = _get(f, "hub")
     hub_out = None
     if isinstance(hub, Mapping):
@@ -152,8 +158,7 @@ def health_from_status(st: Status) -> dict[str, Any]:
         "skipped": st.skipped,
         "deadline_misses": st.deadline_misses,
         "keeping_up": st.keeping_up,
-        "rejected_ranges": sum(counted) + (range_errors or 0) if counted or range_errors
-        is not None else None,
+        "rejected_ranges": rejected,
         "ranges": {**ranges, "range_errors": range_errors},
         "frame_errors": st.frame_errors,
         "seq_gaps": st.seq_gaps,
@@ -194,6 +199,14 @@ class GatewayState:
     info_error: str | None = None
     meta_v: int = 0
     rate: RateMeter = field(default_factory=lambda: RateMeter(1.0))
+    last_pose_s: float | None = None  # monotonic
+
+    def rate_hz(self, now_s: float) -> float | None:
+        """The pose rate, Hz; 0 once no pose came for :data:`STALE_S` (the meter itself
+        only moves when a pose arrives)."""
+        if self.last_pose_s is not None and now_s - self.last_pose_s > STALE_S:
+            return 0.0
+        return self.rate.rate
 
 
 class ViewModel:
@@ -231,7 +244,8 @@ class ViewModel:
             s = self._state(key_gateway(key))
             s.pose = page
             s.poses += 1
-            s.rate.update(s.poses, time.monotonic())
+            s.last_pose_s = time.monotonic()
+            s.rate.update(s.poses, s.last_pose_s)
             if s.alive is not True:
                 s.alive = True
                 s.meta_v = self._version + 1
@@ -294,14 +308,15 @@ class ViewModel:
         has already pushed; only newer parts go into the frame, and only the newest pose.
         """
         out = []
+        now = time.monotonic()
         with self._lock:
             for gid, s in sorted(self._gw.items()):
                 last = sent.get(gid, (0, 0, 0, 0))
-                now = (s.pose_v, s.health_v, s.body_v, s.meta_v)
-                if now == last:
+                versions = (s.pose_v, s.health_v, s.body_v, s.meta_v)
+                if versions == last:
                     continue
                 item: dict[str, Any] = {"id": gid, "alive": s.alive, "poses": s.poses,
-                                        "rate_hz": s.rate.rate}
+                                        "rate_hz": s.rate_hz(now)}
                 if s.pose_v != last[0]:
                     item["pose"] = s.pose
                 if s.health_v != last[1]:
@@ -309,7 +324,7 @@ class ViewModel:
                 if s.body_v != last[2]:
                     item["body"] = s.body
                     item["info_error"] = s.info_error
-                sent[gid] = now
+                sent[gid] = versions
                 out.append(item)
             malformed = self.malformed
         if not out:
@@ -318,9 +333,10 @@ class ViewModel:
 
     def snapshot(self) -> dict[str, Any]:
         """Everything, for ``/api/state`` (counts per gateway; no pose history)."""
+        now = time.monotonic()
         with self._lock:
             return {
-                "gateways": {g: {"alive": s.alive, "poses": s.poses, "rate_hz": s.rate.rate,
+                "gateways": {g: {"alive": s.alive, "poses": s.poses, "rate_hz": s.rate_hz(now),
                                  "body": s.body is not None, "info_error": s.info_error,
                                  "seq": None if s.pose is None else s.pose["seq"]}
                              for g, s in sorted(self._gw.items())},

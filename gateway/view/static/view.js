@@ -144,7 +144,7 @@ function camera(g, w, h) {
   }
   const { c, r } = g.frame;
   const v = g.view;
-  const dist = (r * 3.2) / v.zoom;
+  const dist = (r * 2.6) / v.zoom;
   const f = Math.min(w, h) * 1.15;
   const cy = Math.cos(v.yaw), sy = Math.sin(v.yaw), cp = Math.cos(v.pitch), sp = Math.sin(v.pitch);
   return (p) => {
