@@ -15,11 +15,13 @@ const AGENT = "#26c6da";
 const ANCHOR = "#9fb3c8";
 const JOINT = "#f2f2f2";
 const AXES = ["#e06666", "#6abf69", "#6f8ee8"];   // x, y, z
+// Series colours, one per agent (16 before one repeats), none near the limb orange.
 const PALETTE = ["#26c6da", "#ba68c8", "#9ccc65", "#f06292", "#4db6ac", "#7986cb",
-                 "#e6ee9c", "#90a4ae", "#4fc3f7", "#aed581", "#ce93d8", "#80cbc4"];
+                 "#e6ee9c", "#90a4ae", "#4fc3f7", "#fff176", "#ce93d8", "#a1887f",
+                 "#64b5f6", "#81c784", "#b39ddb", "#f48fb1"];
 const TRAIL_S = 2.0;          // trail length, s of gateway time
 const SERIES_S = 20.0;        // time-series window, s
-const DEFAULT_VIEW = { yaw: 0.6, pitch: 0.35, zoom: 1.0 };
+const DEFAULT_VIEW = { yaw: 0.4, pitch: 0.3, zoom: 1.0 };  // from the front-left, above
 
 // --- errors: shown on the page and reported to the server (the tests read both) ------
 const errorsBox = document.getElementById("errors");
@@ -144,8 +146,8 @@ function camera(g, w, h) {
   }
   const { c, r } = g.frame;
   const v = g.view;
-  const dist = (r * 2.6) / v.zoom;
-  const f = Math.min(w, h) * 1.15;
+  const dist = (r * 3.0) / v.zoom;
+  const f = Math.min(w, h);
   const cy = Math.cos(v.yaw), sy = Math.sin(v.yaw), cp = Math.cos(v.pitch), sp = Math.sin(v.pitch);
   return (p) => {
     const x = p[0] - c[0], y = -(p[1] - c[1]), z = p[2] - c[2];
@@ -188,6 +190,8 @@ function drawScene(g) {
     line([0, 0, 0], e, AXES[k], 1.5);
   }
   ctx.font = "12px system-ui, sans-serif";
+  ctx.fillStyle = "#5d6673";
+  ctx.fillText("grid 10 cm · spheres: position_std · trail 2 s", 10, h - 10);
   if (!g.body) {
     ctx.fillStyle = "#8a94a3";
     ctx.fillText(g.infoError ? `body unusable: ${g.infoError}` : "fetching the body (uwb/" +
@@ -379,7 +383,7 @@ function drawSeries(g) {
     let c = box.querySelector(`canvas[data-agent="${CSS.escape(n)}"]`);
     if (!c) {
       c = document.createElement("canvas");
-      c.className = "pos"; c.dataset.agent = n; c.width = 960; c.height = 80;
+      c.className = "pos"; c.dataset.agent = n; c.width = 476; c.height = 80;
       box.append(c);
     }
     const hist = g.history.get(n) || [];
