@@ -56,6 +56,22 @@ def find_or_install_chromium() -> str:
     pytest.skip(f"Chromium could not be installed with apt-get: {r.stderr.strip()[-500:]}")
 
 
+def skip_unless_it_runs(exe: str) -> None:
+    """Skip the calling test, with Chromium's own words, if it cannot render a page."""
+    import tempfile
+
+    with tempfile.TemporaryDirectory(prefix="uwb-chromium-") as profile:
+        try:
+            r = subprocess.run([exe, *CHROMIUM_FLAGS, f"--user-data-dir={profile}",
+                                "--dump-dom", "data:text/html,<p>ok</p>"],
+                               capture_output=True, text=True, timeout=120)
+        except (OSError, subprocess.TimeoutExpired) as exc:
+            pytest.skip(f"{exe} cannot run headless here: {exc}")
+    if "<p>ok</p>" not in r.stdout:
+        pytest.skip(f"{exe} cannot run headless here (exit {r.returncode}): "
+                    f"{r.stderr.strip()[-500:]}")
+
+
 def _high_pipe() -> tuple[int, int]:
     """A pipe whose ends are numbered 10 or more, so that moving them to fds 3 and 4 in
     the child cannot overwrite one with the other."""

@@ -111,6 +111,19 @@ def test_poses_are_coalesced_into_the_newest() -> None:
         assert "pose" not in frame["gateways"][0]
 
 
+def test_malformed_samples_alone_are_pushed() -> None:
+    m = ViewModel()
+    sent: dict[str, tuple[int, int, int, int]] = {}
+    assert m.frame_since(sent) is None
+    v = m.version
+    m.set_malformed(3, "uwb/x/pose: agents: missing")
+    assert m.wait(v, 0.0) != v  # wakes the pushers
+    frame = m.frame_since(sent)
+    assert frame == {"gateways": [], "malformed": 3,
+                     "last_malformed": "uwb/x/pose: agents: missing"}
+    assert m.frame_since(sent) is None
+
+
 def test_gateways_are_kept_apart_and_a_restart_refetches_the_body() -> None:
     m = ViewModel()
     m.on_pose("uwb/left/pose", parse_pose(pose_json("left", 1)))
@@ -291,6 +304,26 @@ def test_an_address_in_use_is_a_clear_error() -> None:
             ViewServer("127.0.0.1", port, ["*"], client_config(shared_memory=False))
 
 
+def test_zenoh_session_of_the_view(tmp_path: Path) -> None:
+    from gateway.cli.view import view_zenoh_config
+
+    default = view_zenoh_config(None, None, None, None)
+    assert json.loads(default.get_json("connect/endpoints")) == ["tcp/127.0.0.1:7447"]
+    assert json.loads(default.get_json("listen/endpoints")) == []
+    assert json.loads(default.get_json("scouting/multicast/enabled")) is False
+    assert json.loads(default.get_json("transport/shared_memory/enabled")) is False
+    f = tmp_path / "z.json5"
+    f.write_text('{mode: "client", connect: {endpoints: ["tcp/127.0.0.1:9"]},'
+                 ' scouting: {multicast: {enabled: true}}}')
+    conf = view_zenoh_config(str(f), None, None, None)
+    assert json.loads(conf.get_json("mode")) == "client"
+    assert json.loads(conf.get_json("connect/endpoints")) == ["tcp/127.0.0.1:9"]
+    assert json.loads(conf.get_json("scouting/multicast/enabled")) is False  # never on
+    conf = view_zenoh_config(str(f), "peer", None, ["tcp/127.0.0.1:10"])
+    assert json.loads(conf.get_json("mode")) == "peer"
+    assert json.loads(conf.get_json("connect/endpoints")) == ["tcp/127.0.0.1:10"]
+
+
 def test_cli_refuses_a_busy_port_and_a_bad_address() -> None:
     with socket.socket() as busy:
         busy.bind(("127.0.0.1", 0))
@@ -336,9 +369,11 @@ AGENT_RGB = (0x26, 0xC6, 0xDA)
 @pytest.fixture(scope="session")
 def chromium() -> str:
     """Debian's Chromium (installed with apt-get when missing and running as root)."""
-    from browser_helpers import find_or_install_chromium
+    from browser_helpers import find_or_install_chromium, skip_unless_it_runs
 
-    return find_or_install_chromium()
+    exe = find_or_install_chromium()
+    skip_unless_it_runs(exe)
+    return exe
 
 
 def _colour_mask(png: bytes, rgb: tuple[int, int, int], tol: int = 40) -> Any:
@@ -412,6 +447,11 @@ def test_browser_shows_the_live_skeleton(tmp_path: Path, chromium: str) -> None:
             # The middle of each limb is drawn in the limb colour (5 px wide line).
             mx, my = int((ax + bx) / 2), int((ay + by) / 2)
             assert limb[my - 4:my + 5, mx - 4:mx + 5].sum() > 0, ((ax, ay), (bx, by))
+        # The gateway goes away: its liveliness token with it, and the page says so.
+        gw.stop()
+        gw = None
+        browser.wait_for(f"{sel}.querySelector('.alive').textContent === 'gone'",
+                         EVENT_TIMEOUT_S)
         errors = browser.console_errors()
         assert errors == [], errors
         assert browser.evaluate("document.getElementById('errors').hidden") is True

@@ -277,6 +277,14 @@ class ViewModel:
             s.body, s.info_error = body, error
             s.body_v = self._bump()
 
+    def set_malformed(self, count: int, last: str | None) -> None:
+        """Note the subscription's count of refused samples (and the latest reason); a
+        change is pushed like any other, so a peer sending only garbage is seen."""
+        with self._lock:
+            if count != self.malformed:
+                self.malformed, self.last_malformed = count, last
+                self._bump()
+
     def note_client_error(self, text: str, keep: int = 50) -> None:
         """Keep an error the page reported (shown in the log, read by the tests)."""
         with self._lock:
@@ -305,7 +313,8 @@ class ViewModel:
         """What changed since the versions in ``sent`` (updated in place), or None.
 
         ``sent`` maps a gateway to the (pose, health, body, meta) versions a connection
-        has already pushed; only newer parts go into the frame, and only the newest pose.
+        has already pushed (and ``""`` to the malformed count it showed); only newer parts
+        go into the frame, and only the newest pose.
         """
         out = []
         now = time.monotonic()
@@ -326,10 +335,12 @@ class ViewModel:
                     item["info_error"] = s.info_error
                 sent[gid] = versions
                 out.append(item)
-            malformed = self.malformed
-        if not out:
+            malformed, last_malformed = self.malformed, self.last_malformed
+            shown = sent.get("", (0, 0, 0, 0))[0]
+            sent[""] = (malformed, 0, 0, 0)
+        if not out and malformed == shown:
             return None
-        return {"gateways": out, "malformed": malformed, "last_malformed": self.last_malformed}
+        return {"gateways": out, "malformed": malformed, "last_malformed": last_malformed}
 
     def snapshot(self) -> dict[str, Any]:
         """Everything, for ``/api/state`` (counts per gateway; no pose history)."""

@@ -189,7 +189,8 @@ class ViewServer:
                  *, max_hz: float = 30.0) -> None:
         self.model = ViewModel()
         self.max_hz = max_hz
-        self.gateways = list(gateways)
+        # The same id twice would deliver every sample twice (and count it twice).
+        self.gateways = list(dict.fromkeys(gateways))
         self.stopping = threading.Event()
         self._threads: list[threading.Thread] = []
         try:
@@ -235,9 +236,7 @@ class ViewServer:
         malformed = sum(s.counts.malformed for s in self.subscriptions)
         last = next((s.counts.last_error for s in self.subscriptions if s.counts.last_error),
                     None)
-        if malformed != self.model.malformed:
-            self.model.malformed = malformed
-            self.model.last_malformed = last
+        self.model.set_malformed(malformed, last)
 
     def _fetch_info(self) -> None:
         tried: dict[str, float] = {}
