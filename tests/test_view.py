@@ -60,7 +60,8 @@ def status_json(gid: str, **extra: Any) -> str:
     """A status with the fields the health panel reads."""
     d: dict[str, Any] = {
         "gateway": gid, "time": 1.7e9, "uptime_s": 12.5, "period_s": 0.01,
-        "serial": {"state": "connected", "port": "/dev/ttyACM0", "last_error": None},
+        "serial": {"state": "connected", "port": "/dev/ttyACM0", "last_error": None,
+                   "bytes_per_s": 12500.0, "line_use": 0.11},
         "rounds": {"skipped": 3, "deadline_misses": 1, "keeping_up": True},
         "ranges": {"rounds": 100, "missing": 4, "implausible": 1, "clock_rejects": 0,
                    "tx_invalid": 0, "unknown_agents": 2, "reboots": 0},
@@ -143,6 +144,7 @@ def test_health_picks_the_panel_figures_from_a_status() -> None:
     h = health_from_status(parse_status(status_json("a")))
     assert h["serial_state"] == "connected" and h["serial_port"] == "/dev/ttyACM0"
     assert h["round_rate_hz"] == pytest.approx(100.0)
+    assert (h["serial_bytes_per_s"], h["serial_line_use"]) == (12500.0, 0.11)
     assert (h["latency_p50_us"], h["latency_p99_us"]) == (410.0, 900.5)
     assert (h["skipped"], h["deadline_misses"], h["keeping_up"]) == (3, 1, True)
     assert h["rejected_ranges"] == 4 + 1 + 2 + 1  # missing, implausible, unknown, refused

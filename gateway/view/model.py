@@ -152,6 +152,8 @@ def health_from_status(st: Status) -> dict[str, Any]:
         "serial_state": st.serial_state,
         "serial_port": port if isinstance(port, str) else None,
         "serial_error": last_error if isinstance(last_error, str) else None,
+        "serial_bytes_per_s": _number(_get(f, "serial", "bytes_per_s")),
+        "serial_line_use": _number(_get(f, "serial", "line_use")),
         "round_rate_hz": 1.0 / period if period else None,
         "latency_p50_us": _number(_get(f, "latency_us", "p50")),
         "latency_p99_us": _number(_get(f, "latency_us", "p99")),

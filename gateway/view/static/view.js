@@ -50,6 +50,8 @@ let posesReceived = 0;
 const fmt = (v, digits = 1, unit = "") =>
   (v === null || v === undefined || Number.isNaN(v)) ? "–" : `${Number(v).toFixed(digits)}${unit}`;
 
+const scaled = (v, k) => (v === null || v === undefined) ? null : v * k;
+
 function setupCanvas(canvas) {
   // Draw in device pixels so lines stay sharp; the CSS size stays fixed.
   const dpr = window.devicePixelRatio || 1;
@@ -303,6 +305,9 @@ function drawHealth(g) {
     ["serial", `${h.serial_state ?? "–"}${h.serial_port ? " · " + h.serial_port : ""}`,
       h.serial_state === "connected" ? "ok" : h.serial_state ? "bad" : "", h.serial_error || ""],
     ["pose rate", `${fmt(g.rate, 1, " Hz")} (hub ${fmt(h.round_rate_hz, 1, " Hz")})`, ""],
+    ["serial bytes", `${fmt(scaled(h.serial_bytes_per_s, 1e-3), 1, " kB/s")} · ` +
+      `${fmt(scaled(h.serial_line_use, 100), 0, " % of the line")}`,
+      h.serial_line_use > 0.9 ? "bad" : "", "bytes received per second and the share of the baud rate they use"],
     ["latency p50 / p99", `${fmt(h.latency_p50_us, 0)} / ${fmt(h.latency_p99_us, 0)} µs`, ""],
     ["skipped rounds", `${h.skipped ?? "–"}${h.keeping_up === false ? " · BEHIND" : ""}`,
       h.skipped ? "warn" : "", "rounds the solver skipped to stay fresh (newest wins)"],
