@@ -469,6 +469,27 @@ def test_browser_shows_the_live_skeleton(tmp_path: Path, chromium: str) -> None:
         sim.stop()
 
 
+@pytest.mark.slow
+@pytest.mark.usefixtures("warm_solver_cache")
+def test_demo_serves_the_view_and_keeps_its_summary() -> None:
+    import re
+
+    demo = Proc(gateway_argv("demo", "--view", "127.0.0.1:0", "--duration", "4"),
+                subprocess_env(), "demo")
+    try:
+        line = demo.wait_line("demo: live view at http://127.0.0.1:")
+        m = re.search(r"http://127\.0\.0\.1:(\d+)/", line)
+        assert m, line
+        # The view shows the demo's gateway, poses and body (fetched from its info).
+        _wait_state(int(m[1]), lambda s: s["gateways"].get("demo", {}).get("poses")
+                    and s["gateways"]["demo"]["body"])
+        assert demo.p.wait(EVENT_TIMEOUT_S * 3) == 0, demo.output()[-3000:]
+    finally:
+        demo.stop()
+    out = demo.output()
+    assert "RMSE" in out[out.index("summary"):] and "gateway exit 0" in out
+
+
 def test_view_command_is_registered() -> None:
     r = subprocess.run([sys.executable, "-m", "gateway.cli", "view", "--help"],
                        capture_output=True, text=True, timeout=60, cwd=REPO)
