@@ -286,6 +286,20 @@ def test_server_serves_the_page_and_pushes_validated_samples(
     c.close()
 
 
+def test_a_foreign_host_header_is_refused_on_loopback(fake_gateway: tuple[str, Any]) -> None:
+    conf = client_config(connect=[fake_gateway[0]], shared_memory=False)
+    with ViewServer("127.0.0.1", 0, ["*"], conf) as view:
+        view.start()
+        for host, status in ((f"localhost:{view.port}", 200), (f"127.0.0.1:{view.port}", 200),
+                             (f"evil.example:{view.port}", 403), ("127.0.0.1:1", 403)):
+            c = http.client.HTTPConnection("127.0.0.1", view.port, timeout=10)
+            c.request("GET", "/api/state", headers={"Host": host})
+            r = c.getresponse()
+            r.read()
+            c.close()
+            assert r.status == status, host
+
+
 def test_the_page_reports_its_errors_to_the_server(fake_gateway: tuple[str, Any]) -> None:
     conf = client_config(connect=[fake_gateway[0]], shared_memory=False)
     with ViewServer("127.0.0.1", 0, ["*"], conf) as view:

@@ -134,7 +134,18 @@ class _Handler(BaseHTTPRequestHandler):
         self.end_headers()
         self.wfile.write(body)
 
+    def _host_refused(self) -> bool:
+        # DNS rebinding: a web page elsewhere could point its own name at 127.0.0.1 and
+        # read the poses; on loopback only requests naming a loopback host are served.
+        allowed = self.server.view.allowed_hosts
+        if allowed is None or self.headers.get("Host", "").lower() in allowed:
+            return False
+        self._send(403, b"unexpected Host header\n", "text/plain; charset=utf-8")
+        return True
+
     def do_GET(self) -> None:
+        if self._host_refused():
+            return
         path = self.path.split("?", 1)[0]
         view = self.server.view
         if path == "/events":
@@ -155,6 +166,8 @@ class _Handler(BaseHTTPRequestHandler):
                    cache=name != "index.html")
 
     def do_POST(self) -> None:
+        if self._host_refused():
+            return
         if self.path != "/api/client-error":
             self._send(404, b"not found\n", "text/plain; charset=utf-8")
             return
@@ -216,6 +229,11 @@ class ViewServer:
             raise
         h, p = self.httpd.server_address[:2]
         self.host, self.port = str(h), int(p)
+        #: Host headers served (None: any, when bound beyond loopback on purpose).
+        self.allowed_hosts: frozenset[str] | None = frozenset(
+            f"{name}:{self.port}" for name in
+            ("localhost", "127.0.0.1", "[::1]", self.host, f"[{self.host}]")
+        ) if is_loopback(self.host) else None
 
     @property
     def url(self) -> str:
