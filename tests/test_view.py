@@ -394,9 +394,12 @@ def chromium() -> str:
 
 def _colour_mask(png: bytes, rgb: tuple[int, int, int], tol: int = 40) -> Any:
     import numpy as np
-    from PIL import Image
 
-    img = np.asarray(Image.open(io.BytesIO(png)).convert("RGB")).astype(int)
+    # Pillow comes with matplotlib (the "plots" extra that make test installs).
+    pil_image = pytest.importorskip("PIL.Image", reason="reading the screenshot needs "
+                                    "Pillow (pip install -e '.[dev,plots]')")
+
+    img = np.asarray(pil_image.open(io.BytesIO(png)).convert("RGB")).astype(int)
     return (np.abs(img - np.array(rgb)) <= tol).all(axis=2)
 
 
@@ -440,6 +443,20 @@ def test_browser_shows_the_live_skeleton(tmp_path: Path, chromium: str) -> None:
         assert in_scene >= 300, f"limb colour in the 3D view: {in_scene} pixels"
         assert limb.sum() - in_scene < 20, "the limb colour is used outside the 3D view"
         assert agent[y0:y1, x0:x1].sum() >= 60
+        # Orbit and zoom with real input events on the 3D view.
+        cx, cy = (x0 + x1) / 2, (y0 + y1) / 2
+        before = browser.evaluate(f"gateways.get('{gid}').view")
+        browser.call("Input.dispatchMouseEvent", {"type": "mouseWheel", "x": cx, "y": cy,
+                                                  "deltaX": 0, "deltaY": -400})
+        for kind, dx, buttons in (("mousePressed", 0, 1), ("mouseMoved", 60, 1),
+                                  ("mouseMoved", 120, 1), ("mouseReleased", 120, 0)):
+            browser.call("Input.dispatchMouseEvent", {
+                "type": kind, "x": cx + dx, "y": cy, "button": "left", "buttons": buttons,
+                "clickCount": 1})
+        after = browser.wait_for(f"(() => {{ const v = gateways.get('{gid}').view; "
+                                 f"return v.zoom > {before['zoom']} && v.yaw > "
+                                 f"{before['yaw']} ? v : null; }})()", 10.0)
+        assert after["yaw"] == pytest.approx(before["yaw"] + 1.2)  # 0.01 rad per pixel
         received = browser.evaluate(f"Number({sel}.dataset.poses)")
         served = json.loads(_get(http_port, "/api/state")[2])["gateways"][gid]["poses"]
         assert received * 2 < served, (received, served)  # coalesced, not queued
