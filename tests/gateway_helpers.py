@@ -78,12 +78,14 @@ class Collector:
     Pose and status samples are validated as every shipped consumer does
     (:mod:`gateway.client`): one that does not follow the schema is not queued but kept
     in ``malformed`` with the reason, so a test sees exactly what a client would get.
+    ``validate=False`` is for tests of the transport itself, which put placeholder text.
     """
 
-    def __init__(self) -> None:
+    def __init__(self, validate: bool = True) -> None:
         self.q: queue.Queue[tuple[str, Any, float]] = queue.Queue()
         self.deletes: queue.Queue[str] = queue.Queue()
         self.malformed: list[tuple[str, str]] = []
+        self._validate = validate
 
     def __call__(self, sample: Any) -> None:
         from gateway.client import SampleError, parse_pose, parse_status
@@ -94,7 +96,8 @@ class Collector:
             self.deletes.put(key)
             return
         text = sample.payload.to_string()
-        check = {"pose": parse_pose, "status": parse_status}.get(key.rsplit("/", 1)[-1])
+        check = {"pose": parse_pose, "status": parse_status}.get(key.rsplit("/", 1)[-1]) \
+            if self._validate else None
         if check is not None:
             try:
                 check(text)

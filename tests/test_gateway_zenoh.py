@@ -82,7 +82,7 @@ def test_publish_liveliness_and_info() -> None:
     cfg = with_overrides(default_config(), gateway_id="t1", listen=[endpoint(port)])
     watcher = open_test_session(connect=[endpoint(port)])
     alive = Collector()
-    samples = Collector()
+    samples = Collector(validate=False)  # placeholder texts: the plumbing is under test
     try:
         lsub = watcher.liveliness().declare_subscriber("uwb/*", alive)
         sub = watcher.declare_subscriber("uwb/t1/**", samples)
