@@ -4,19 +4,25 @@
 off the serial port) and returns the complete, valid frames they finish, each wrapped
 in a :class:`DecodedFrame` with the number of frames lost on the link before it and
 whether it announces a hub reboot. A valid frame whose seq was already accepted (the
-newest one, or one of the :data:`SEQ_WINDOW` before it) is a repeat: counted in
-``duplicates``, never returned again, no gap. A frame up to that far behind the newest
-whose seq had not been seen arrives ``late``: returned once. Everything that is not a
-valid frame is counted by reason (see :data:`COUNTER_KEYS`) and, by default, logged
-(rate-limited); with ``strict=True`` the first error is raised instead (pyubx2's
-``quitonerror`` idea).
+newest one, or one of the :data:`SEQ_WINDOW` before it) with the same bytes is a repeat:
+counted in ``duplicates``, never returned again, no gap; with other bytes one of the two
+is not the hub's (``seq_conflicts``): it is returned, flagged, so the hub's frame is
+never the one dropped. A frame up to that far behind the newest whose seq had not been
+seen arrives ``late``: returned once. A frame whose seq is far from the newest (more
+than :data:`SEQ_WINDOW` + 1 ahead or :data:`SEQ_WINDOW` behind) is held until the next
+frame confirms the jump (then the gap is counted once); a single frame the stream does
+not confirm is dropped and counted in ``seq_outliers``, so one rogue valid-CRC frame
+cannot claim 65,535 lost frames. Everything that is not a valid frame is counted by
+reason (see :data:`COUNTER_KEYS`) and, by default, logged (rate-limited); with
+``strict=True`` the first error is raised instead (pyubx2's ``quitonerror`` idea).
 
 Framing works on whole blocks: ``bytes.split`` finds every 0x00 delimiter of a chunk
 at C speed, and only the bytes of the one unfinished frame are kept between calls. A
 run of non-zero bytes longer than :data:`drivers.protocol.MAX_ENCODED` cannot be a
 frame; it is dropped as it arrives (never buffered whole) and the decoder
 resynchronises at the next 0x00. Memory is therefore bounded by
-``MAX_ENCODED`` plus the chunk the caller passes in.
+``MAX_ENCODED`` plus the chunk the caller passes in (plus at most
+:data:`MAX_CANDIDATES` held frames and the references to the window's frames).
 """
 
 from __future__ import annotations
@@ -48,8 +54,10 @@ COUNTER_KEYS: tuple[str, ...] = (
     "oversize",  # runs of junk longer than MAX_ENCODED, each counted once
     "seq_gaps",  # frames lost on the link, from seq gaps (16-bit wrap)
     "hub_reboots",  # HELLO frames whose seq did not follow
-    "duplicates",  # valid frames whose seq was already accepted: dropped, no gap
+    "duplicates",  # valid frames repeating an accepted one byte for byte: dropped, no gap
     "late",  # frames behind a newer one, not seen before (in seq_gaps already): returned
+    "seq_conflicts",  # frames with an accepted seq but other bytes: returned, conflict=True
+    "seq_outliers",  # frames with a far-off seq the next frames did not confirm: dropped
 )
 
 #: Modulus of the 16-bit frame sequence number.
@@ -59,6 +67,15 @@ SEQ_MOD = 1 << 16
 #: a late arrival (a bridge re-sending its buffer), not a jump forward by ~65,000 frames.
 SEQ_WINDOW = 32
 _SEEN_MASK = (1 << (SEQ_WINDOW + 1)) - 1
+#: Slots of the ring of the window's wire bytes (a power of two > SEQ_WINDOW + 1).
+_RING = 64
+
+#: At most this many frames with a far-off seq are held at once, waiting for a frame
+#: that confirms one of them. One rogue frame right after a real jump needs two.
+MAX_CANDIDATES = 3
+#: A held frame is dropped (``seq_outliers``) once this many frames have continued the
+#: accepted stream after it: one rogue frame near the stream cannot overrule a real jump.
+OVERRULED_AFTER = 2
 
 #: Called with the error and the wire bytes of the dropped frame (without delimiter).
 ErrorHandler = Callable[[FrameError, bytes], None]
@@ -78,7 +95,13 @@ class DecodedFrame:
         raw: the wire bytes of this frame, COBS-encoded, including the 0x00 delimiter.
         late: the frame arrived after a newer one (within :data:`SEQ_WINDOW` seqs) and
             had not been seen: returned once, out of seq order; it was counted in
-            ``seq_gaps`` when the newer one came, and ``lost_before`` is 0.
+            ``seq_gaps`` when the newer one came, and ``lost_before`` is 0. Also set
+            for a ``conflict`` frame, so consumers keep it off their time base.
+        conflict: a frame with this seq was already accepted with other bytes: one of
+            the two is not the hub's (a rogue or corrupt frame whose CRC happened to
+            pass) and the decoder cannot tell which, so it returns both rather than
+            drop the hub's; counted in ``seq_conflicts``, ``late`` is set,
+            ``lost_before`` is 0.
     """
 
     frame: Frame
@@ -86,6 +109,16 @@ class DecodedFrame:
     reboot: bool
     raw: bytes
     late: bool = False
+    conflict: bool = False
+
+
+@dataclass(slots=True)
+class _Candidate:
+    """A valid frame with a far-off seq, held until a later frame confirms it."""
+
+    frame: Frame
+    enc: bytes
+    overruled: int = 0  # frames that continued the accepted stream since it came
 
 
 class RateLimitedLog:
@@ -146,7 +179,14 @@ class StreamDecoder:
         self._buf = bytearray()  # the unfinished frame: at most MAX_ENCODED bytes
         self._discarding = False  # inside an oversize run or a resync: drop to next 0x00
         self._last_seq: int | None = None  # seq of the newest accepted frame
+        # False while the newest seq rests on the first frame after start / reset_seq()
+        # alone: a confirmed jump away from it then re-bases without counting a gap
+        self._confirmed = False
         self._seen = 0  # bit k: seq (newest - k) was accepted, k = 0..SEQ_WINDOW
+        # slot seq % _RING: the wire bytes accepted with that seq (valid while its bit
+        # of _seen is set); tells a byte-identical repeat from a conflicting frame
+        self._raw: list[tuple[bytes, ...]] = [()] * _RING
+        self._candidates: list[_Candidate] = []  # far-off frames awaiting confirmation
         self._last_hello = b""  # wire bytes of the last accepted HELLO: tells a repeat
         # strict mode: the rest of the chunk after the frame that raised
         self._carry: tuple[list[tuple[list[bytes], int]], bytes] | None = None
@@ -220,10 +260,26 @@ class StreamDecoder:
         self._discarding = True
 
     def reset_seq(self) -> None:
-        """Forget the last seq, so the next frame counts no gap (e.g. after a reconnect)."""
+        """Forget the last seq, so the next frame counts no gap (e.g. after a reconnect).
+
+        Frames still held for confirmation (:attr:`pending`) are dropped and counted in
+        ``seq_outliers``.
+        """
+        self._counts["seq_outliers"] += len(self._candidates)
+        self._candidates.clear()
         self._last_seq = None
+        self._confirmed = False
         self._seen = 0
         self._last_hello = b""
+
+    @property
+    def pending(self) -> int:
+        """Valid frames with a far-off seq held until a later frame confirms them.
+
+        They are neither returned nor counted yet; a stream that ends here leaves them
+        unreturned (at most :data:`MAX_CANDIDATES`).
+        """
+        return len(self._candidates)
 
     @property
     def buffered(self) -> int:
@@ -276,45 +332,159 @@ class StreamDecoder:
         except FrameError as err:
             self._error(err, enc)
             return
+        self._seq(frame, enc, out)
+
+    def _seq(self, frame: Frame, enc: bytes, out: list[DecodedFrame]) -> None:
+        """Place a valid frame by its seq: return it, hold it, or count it as dropped."""
         counts = self._counts
         seq = frame.seq
         last = self._last_seq
-        ahead = 1 if last is None else (seq - last) % SEQ_MOD
+        if last is None:
+            # the first frame: nothing to compare it with, so it is taken as it is
+            self._advance(seq, enc, 1)
+            self._emit(frame, enc, 0, False, out)
+            return
+        ahead = (seq - last) % SEQ_MOD
+        far = SEQ_WINDOW + 1 < ahead < SEQ_MOD - SEQ_WINDOW
+        if self._candidates:
+            # Which does this frame continue, the accepted stream or a held frame? A far
+            # one can only confirm a held frame. While the newest seq rests on the first
+            # frame alone, any held frame it confirms wins (that first frame may be the
+            # odd one); otherwise a frame a few ahead of the newest continues whichever
+            # of the two it follows more closely (a rogue just ahead of the stream must
+            # not outvote a real jump the next frame confirms).
+            if far or not self._confirmed:
+                beat = SEQ_MOD
+            elif ahead <= SEQ_WINDOW + 1:
+                beat = ahead
+            else:
+                beat = 0  # a repeat or late frame of the accepted stream
+            if beat and self._confirm(frame, enc, out, beat):
+                return
+        if far:
+            self._hold(frame, enc)
+            return
+        # near the accepted stream: it continues, held far-off frames lose a vote
+        if self._candidates:
+            kept = [c for c in self._candidates if c.overruled + 1 < OVERRULED_AFTER]
+            counts["seq_outliers"] += len(self._candidates) - len(kept)
+            for c in kept:
+                c.overruled += 1
+            self._candidates = kept
+        # a second frame near the newest seq: it no longer rests on one frame alone
+        # (a byte-identical repeat, dropped below, tells nothing and leaves it as is)
+        confirmed = self._confirmed
+        self._confirmed = True
         is_hello = isinstance(frame, Hello)
-        late = False
-        bit = 0
-        if ahead > SEQ_MOD - 1 - SEQ_WINDOW or ahead == 0:
+        if ahead > SEQ_WINDOW + 1 or ahead == 0:
             # the newest seq again or a few behind it: hubs and USB bridges can repeat a
             # frame or re-send a few. Counting that as a gap would claim ~65,000 lost
             # frames; returning a repeat would make the solver solve a round twice. A
             # HELLO is a repeat only if byte-identical to the last accepted HELLO; any
             # other HELLO that does not follow is a reboot (below).
-            bit = 1 << ((SEQ_MOD - ahead) % SEQ_MOD)
+            behind = (SEQ_MOD - ahead) % SEQ_MOD
+            bit = 1 << behind
+            seen = bool(self._seen & bit)
             if is_hello:
-                repeat = enc == self._last_hello and bool(self._seen & bit)
+                if seen and enc == self._last_hello:
+                    counts["duplicates"] += 1
+                    self._confirmed = confirmed
+                    return
             else:
-                repeat = bool(self._seen & bit)
-                late = not repeat
-            if repeat:
-                counts["duplicates"] += 1
-                _log.debug("frame seq %d after seq %s: a repeat, dropped", seq, last)
+                slot = seq % _RING
+                if not seen:
+                    # behind a newer frame and not seen before (counted in seq_gaps when
+                    # the newer one came): returned once, out of order, without moving
+                    # the newest seq
+                    self._seen |= bit
+                    self._raw[slot] = (enc,)
+                    counts["late"] += 1
+                    self._emit(frame, enc, 0, False, out, late=True)
+                    return
+                if enc in self._raw[slot]:
+                    counts["duplicates"] += 1
+                    self._confirmed = confirmed
+                    _log.debug("frame seq %d after seq %d: a repeat, dropped", seq, last)
+                    return
+                # same seq, other bytes: one of the two is not the hub's. Dropping this
+                # one would lose the hub's frame whenever the rogue came first, so both
+                # are returned; flagged late, it stays off the consumers' time base.
+                self._raw[slot] += (enc,)
+                counts["seq_conflicts"] += 1
+                _log.debug("frame seq %d conflicts with the one accepted", seq)
+                self._emit(frame, enc, 0, False, out, late=True, conflict=True)
                 return
-        if late:
-            # behind a newer frame and not seen before (counted in seq_gaps when the newer
-            # one came): returned once, out of order, without moving the newest seq
-            self._seen |= bit
-            counts["late"] += 1
-            lost = 0
-        elif is_hello and ahead != 1:
+        if is_hello and ahead != 1:
             # the hub restarted: seq starts afresh, nothing was lost
-            self._last_seq = seq
-            self._seen = 1
-            lost = 0
+            self._advance(seq, enc, 0)
+            self._emit(frame, enc, 0, True, out)
+            return
+        self._advance(seq, enc, ahead)
+        self._emit(frame, enc, ahead - 1, False, out)
+
+    def _confirm(self, frame: Frame, enc: bytes, out: list[DecodedFrame], beat: int) -> bool:
+        """Confirm a held frame with this one; True when this frame was dealt with.
+
+        A held frame is confirmed by a later frame 1..SEQ_WINDOW+1 (and fewer than
+        ``beat``) seqs after it: the stream really jumped (a long outage, or a reboot
+        whose HELLO may be lost). The jump is then counted once, from the newest
+        accepted seq, and the held frame is returned before this one. The other held
+        frames are placed after it as if they came then (so a second frame with the
+        same seq is a conflict, returned, not dropped: either may be the hub's).
+        """
+        seq = frame.seq
+        for c in self._candidates:
+            d = (seq - c.frame.seq) % SEQ_MOD
+            if d == 0 and enc == c.enc:
+                self._counts["duplicates"] += 1  # a repeat of a held frame: it stays held
+                return True
+            if 1 <= d <= SEQ_WINDOW + 1 and d < beat:
+                others = [o for o in self._candidates if o is not c]
+                self._candidates = []
+                self._accept_jump(c.frame, c.enc, out)
+                for o in others:
+                    self._seq(o.frame, o.enc, out)
+                self._seq(frame, enc, out)
+                return True
+        return False
+
+    def _hold(self, frame: Frame, enc: bytes) -> None:
+        """Hold a far-off frame that confirms nothing (the oldest held one goes when full)."""
+        if len(self._candidates) == MAX_CANDIDATES:
+            self._candidates.pop(0)
+            self._counts["seq_outliers"] += 1
+        self._candidates.append(_Candidate(frame, enc))
+        _log.debug("frame seq %d far from seq %s: held until confirmed", frame.seq,
+                   self._last_seq)
+
+    def _accept_jump(self, frame: Frame, enc: bytes, out: list[DecodedFrame]) -> None:
+        """Accept a held frame that a later one confirmed: count the jump to it once."""
+        assert self._last_seq is not None
+        seq = frame.seq
+        if isinstance(frame, Hello):
+            reboot, lost = True, 0  # a HELLO that does not follow: the hub restarted
+        elif self._confirmed:
+            reboot, lost = False, (seq - self._last_seq - 1) % SEQ_MOD
         else:
-            self._last_seq = seq
-            self._seen = (self._seen << ahead | 1) & _SEEN_MASK if ahead <= SEQ_WINDOW else 1
-            lost = ahead - 1
-        reboot = False
+            # the newest seq rested on one frame that nothing followed: that frame is
+            # the odd one, not a sign of lost frames; the stream re-bases here
+            reboot, lost = False, 0
+        self._confirmed = True
+        self._advance(seq, enc, SEQ_MOD)
+        self._emit(frame, enc, lost, reboot, out)
+
+    def _advance(self, seq: int, enc: bytes, ahead: int) -> None:
+        """Make ``seq`` the newest accepted seq, ``ahead`` after the previous newest
+        (0 after a reboot, anything above SEQ_WINDOW forgets the window)."""
+        self._last_seq = seq
+        self._seen = (self._seen << ahead | 1) & _SEEN_MASK if 0 < ahead <= SEQ_WINDOW else 1
+        self._raw[seq % _RING] = (enc,)
+
+    def _emit(self, frame: Frame, enc: bytes, lost: int, reboot: bool,
+              out: list[DecodedFrame], *, late: bool = False, conflict: bool = False) -> None:
+        """Count an accepted frame by type and its gap; return it unless of unknown type."""
+        counts = self._counts
+        counts["seq_gaps"] += lost
         if isinstance(frame, RangingRound):
             counts["ranging_round"] += 1
         elif isinstance(frame, HubStatus):
@@ -322,17 +492,14 @@ class StreamDecoder:
         elif isinstance(frame, Hello):
             counts["hello"] += 1
             self._last_hello = enc
-            if ahead != 1:
-                reboot = True
+            if reboot:
                 counts["hub_reboots"] += 1
         else:
             # a newer hub's frame type: its seq still counts, the frame is skipped
             counts["unknown_type"] += 1
-            counts["seq_gaps"] += lost
             return
         counts["frames"] += 1
-        counts["seq_gaps"] += lost
-        out.append(DecodedFrame(frame, lost, reboot, enc + b"\x00", late))
+        out.append(DecodedFrame(frame, lost, reboot, enc + b"\x00", late, conflict))
 
     def _error(self, err: FrameError, enc: bytes) -> None:
         self._counts[err.reason] += 1

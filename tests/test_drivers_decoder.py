@@ -7,11 +7,18 @@ import logging
 import zlib
 
 import pytest
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 
 from drivers import cobs
-from drivers.decoder import COUNTER_KEYS, SEQ_MOD, SEQ_WINDOW, StreamDecoder, decode_all
+from drivers.decoder import (
+    COUNTER_KEYS,
+    MAX_CANDIDATES,
+    SEQ_MOD,
+    SEQ_WINDOW,
+    StreamDecoder,
+    decode_all,
+)
 from drivers.errors import CrcError, FrameError, OversizeError
 from drivers.protocol import (
     MAX_ENCODED,
@@ -237,9 +244,15 @@ def test_a_repeated_round_is_a_duplicate_not_65535_lost_frames() -> None:
     assert [d.frame.seq for d in out] == [8, 9, 10]
     assert [d.lost_before for d in out] == [0, 0, 0]
     assert c["duplicates"] == 2 and c["seq_gaps"] == 0 and c["ranging_round"] == 1
-    # same seq, other contents: still not a newer frame
-    out, c = decode_all(encode_frame(r) + encode_frame(_round(9, t=6000)))
-    assert len(out) == 1 and c["duplicates"] == 1
+    # same seq, other contents: not a newer frame and not a repeat either. One of the two
+    # is not the hub's; both are returned, the second flagged, and no gap is counted
+    other = _round(9, t=6000)
+    out, c = decode_all(encode_frame(r) + encode_frame(other) + encode_frame(other)
+                        + encode_frame(r) + encode_frame(_status(10)))
+    assert [(d.frame, d.late, d.conflict) for d in out] == [
+        (r, False, False), (other, True, True), (_status(10), False, False)]
+    assert c["seq_conflicts"] == 1 and c["duplicates"] == 2 and c["late"] == 0
+    assert c["seq_gaps"] == 0 and c["frames"] == 3
 
 
 def test_window_boundary() -> None:
@@ -248,9 +261,24 @@ def test_window_boundary() -> None:
         out, c = decode_all(run + encode_frame(_status(100 - behind)))
         if repeat:
             assert len(out) == 51 and c["duplicates"] == 1 and c["seq_gaps"] == 0, behind
-        else:  # too far behind to be a repeat: a jump forward across the wrap
-            assert out[-1].lost_before == SEQ_MOD - behind - 1 == c["seq_gaps"]
-            assert c["duplicates"] == 0 and not out[-1].late
+        else:  # too far behind to be a repeat: held until a later frame tells
+            assert len(out) == 51 and c["seq_gaps"] == 0 and c["duplicates"] == 0
+    # frames that follow it (and are not within the window themselves): a real jump
+    # forward across the wrap, counted once
+    behind = SEQ_WINDOW + 8
+    out, c = decode_all(run + encode_frame(_status(100 - behind))
+                        + encode_frame(_status(102 - behind)))
+    assert out[-2].lost_before == SEQ_MOD - behind - 1 and out[-1].lost_before == 1
+    assert c["seq_gaps"] == SEQ_MOD - behind and not out[-2].late
+    assert c["duplicates"] == 0 and c["seq_outliers"] == 0
+    # ahead: a gap of SEQ_WINDOW frames is counted at once, one more waits for the next
+    for lost, at_once in ((SEQ_WINDOW, True), (SEQ_WINDOW + 1, False)):
+        dec = StreamDecoder()
+        assert len(dec.feed(run + encode_frame(_status(101 + lost)))) == 51 + at_once
+        assert dec.pending == (not at_once)
+        out = dec.feed(encode_frame(_status(102 + lost)))
+        assert [d.lost_before for d in out] == [lost, 0][at_once:]
+        assert dec.counters()["seq_gaps"] == lost and dec.pending == 0
 
 
 def test_a_late_frame_after_a_gap_is_returned_once() -> None:
@@ -290,12 +318,15 @@ def test_hello_repeat_versus_reboot() -> None:
 
 def test_reboot_with_lost_hello_just_after_boot_costs_a_bounded_run() -> None:
     # the hub restarts 21 frames after booting and its HELLO is lost: the new frames
-    # 1..20 look like repeats of the old ones; what is dropped is bounded by the window
+    # 1..20 reuse the old seqs with other bytes; they are returned flagged as conflicts
+    # (not dropped), a run bounded by the window; then the stream continues
     old = [encode_frame(_status(s, t=1000 * s)) for s in range(21)]
     new = [encode_frame(_status(s, t=1000 * s + 7)) for s in range(1, 60)]
     out, c = decode_all(b"".join(old + new))
-    assert c["duplicates"] == 20 <= SEQ_WINDOW + 1
-    assert len(out) == 21 + 59 - 20 and out[21].frame.seq == 21
+    assert c["seq_conflicts"] == 20 <= SEQ_WINDOW + 1 and c["duplicates"] == 0
+    assert len(out) == 21 + 59
+    assert [d.conflict for d in out] == [False] * 21 + [True] * 20 + [False] * 39
+    assert all(d.late for d in out[21:41]) and out[41].frame.seq == 21
     assert c["seq_gaps"] == 0
 
 
@@ -306,6 +337,181 @@ def test_reset_seq_forgets_the_last_hello() -> None:
     dec.reset_seq()
     out = dec.feed(h)  # after a reconnect the first frame is taken as it is
     assert len(out) == 1 and not out[0].reboot and dec.counters()["duplicates"] == 0
+
+
+# --- one rogue valid-CRC frame ------------------------------------------------------------
+#: The rogue's mark: no frame of the clean streams below has these bytes.
+ROGUE_MARK = 0xDEADBEEF
+
+
+def _rogue(seq: int, t: int = 4242) -> HubStatus:
+    return HubStatus(seq, t, 4, 15, ROGUE_MARK, 1234)
+
+
+def _is_rogue(f: Frame) -> bool:
+    return isinstance(f, HubStatus) and f.blinks_lost == ROGUE_MARK
+
+
+#: A real gap between two consecutive delivered frames: none, a few, about a window,
+#: or a long outage (anything up to the largest gap that is not read as a repeat).
+_gaps = st.one_of(st.just(0), st.just(0), st.just(0), st.integers(1, 5),
+                  st.integers(SEQ_WINDOW - 2, SEQ_WINDOW + 6),
+                  st.integers(SEQ_WINDOW + 7, SEQ_MOD - 2 * SEQ_WINDOW - 16))
+
+
+@st.composite
+def lossy_streams_with_a_rogue(draw: st.DrawFn) -> tuple[list[Frame], int, list[bytes]]:
+    """A hub's frames (rounds and statuses) with random real losses, and one rogue
+    valid-CRC frame with any seq inserted anywhere in the wire order.
+
+    Returns the delivered real frames, the real losses and the wire frames. What the
+    decoder cannot tell from a rogue frame is left out, as documented in docs/driver.md:
+    a gap of more than SEQ_WINDOW + 1 right after the first frame (it is not counted),
+    and a frame alone between two such gaps (the next frame must confirm it).
+    """
+    n = draw(st.integers(2, 30))
+    gaps = [draw(_gaps) for _ in range(n - 1)]
+    far = [g > SEQ_WINDOW for g in gaps]
+    assume(not far[0])
+    assume(not any(a and b for a, b in itertools.pairwise(far)))
+    # the stream goes on for a window and more after the rogue, without losses: the
+    # frames a rogue ahead of the stream claims as lost have come (late) by then
+    gaps += [0] * (SEQ_WINDOW + 2)
+    seq = draw(st.integers(0, SEQ_MOD - 1))
+    real: list[Frame] = []
+    for k in range(len(gaps) + 1):
+        # rounds and statuses (a HELLO after a gap is a reboot by design: not here)
+        t = draw(st.integers(0, WRAP40 - 8))
+        f = _round(seq, t) if draw(st.booleans()) else _status(seq, t)
+        real.append(f)
+        if k < len(gaps):
+            seq = (seq + 1 + gaps[k]) % SEQ_MOD
+    rogue = _rogue(draw(st.integers(0, SEQ_MOD - 1)), draw(u40))
+    assume(rogue not in real)
+    wire = [encode_frame(f) for f in real]
+    wire.insert(draw(st.integers(0, n)), encode_frame(rogue))  # before the tail
+    return real, sum(gaps), wire
+
+
+@given(lossy_streams_with_a_rogue(), st.integers(1, 300))
+@settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.filter_too_much])
+def test_one_rogue_frame_anywhere_drops_no_real_frame_and_costs_at_most_one_gap(
+    case: tuple[list[Frame], int, list[bytes]], chunk: int
+) -> None:
+    real, lost, wire = case
+    stream = b"".join(wire)
+    dec = StreamDecoder()
+    out = []
+    for k in range(0, len(stream), chunk):
+        out += dec.feed(stream[k : k + chunk])
+    c = dec.counters()
+    got = [d.frame for d in out]
+    # every real frame is returned, once and in order; the rogue at most once
+    assert [f for f in got if not _is_rogue(f)] == real
+    assert sum(map(_is_rogue, got)) <= 1
+    net = c["seq_gaps"] - c["late"]  # frames lost net of those that came late
+    if _is_rogue(got[0]):
+        # the rogue came first: nothing to check it against. It is returned, and a real
+        # stream more than a window from it re-bases without a gap; one within the
+        # window counts from it: off by at most the window either way
+        assert abs(net - lost) <= SEQ_WINDOW + 1
+    else:
+        # it took the place of one lost frame (returned late, or as the next frame), or
+        # cost nothing (dropped as an outlier, or returned as a conflict)
+        assert lost - 1 <= net <= lost
+    assert c["seq_gaps"] <= lost + SEQ_WINDOW  # never the 65,535 of a bogus wrap
+    assert c["hub_reboots"] == 0 and c["duplicates"] == 0
+    # the rogue may still be held (the stream ended before two frames overruled it)
+    assert dec.pending <= 1
+    # every valid frame lands in exactly one counter, or is still held
+    assert (c["frames"] + c["unknown_type"] + c["duplicates"] + c["seq_outliers"]
+            + dec.pending == len(wire))
+
+
+def test_one_far_off_rogue_frame_is_dropped_without_a_gap() -> None:
+    """The issue's case: a valid frame far ahead or far behind (also a HELLO) between two
+    that follow each other is dropped, counted in seq_outliers; no gap, no reboot."""
+    for bad in (_rogue(50 + SEQ_WINDOW + 3), _rogue(50 - SEQ_WINDOW - 1), _rogue(30_000),
+                Hello(40_000, 99, 7, 1, 4), Hello(0, 99, 7, 1, 4)):
+        stream = b"".join(encode_frame(_status(s)) for s in range(40, 51))
+        stream += encode_frame(bad) + b"".join(encode_frame(_status(s)) for s in range(51, 60))
+        out, c = decode_all(stream)
+        assert [d.frame.seq for d in out] == list(range(40, 60)), bad
+        assert all(d.lost_before == 0 and not d.reboot for d in out)
+        assert c["seq_gaps"] == 0 and c["hub_reboots"] == 0 and c["seq_outliers"] == 1
+
+
+def test_a_rogue_that_takes_the_next_seq_does_not_drop_the_real_frame() -> None:
+    """A rogue with the seq the hub sends next: the hub's frame with that seq then
+    conflicts with it and is returned anyway (flagged), and the stream goes on."""
+    real = [_status(s, t=100 * s) for s in range(10, 16)]
+    for ahead in (1, 3):
+        wire = [encode_frame(f) for f in real]
+        wire.insert(2, encode_frame(_rogue(11 + ahead)))  # after seq 11
+        out, c = decode_all(b"".join(wire))
+        got = [d.frame for d in out if not _is_rogue(d.frame)]
+        assert got == real
+        hub_frame = next(d for d in out if d.frame == real[1 + ahead])
+        assert hub_frame.conflict and hub_frame.late and hub_frame.lost_before == 0
+        assert c["seq_conflicts"] == 1 and c["duplicates"] == 0
+        # the rogue claimed ahead - 1 lost frames; they came late: net nothing lost
+        assert c["seq_gaps"] == ahead - 1 == c["late"]
+
+
+def test_a_real_jump_is_counted_once_when_the_next_frame_confirms_it() -> None:
+    """An outage of 500 frames, and a hub restart whose HELLO was lost: the first frame
+    after the jump is held until the next follows it, then the gap is counted once."""
+    dec = StreamDecoder()
+    assert len(dec.feed(b"".join(encode_frame(_status(s)) for s in range(100, 110)))) == 10
+    assert dec.feed(encode_frame(_status(610))) == [] and dec.pending == 1
+    out = dec.feed(encode_frame(_status(612)))
+    assert [(d.frame.seq, d.lost_before) for d in out] == [(610, 500), (612, 1)]
+    assert dec.counters()["seq_gaps"] == 501 and dec.pending == 0
+    # restart without HELLO: seq 1, 2, ... after 612 (a jump forward of 65,460)
+    out = dec.feed(encode_frame(_status(1, t=7)) + encode_frame(_status(2, t=8)))
+    assert [(d.frame.seq, d.lost_before) for d in out] == [(1, SEQ_MOD - 612), (2, 0)]
+    # a reboot HELLO far from the newest seq is held the same way, then resets
+    dec.feed(b"".join(encode_frame(_status(s, t=9)) for s in range(3, 100)))
+    out = dec.feed(encode_frame(Hello(0, 3, 7, 1, 4)))
+    assert out == [] and dec.pending == 1
+    out = dec.feed(encode_frame(_status(1, t=9)))
+    assert [(d.frame.seq, d.reboot, d.lost_before) for d in out] == [(0, True, 0), (1, False, 0)]
+    c = dec.counters()
+    assert c["hub_reboots"] == 1 and c["seq_outliers"] == 0 and c["frames"] == 16 + 97
+
+
+def test_a_held_frame_survives_one_rogue_and_falls_to_two_frames_of_the_stream() -> None:
+    base = b"".join(encode_frame(_status(s)) for s in range(100, 110))
+    # a real jump to 5000, a rogue near the old stream, then the jump goes on
+    out, c = decode_all(base + encode_frame(_status(5000)) + encode_frame(_rogue(111))
+                        + encode_frame(_status(5001)))
+    assert [d.frame.seq for d in out][-3:] == [111, 5000, 5001]
+    assert c["seq_outliers"] == 0 and c["seq_gaps"] == 1 + (5000 - 111 - 1)
+    # a far frame the stream goes on without: dropped once two frames continued it
+    dec = StreamDecoder()
+    dec.feed(base + encode_frame(_rogue(5000)) + encode_frame(_status(110)))
+    assert dec.pending == 1
+    dec.feed(encode_frame(_status(111)))
+    assert dec.pending == 0 and dec.counters()["seq_outliers"] == 1
+    # held frames are bounded: the oldest is dropped
+    dec = StreamDecoder()
+    dec.feed(base + b"".join(encode_frame(_rogue(1000 * k)) for k in range(1, 6)))
+    assert dec.pending == MAX_CANDIDATES
+    assert dec.counters()["seq_outliers"] == 5 - MAX_CANDIDATES
+    # a repeat of a held frame is a duplicate and keeps it held
+    dec.feed(encode_frame(_rogue(5000)))
+    assert dec.pending == MAX_CANDIDATES and dec.counters()["duplicates"] == 1
+    dec.reset_seq()  # forgets held frames, counted as dropped
+    assert dec.pending == 0 and dec.counters()["seq_outliers"] == 5
+
+
+def test_a_rogue_first_frame_does_not_set_the_stream_off() -> None:
+    """The first frame has nothing to be checked against, so it is returned; a stream
+    that then follows another seq re-bases on it without a gap."""
+    out, c = decode_all(encode_frame(_rogue(30_000))
+                        + b"".join(encode_frame(_status(s)) for s in range(5, 10)))
+    assert [d.frame.seq for d in out] == [30_000, 5, 6, 7, 8, 9]
+    assert c["seq_gaps"] == 0 and c["seq_outliers"] == 0
 
 
 # --- counters and reasons ---------------------------------------------------------------
@@ -450,12 +656,15 @@ def test_error_handler_and_rate_limited_warnings(caplog: pytest.LogCaptureFixtur
     seen: list[tuple[str, bytes]] = []
     dec = StreamDecoder(on_error=lambda e, b: seen.append((e.reason, b)), log_interval_s=3600)
     caplog.set_level(logging.DEBUG, logger="drivers.decoder")
-    out = dec.feed(encode_frame(_status(0)) + b"".join(_bad_crc(k) for k in range(1, 51))
-                   + encode_frame(_status(51)))
-    assert len(out) == 2 and out[1].lost_before == 50
+    # two frames in a row first: the stream is established before the gap
+    out = dec.feed(encode_frame(_status(-1 % SEQ_MOD)) + encode_frame(_status(0))
+                   + b"".join(_bad_crc(k) for k in range(1, 51))
+                   + encode_frame(_status(51)) + encode_frame(_status(52)))
+    assert len(out) == 4 and out[2].lost_before == 50  # a jump > window: confirmed by 52
     assert len(seen) == 50 and all(r == "crc_error" and b for r, b in seen)
     warnings = [r for r in caplog.records if r.levelno == logging.WARNING]
-    debugs = [r for r in caplog.records if r.levelno == logging.DEBUG]
+    debugs = [r for r in caplog.records
+              if r.levelno == logging.DEBUG and "crc_error" in r.getMessage()]
     assert len(warnings) == 1 and len(debugs) == 50
 
 

@@ -75,8 +75,12 @@ def test_hand_written_stream_with_one_corrupted_byte_costs_that_frame_only() -> 
     bad = bytearray(STATUS_WIRE)
     bad[11] ^= 0x40  # anchor_ok's low byte (a data byte, not a COBS code): the CRC fails
     dec = StreamDecoder()
-    out = dec.feed(ROUND_WIRE + bytes(bad) + HELLO_WIRE)
-    assert [d.frame for d in out] == [ROUND, HELLO]
+    # the HELLO (a reboot: seq 0 far from 0x1234) is returned once the next frame
+    # confirms the jump (drivers/decoder.py: one far-off frame alone is not trusted)
+    nxt = HubStatus(seq=1, hub_time=1, n_anchors=4, anchor_ok=0b1011, blinks_lost=0,
+                    temperature=0)
+    out = dec.feed(ROUND_WIRE + bytes(bad) + HELLO_WIRE + encode_frame(nxt))
+    assert [d.frame for d in out] == [ROUND, HELLO, nxt] and out[1].reboot
     assert dec.counters()["crc_error"] == 1
 
 

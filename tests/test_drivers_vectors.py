@@ -77,7 +77,8 @@ def test_damaged_vectors_count_exactly_their_damage() -> None:
     assert counters("seq_gap_reboot")["hub_reboots"] == 1
     assert counters("seq_gap_reboot")["seq_gaps"] == 3
     dup = counters("duplicate")
-    assert (dup["duplicates"], dup["late"], dup["seq_gaps"], dup["hub_reboots"]) == (8, 1, 1, 2)
+    assert (dup["duplicates"], dup["late"], dup["seq_gaps"], dup["hub_reboots"]) == (7, 1, 1, 2)
+    assert dup["seq_conflicts"] == 1 and dup["seq_outliers"] == 0
     # every valid frame lands in exactly one counter; only the printed ones in "frames"
     for name in VECTORS:
         c = counters(name)
@@ -91,7 +92,7 @@ def test_cli_prints_a_repeated_round_once() -> None:
     assert res.returncode == 0, res.stderr
     recs = [json.loads(x) for x in res.stdout.decode().splitlines()]
     seqs = [r["seq"] for r in recs[:-1]]
-    assert seqs == [0, 1, 2, 3, 4, 5, 6, 7, 8, 10, 9, 11, 0, 0, 1]
+    assert seqs == [0, 1, 2, 3, 4, 5, 6, 6, 7, 8, 10, 9, 11, 0, 0, 1]  # 6 twice: a conflict
     assert [r["reboot"] for r in recs[:-1]].count(True) == 2
     assert [r["lost_before"] for r in recs[:-1]].count(1) == 1
     assert recs[-1]["counters"]["frames"] == len(seqs)

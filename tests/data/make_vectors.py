@@ -54,11 +54,13 @@ class Vector:
     counts: dict[str, int] = field(default_factory=lambda: dict.fromkeys(COUNTER_KEYS, 0))
 
     def frame(self, f: Frame, lost_before: int = 0, reboot: bool = False,
-              late: bool = False) -> None:
-        """A valid frame: it must come out as written."""
+              late: bool = False, conflict: bool = False) -> None:
+        """A valid frame: it must come out as written (``conflict``: its seq was already
+        accepted with other bytes; returned, counted in ``seq_conflicts``)."""
         wire = encode_frame(f)
         self.stream += wire
         self.counts["late"] += late
+        self.counts["seq_conflicts"] += conflict
         if isinstance(f, UnknownFrame):
             self.counts["unknown_type"] += 1
         else:
@@ -284,8 +286,9 @@ def build() -> dict[str, tuple[bytes, str]]:
     v.repeat(encode_frame(r3))  # a bridge re-sends what it buffered
     v.repeat(encode_frame(r4))
     v.frame(paper_round(6, tick(), rng))  # follows 5: no gap
-    # the same seq with other contents is no newer round either
-    v.repeat(encode_frame(paper_round(6, tick(), rng)))
+    # the same seq with other contents is no newer round and no repeat: one of the two
+    # is not the hub's, so it is returned too (flagged), never counted as a gap
+    v.frame(paper_round(6, tick(), rng), conflict=True)
     h7 = hello(7, tick())
     v.frame(h7)  # the periodic HELLO
     v.repeat(encode_frame(h7))
