@@ -1,8 +1,10 @@
-"""The systemd unit: `systemd-analyze verify` is silent, and the hardening is in place."""
+"""The systemd unit: `systemd-analyze verify` is silent, the hardening is in place and
+`systemd-analyze security` rates its exposure at most 1.5."""
 
 from __future__ import annotations
 
 import configparser
+import re
 import shutil
 import subprocess
 from pathlib import Path
@@ -11,11 +13,14 @@ import pytest
 
 UNIT = Path(__file__).resolve().parent.parent / "systemd" / "uwb-gateway@.service"
 RULES = Path(__file__).resolve().parent.parent / "systemd" / "99-uwb-hub.rules"
+LOOPBACK = Path(__file__).resolve().parent.parent / "systemd" / "loopback-only.conf"
+#: The exposure the unit must not exceed (issue 14; systemd rates 0 = best .. 10).
+MAX_EXPOSURE = 1.5
 
 
-def _directives() -> dict[str, list[str]]:
+def _directives(path: Path = UNIT) -> dict[str, list[str]]:
     out: dict[str, list[str]] = {}
-    for line in UNIT.read_text().splitlines():
+    for line in path.read_text().splitlines():
         line = line.strip()
         if line and not line.startswith(("#", "[")) and "=" in line:
             k, v = line.split("=", 1)
@@ -39,6 +44,59 @@ def test_unit_has_the_required_settings() -> None:
     cp = configparser.ConfigParser(strict=False, interpolation=None)
     cp.read_string(UNIT.read_text().replace("%", "%%"))
     assert set(cp.sections()) == {"Unit", "Service", "Install"}
+
+
+def test_unit_has_the_hardening_of_issue_14() -> None:
+    d = _directives()
+    assert d["ProtectProc"] == ["invisible"] and d["ProcSubset"] == ["pid"]
+    assert d["PrivateMounts"] == ["yes"] and d["UMask"] == ["0077"]
+    assert d["SystemCallFilter"] == ["@system-service", "~@privileged @resources"]
+    # OpenBLAS (numpy) calls mbind, in @resources: denied calls fail instead of killing
+    assert d["SystemCallErrorNumber"] == ["EPERM"]
+    # numba writes and runs machine code: W^X must stay off
+    assert "MemoryDenyWriteExecute" not in d
+    # the default unit lets the gateway reach a Zenoh router on another host ...
+    assert not any(k.startswith("IPAddress") for k in d)
+    # ... and the opt-in drop-in restricts it to loopback
+    drop = _directives(LOOPBACK)
+    assert drop == {"IPAddressDeny": ["any"], "IPAddressAllow": ["localhost"]}
+    assert "[Service]" in LOOPBACK.read_text().splitlines()
+
+
+def _exposure(unit: Path) -> tuple[float, str]:
+    """``systemd-analyze security --offline=true`` of a unit file: (overall exposure, report).
+
+    Skips the test where the tool or its offline mode (systemd 250+) is missing.
+    """
+    if shutil.which("systemd-analyze") is None:
+        pytest.skip("systemd-analyze missing")
+    r = subprocess.run(["systemd-analyze", "security", "--offline=true", "--no-pager", str(unit)],
+                       capture_output=True, text=True, timeout=120)
+    text = r.stdout + r.stderr
+    m = re.search(r"Overall exposure level for \S+: (\d+(?:\.\d+)?)", text)
+    if m is None:
+        if "offline" in text and ("unrecognized" in text or "unknown" in text.lower()):
+            pytest.skip(f"systemd-analyze has no --offline: {text.strip()[:200]}")
+        pytest.fail(f"no exposure in the output of systemd-analyze security: {text[-2000:]}")
+    return float(m.group(1)), text
+
+
+def test_systemd_analyze_security_exposure_is_at_most_1_5(tmp_path: Path) -> None:
+    unit = tmp_path / "uwb-gateway@left.service"
+    shutil.copy(UNIT, unit)
+    exposure, report = _exposure(unit)
+    assert exposure <= MAX_EXPOSURE, report
+    for item in ("SystemCallFilter=~@privileged", "SystemCallFilter=~@resources",
+                 "ProtectProc=", "ProcSubset=", "UMask=", "PrivateMounts="):
+        line = next(x for x in report.splitlines() if item in x)
+        assert line.lstrip().startswith("✓"), line
+    # with the loopback drop-in merged in, the IP allow list counts too
+    merged = tmp_path / "loopback" / "uwb-gateway@left.service"
+    merged.parent.mkdir()
+    merged.write_text(UNIT.read_text() + "\n" + LOOPBACK.read_text())
+    with_drop_in, report = _exposure(merged)
+    assert with_drop_in < exposure
+    assert "only localhost entries" in next(x for x in report.splitlines() if "IPAddressDeny=" in x)
 
 
 def test_udev_rule_names_hubs() -> None:
@@ -71,6 +129,13 @@ def test_systemd_analyze_verify_is_silent(tmp_path: Path) -> None:
         r = subprocess.run(["systemd-analyze", "verify", f"--root={root}", instance],
                            capture_output=True, text=True, timeout=60)
         assert r.returncode == 0 and r.stdout == "" and r.stderr == "", (instance, r)
+    # the loopback-only drop-in, installed as docs/deploy.md says: still silent
+    drop_in = units / "uwb-gateway@.service.d"
+    drop_in.mkdir()
+    shutil.copy(LOOPBACK, drop_in / LOOPBACK.name)
+    r = subprocess.run(["systemd-analyze", "verify", f"--root={root}", "uwb-gateway@left.service"],
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0 and r.stdout == "" and r.stderr == "", r
 
 
 def test_a_first_start_compiling_the_solver_extends_the_timeout_and_stops_promptly(
