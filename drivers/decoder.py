@@ -364,17 +364,6 @@ class StreamDecoder:
         if far:
             self._hold(frame, enc)
             return
-        # near the accepted stream: it continues, held far-off frames lose a vote
-        if self._candidates:
-            kept = [c for c in self._candidates if c.overruled + 1 < OVERRULED_AFTER]
-            counts["seq_outliers"] += len(self._candidates) - len(kept)
-            for c in kept:
-                c.overruled += 1
-            self._candidates = kept
-        # a second frame near the newest seq: it no longer rests on one frame alone
-        # (a byte-identical repeat, dropped below, tells nothing and leaves it as is)
-        confirmed = self._confirmed
-        self._confirmed = True
         is_hello = isinstance(frame, Hello)
         if ahead > SEQ_WINDOW + 1 or ahead == 0:
             # the newest seq again or a few behind it: hubs and USB bridges can repeat a
@@ -388,7 +377,6 @@ class StreamDecoder:
             if is_hello:
                 if seen and enc == self._last_hello:
                     counts["duplicates"] += 1
-                    self._confirmed = confirmed
                     return
             else:
                 slot = seq % _RING
@@ -399,11 +387,11 @@ class StreamDecoder:
                     self._seen |= bit
                     self._raw[slot] = (enc,)
                     counts["late"] += 1
+                    self._continued()
                     self._emit(frame, enc, 0, False, out, late=True)
                     return
                 if enc in self._raw[slot]:
                     counts["duplicates"] += 1
-                    self._confirmed = confirmed
                     _log.debug("frame seq %d after seq %d: a repeat, dropped", seq, last)
                     return
                 # same seq, other bytes: one of the two is not the hub's. Dropping this
@@ -412,8 +400,10 @@ class StreamDecoder:
                 self._raw[slot] += (enc,)
                 counts["seq_conflicts"] += 1
                 _log.debug("frame seq %d conflicts with the one accepted", seq)
+                self._continued()
                 self._emit(frame, enc, 0, False, out, late=True, conflict=True)
                 return
+        self._continued()
         if is_hello and ahead != 1:
             # the hub restarted: seq starts afresh, nothing was lost
             self._advance(seq, enc, 0)
@@ -421,6 +411,18 @@ class StreamDecoder:
             return
         self._advance(seq, enc, ahead)
         self._emit(frame, enc, ahead - 1, False, out)
+
+    def _continued(self) -> None:
+        """A new frame near the newest seq (not a byte-identical repeat, which tells
+        nothing): the newest seq no longer rests on one frame alone, and every held
+        far-off frame loses a vote; one that lost OVERRULED_AFTER is dropped."""
+        self._confirmed = True
+        if self._candidates:
+            kept = [c for c in self._candidates if c.overruled + 1 < OVERRULED_AFTER]
+            self._counts["seq_outliers"] += len(self._candidates) - len(kept)
+            for c in kept:
+                c.overruled += 1
+            self._candidates = kept
 
     def _confirm(self, frame: Frame, enc: bytes, out: list[DecodedFrame], beat: int) -> bool:
         """Confirm a held frame with this one; True when this frame was dealt with.

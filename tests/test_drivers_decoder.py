@@ -487,6 +487,11 @@ def test_a_held_frame_survives_one_rogue_and_falls_to_two_frames_of_the_stream()
                         + encode_frame(_status(5001)))
     assert [d.frame.seq for d in out][-3:] == [111, 5000, 5001]
     assert c["seq_outliers"] == 0 and c["seq_gaps"] == 1 + (5000 - 111 - 1)
+    # repeats of the accepted stream tell nothing: they do not outvote a real jump
+    out, c = decode_all(base + encode_frame(_status(5000)) + encode_frame(_status(109)) * 3
+                        + encode_frame(_status(5001)))
+    assert [d.frame.seq for d in out][-2:] == [5000, 5001]
+    assert c["duplicates"] == 3 and c["seq_outliers"] == 0 and c["seq_gaps"] == 5000 - 110
     # a far frame the stream goes on without: dropped once two frames continued it
     dec = StreamDecoder()
     dec.feed(base + encode_frame(_rogue(5000)) + encode_frame(_status(110)))
