@@ -26,7 +26,7 @@ import sys
 import threading
 import time
 from types import FrameType
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from gateway import __version__
 from gateway.config import GatewayConfig
@@ -40,6 +40,11 @@ from gateway.recorder import Recorder
 from gateway.sd_notify import Notifier, StartupExtension
 from gateway.stats import CpuMeter, RateMeter
 from gateway.zenoh_io import GatewayZenoh
+
+if TYPE_CHECKING:  # the foxglove extra is optional: imported only by --foxglove
+    from foxglove.websocket import WebSocketServer
+
+    from gateway.foxglove_out import FoxgloveOut
 
 _log = logging.getLogger(__name__)
 
@@ -64,11 +69,14 @@ class Daemon:
         notifier: systemd notifier (from the environment by default).
         transport_factory: replaces ``drivers.transport.open_transport`` (same signature).
         pipeline: pre-built pipeline (built from ``cfg`` by default).
+        foxglove: ``(host, port)`` of a Foxglove WebSocket server to serve the rounds and
+            the status on (``run --foxglove``; needs the foxglove extra); None: none.
     """
 
     def __init__(self, cfg: GatewayConfig, *, notifier: Notifier | None = None,
                  transport_factory: TransportFactory | None = None,
-                 pipeline: Pipeline | None = None) -> None:
+                 pipeline: Pipeline | None = None,
+                 foxglove: tuple[str, int] | None = None) -> None:
         self.cfg = cfg
         self.notifier = notifier or Notifier()
         self.stop_event = threading.Event()
@@ -81,6 +89,9 @@ class Daemon:
         self.recorder: Recorder | None = None
         self.reader: Reader | None = None
         self.zenoh: GatewayZenoh | None = None
+        self._foxglove_addr = foxglove
+        self.foxglove: FoxgloveOut | None = None
+        self._foxglove_server: WebSocketServer | None = None
         self.started_unix_s = time.time()
         self._started = time.monotonic()
         self._byte_rate = RateMeter()
@@ -225,6 +236,8 @@ class Daemon:
         self._info_text = self._info_prefix + text + "}"
         if self.zenoh is not None:
             self.zenoh.publish_status(text)
+        if self.foxglove is not None:
+            self.foxglove.log_status(text, round(st["time"] * 1e9))
         self.notifier.status(self.summary_line(st))
 
     # --- the loop -------------------------------------------------------------------------
@@ -290,6 +303,8 @@ class Daemon:
         self.zenoh = GatewayZenoh(cfg, info=self.info_text)
         self.loop.publisher = self.zenoh
         try:
+            if self._foxglove_addr is not None:
+                self._start_foxglove(*self._foxglove_addr)
             if cfg.record.dir is not None:
                 self.recorder = Recorder(cfg.record.dir, prefix=cfg.gateway_id,
                                          max_file_bytes=cfg.record.max_file_bytes,
@@ -307,6 +322,21 @@ class Daemon:
             self.notifier.stopping()
             self._shutdown()
         return rc
+
+    def _start_foxglove(self, host: str, port: int) -> None:
+        """Serve the rounds and the status on a Foxglove WebSocket (docs/foxglove.md).
+
+        Raises:
+            gateway.errors.GatewayError: the server cannot bind.
+        """
+        from gateway import foxglove_out
+
+        out = foxglove_out.FoxgloveOut(self.cfg.body, self.cfg.gateway_id)
+        server = foxglove_out.start_live_server(out, host, port)
+        self._foxglove_server = server
+        self.foxglove = out
+        self.loop.sink = out
+        _log.info("Foxglove WebSocket on ws://%s:%d", host, server.port)
 
     def _serve(self) -> int:
         """The main thread's loop: rounds, the reader's health, watchdog, status."""
@@ -345,11 +375,20 @@ class Daemon:
             except Exception as exc:
                 _log.warning("final status: %s", exc)
             self.zenoh.close()
+        if self._foxglove_server is not None:
+            self.loop.sink = None
+            self._foxglove_server.stop()
+        if self.foxglove is not None:
+            self.foxglove.close()
         self.notifier.close()
 
 
-def run_daemon(cfg: GatewayConfig) -> int:
+def run_daemon(cfg: GatewayConfig, *, foxglove: tuple[str, int] | None = None) -> int:
     """Build, install signal handlers, run; errors that stop start-up are reported.
+
+    Args:
+        cfg: the configuration.
+        foxglove: ``(host, port)`` of a Foxglove WebSocket to serve too (see Daemon).
 
     Returns:
         0 after a clean stop; 1 when start-up failed (message on stderr).
@@ -357,7 +396,7 @@ def run_daemon(cfg: GatewayConfig) -> int:
     from gateway.errors import GatewayError
 
     try:
-        daemon = Daemon(cfg)
+        daemon = Daemon(cfg, foxglove=foxglove)
     except Exception as exc:
         print(f"uwb-gateway: cannot build the pipeline: {exc}", file=sys.stderr)
         return 1

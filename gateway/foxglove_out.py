@@ -236,7 +236,7 @@ def open_mcap_sink(path: str | Path, out: FoxgloveOut) -> foxglove.mcap.MCAPWrit
 def start_live_server(out: FoxgloveOut, host: str, port: int
                       ) -> foxglove.websocket.WebSocketServer:
     """Serve ``out``'s channels on a Foxglove WebSocket at ``host:port`` (port 0: any
-    free one; ``server.port()`` tells). Stop it with ``server.stop()``.
+    free one; ``server.port`` tells). Stop it with ``server.stop()``.
 
     Raises:
         GatewayError: the server cannot bind.

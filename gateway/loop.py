@@ -18,6 +18,7 @@ from gateway.handoff import LoadTracker, NewestWins, handoff_limits
 from gateway.messages import Delivery, PoseEncoder
 from gateway.pipeline import Pipeline
 from gateway.reader import RoundItem
+from gateway.result import RoundResult
 from gateway.stats import SlidingWindow
 
 _log = logging.getLogger(__name__)
@@ -38,6 +39,16 @@ class PosePublisher(Protocol):
         ...
 
 
+class RoundSink(Protocol):
+    """A second place rounds go, besides the publisher (:class:`gateway.foxglove_out.
+    FoxgloveOut` for ``run --foxglove``)."""
+
+    def log_round(self, result: RoundResult, pose_json: str | None, time_ns: int) -> None:
+        """Take one round, its pose text (None: not encoded) and its receipt time, Unix
+        ns."""
+        ...
+
+
 class RoundLoop:
     """Solves and publishes the rounds the hand-off gives, and counts what happened.
 
@@ -46,6 +57,9 @@ class RoundLoop:
         pipeline: solver, predictor and body order.
         handoff: the reader → loop hand-off (its wait is set here, per round).
         publisher: where poses go; None publishes nothing (counted all the same).
+
+    ``sink``, None by default, is where else each round goes (set by ``run --foxglove``);
+    while it is None the round costs one comparison more than without it.
     """
 
     def __init__(self, cfg: GatewayConfig, pipeline: Pipeline,
@@ -54,6 +68,7 @@ class RoundLoop:
         self.pipeline = pipeline
         self.handoff = handoff
         self.publisher = publisher
+        self.sink: RoundSink | None = None
         self.encoder = PoseEncoder(cfg.body, cfg.gateway_id)
         self.load = LoadTracker()
         self._limits_period = cfg.solver.initial_period_s
@@ -100,10 +115,14 @@ class RoundLoop:
         delivery = Delivery(skipped=self.handoff.skipped, latency_us=latency_us,
                             wait_us=wait_us)
         pub = self.publisher
+        text = None
         if pub is not None:
             wanted = pub.agent_wanted if pub.any_agent_wanted else None
             text, agents = self.encoder.encode(out, delivery, wanted)
             pub.publish_pose(text, agents)
+        sink = self.sink
+        if sink is not None:
+            sink.log_round(out, text, round(out.received_unix_s * 1e9))
         self.published += 1
         self.latency_us.add((time.perf_counter_ns() - item.received_ns) / 1e3)
         self.solve_us.add(out.solve_s * 1e6)

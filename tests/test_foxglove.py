@@ -15,13 +15,11 @@ from typing import Any
 import numpy as np
 import pytest
 from gateway_helpers import gateway_argv, subprocess_env
+from mcap.reader import make_reader
+from mcap_protobuf.decoder import DecoderFactory
 
 from gateway.client import parse_pose, parse_status
 from gateway.config import default_config
-
-pytest.importorskip("foxglove", reason="the foxglove extra is not installed")
-make_reader = pytest.importorskip("mcap.reader").make_reader
-DecoderFactory = pytest.importorskip("mcap_protobuf.decoder").DecoderFactory
 
 GID = "hub0"
 PER_ROUND = ("scene", "transforms", "pose")
@@ -176,6 +174,14 @@ def test_replay_to_mcap_without_the_extra_says_how_to_install_it(capture: Path,
     # JSON lines need no extra.
     r = _run("replay", str(capture), "--output", str(tmp_path / "x.jsonl"), env=env)
     assert r.returncode == 0, r.stderr
+    # The live server neither; both refuse before opening anything.
+    r = _run("run", "--port", str(tmp_path / "nohub"), "--foxglove", env=env, timeout=60)
+    assert r.returncode == 2
+    assert ("--foxglove needs the foxglove extra: pip install 'uwb-gateway[foxglove]'"
+            in r.stderr), r.stderr
+    r = _run("run", "--port", str(tmp_path / "nohub"), "--foxglove", "localhost:http",
+             timeout=60)
+    assert r.returncode == 2 and "expected HOST:PORT" in r.stderr, r.stderr
 
 
 def test_round_messages_leave_out_what_is_not_usable() -> None:
@@ -230,3 +236,83 @@ def test_round_messages_leave_out_what_is_not_usable() -> None:
     assert [c.time_ns(t) for t in (5.0, 5.01, 5.02, 0.0, 0.01)] == [
         100_000_000_000, 100_010_000_000, 100_020_000_000, 100_030_000_000,
         100_040_000_000]
+
+
+# --- run --foxglove ------------------------------------------------------------------
+
+def _message_class(channel: dict[str, Any]) -> Any:
+    """The protobuf class of an advertised channel, from the FileDescriptorSet it carries."""
+    import base64
+
+    from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
+
+    assert channel["encoding"] == "protobuf" and channel["schemaEncoding"] == "protobuf"
+    fds = descriptor_pb2.FileDescriptorSet.FromString(base64.b64decode(channel["schema"]))
+    pool = descriptor_pool.DescriptorPool()
+    for fd in fds.file:
+        pool.Add(fd)
+    return message_factory.GetMessageClass(pool.FindMessageTypeByName(channel["schemaName"]))
+
+
+def test_run_foxglove_serves_the_channels_to_a_websocket_client(tmp_path: Path) -> None:
+    """A Foxglove client sees the four channels advertised, subscribes and receives a
+    SceneUpdate matching the pose of the same round, and a status."""
+    import struct
+
+    from gateway_helpers import Gateway, Sim, endpoint, free_port
+    from websockets.sync.client import connect
+
+    gid = "fox"
+    port = free_port()
+    gw = Gateway(tmp_path, tmp_path / "hub", gid, "--listen", endpoint(free_port()),
+                 "--foxglove", f"127.0.0.1:{port}")
+    sim = None
+    try:
+        gw.wait_ready()
+        sim = Sim(tmp_path, "--rate", "100", "--duration", "60", "--seed", "3")
+        sim.wait_ready()
+        with connect(f"ws://127.0.0.1:{port}", subprotocols=["foxglove.sdk.v1"],
+                     open_timeout=30) as ws:
+            assert ws.subprotocol == "foxglove.sdk.v1"
+            channels: dict[str, dict[str, Any]] = {}
+            while len(channels) < 4:
+                m = json.loads(ws.recv(timeout=30))
+                if m["op"] == "advertise":
+                    channels.update({c["topic"]: c for c in m["channels"]})
+            t = {k: f"/uwb/{gid}/{k}" for k in ("scene", "transforms", "pose", "status")}
+            assert set(channels) == set(t.values())
+            assert {k: channels[v]["schemaName"] for k, v in t.items()} == {
+                "scene": "foxglove.SceneUpdate", "transforms": "foxglove.FrameTransforms",
+                "pose": "uwb.Pose", "status": "uwb.Status"}
+            subs = {1: "scene", 2: "pose", 3: "status"}
+            ws.send(json.dumps({"op": "subscribe", "subscriptions": [
+                {"id": i, "channelId": channels[t[k]]["id"]} for i, k in subs.items()]}))
+            scene_cls = _message_class(channels[t["scene"]])
+            got: dict[str, dict[int, Any]] = {k: {} for k in subs.values()}
+            # Until a scene and a pose of one round (same log time) and a status arrived.
+            while not (set(got["scene"]) & set(got["pose"]) and got["status"]):
+                data = ws.recv(timeout=30)
+                if isinstance(data, str):
+                    continue  # control messages (e.g. a later advertise)
+                op, sub, log_time = struct.unpack_from("<BIQ", data)
+                assert op == 1  # message data
+                payload = data[13:]
+                kind = subs[sub]
+                got[kind][log_time] = (scene_cls.FromString(payload) if kind == "scene"
+                                       else json.loads(payload))
+    finally:
+        if sim is not None:
+            sim.stop()
+        rc, _ = gw.stop()
+    assert rc == 0, gw.proc.output()[-3000:]
+    log_time = min(set(got["scene"]) & set(got["pose"]))
+    pose, scene = parse_pose(json.dumps(got["pose"][log_time])), got["scene"][log_time]
+    (entity,) = scene.entities
+    assert entity.frame_id == f"{gid}/body"
+    body = default_config().body
+    spheres = entity.spheres[body.n_anchors + len(body.joints):]
+    assert [_xyz(s.pose.position) for s in spheres] == [list(a.position_m or ())
+                                                         for a in pose.agents]
+    assert round(pose.time_unix_s * 1e9) == log_time
+    status = parse_status(json.dumps(next(iter(got["status"].values()))))
+    assert status.gateway == gid
