@@ -308,13 +308,15 @@ def key_gateway(key: str) -> str:
 @dataclass
 class SampleCounts:
     """What a subscription received: good samples by kind, malformed ones, callback
-    errors, and the latest reason a sample was refused (with its key)."""
+    errors, the latest reason a sample was refused (with its key), and — with
+    ``subscribe(history=True)`` — the poses the gateway published that never arrived."""
 
     poses: int = 0
     statuses: int = 0
     malformed: int = 0
     callback_errors: int = 0
     last_error: str | None = None
+    missed: int = 0
 
 
 class Subscription:
@@ -329,6 +331,11 @@ class Subscription:
         self._subs: list[Any] = []
         self._lock = threading.Lock()
         self.counts = SampleCounts()
+
+    def _missed(self, miss: Any) -> None:
+        # Zenoh's thread: a gap of miss.nb poses in one publisher's sequence numbers.
+        with self._lock:
+            self.counts.missed += int(miss.nb)
 
     def _deliver(self, kind: str, parse: Callable[[bytes], Any],
                  callback: Callable[[str, Any], None] | None) -> Callable[[Any], None]:
@@ -359,7 +366,7 @@ class Subscription:
     def close(self) -> None:
         """Undeclare the subscribers (and close the session if :func:`subscribe` opened
         it)."""
-        for s in self._subs:
+        for s in reversed(self._subs):  # a miss listener before its subscriber
             try:
                 s.undeclare()
             except Exception as exc:  # already closed with the session
@@ -378,7 +385,8 @@ class Subscription:
 def subscribe(gateway: str = "*", on_pose: Callable[[str, Pose], None] | None = None, *,
               on_status: Callable[[str, Status], None] | None = None,
               on_liveliness: Callable[[str, bool], None] | None = None,
-              config: Any = None, session: Any = None) -> Subscription:
+              config: Any = None, session: Any = None, history: bool = False
+              ) -> Subscription:
     """Subscribe to one gateway's (or, with a glob such as ``*``, every gateway's) poses,
     status and liveliness.
 
@@ -394,6 +402,11 @@ def subscribe(gateway: str = "*", on_pose: Callable[[str, Pose], None] | None = 
         config: a ``zenoh.Config`` for a session this call opens (and ``close`` closes);
             by default :func:`gateway.zenoh_io.client_config` with no endpoint.
         session: an open ``zenoh.Session`` to use instead (left open by ``close``).
+        history: subscribe to poses with an advanced subscriber: first the poses of the
+            last second each gateway still holds (so a late joiner starts with recent
+            ones; they arrive as ``on_pose`` calls like any other), and every gap in a
+            gateway's pose sequence counted in ``counts.missed``. Plain subscribers
+            (the default) receive the same live poses and learn of neither.
 
     Raises:
         gateway.errors.ZenohError: the session cannot be opened.
@@ -407,8 +420,19 @@ def subscribe(gateway: str = "*", on_pose: Callable[[str, Pose], None] | None = 
     sub = Subscription(session, owns)
     try:
         if on_pose is not None:
-            sub._subs.append(session.declare_subscriber(
-                f"{PREFIX}/{gateway}/pose", sub._deliver("pose", parse_pose, on_pose)))
+            key, deliver = f"{PREFIX}/{gateway}/pose", sub._deliver("pose", parse_pose, on_pose)
+            if history:
+                import zenoh.ext
+
+                from gateway.zenoh_io import POSE_HISTORY_S
+
+                adv = zenoh.ext.declare_advanced_subscriber(
+                    session, key, deliver, history=zenoh.ext.HistoryConfig(
+                        detect_late_publishers=True, max_age=POSE_HISTORY_S))
+                sub._subs.append(adv)
+                sub._subs.append(adv.sample_miss_listener(sub._missed))
+            else:
+                sub._subs.append(session.declare_subscriber(key, deliver))
         if on_status is not None:
             sub._subs.append(session.declare_subscriber(
                 f"{PREFIX}/{gateway}/status", sub._deliver("status", parse_status, on_status)))

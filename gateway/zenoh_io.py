@@ -1,7 +1,8 @@
 """The gateway's Zenoh interface (documented in ``docs/zenoh-api.md``).
 
-One session per process. Everything is declared once when the session opens: the pose,
-status and per-agent publishers, the liveliness token ``uwb/<id>`` and the queryable
+One session per process. Everything is declared once when the session opens: the pose
+publisher (an advanced one: history for late joiners, miss detection), the status and
+per-agent publishers, the liveliness token ``uwb/<id>`` and the queryable
 ``uwb/<id>/info``. Publishing never blocks the real-time loop (congestion control DROP:
 a slow or absent subscriber loses samples, the loop does not wait). The queryable's
 callback only replies with a JSON text prepared beforehand by the daemon, so it holds
@@ -20,6 +21,7 @@ millisecond at 1 kHz.
 from __future__ import annotations
 
 import json
+import math
 import re
 import socket
 import threading
@@ -27,6 +29,7 @@ from collections.abc import Callable, Sequence
 from typing import Any
 
 import zenoh
+import zenoh.ext
 
 from gateway.config import DEFAULT_LISTEN, GatewayConfig, ZenohConfig
 from gateway.errors import ZenohError
@@ -40,6 +43,27 @@ PREFIX = "uwb"
 #: thread before the next is dropped.
 TX_QUEUE_DATA_BATCHES = 16
 _TX_QUEUE_DATA_KEY = "transport/link/tx/queue/size/data"
+
+
+#: Seconds of poses the pose publisher keeps for late joiners (``docs/zenoh-api.md``).
+POSE_HISTORY_S = 1.0
+#: Fewest poses kept, whatever the configured rate: a slow hub still gives a late joiner
+#: a few recent rounds.
+POSE_CACHE_MIN = 10
+#: Period of the pose publisher's sporadic heartbeat, s: it carries the latest sequence
+#: number while poses flow, so a subscriber also learns of a miss of the last poses
+#: before a stop (sporadic: nothing is sent while nothing is published).
+POSE_HEARTBEAT_S = 1.0
+
+
+def pose_cache_size(period_s: float) -> int:
+    """Poses in :data:`POSE_HISTORY_S` at the configured round period (``[solver]
+    initial_period_s``, the hub's nominal rate), at least :data:`POSE_CACHE_MIN`.
+
+    The cache is declared when the session opens, before the period is measured; a hub
+    running faster than configured gives a shorter history, one running slower a longer
+    one (subscribers ask for at most one second: ``HistoryConfig(max_age=…)``)."""
+    return max(POSE_CACHE_MIN, math.ceil(POSE_HISTORY_S / period_s))
 
 
 def pose_key(gateway_id: str) -> str:
@@ -172,8 +196,18 @@ class GatewayZenoh:
         try:
             enc = zenoh.Encoding.APPLICATION_JSON
             drop = zenoh.CongestionControl.DROP
-            self._pose = self.session.declare_publisher(
-                pose_key(gid), encoding=enc, congestion_control=drop, express=True)
+            # An advanced publisher: a cache of the last second of poses answers a late
+            # joiner's history query, and sequence numbers (with a sporadic heartbeat)
+            # tell an advanced subscriber how many poses it missed. Plain subscribers
+            # receive the same samples as from a plain publisher.
+            #: Poses kept for late joiners (see pose_cache_size).
+            self.pose_cache = pose_cache_size(cfg.solver.initial_period_s)
+            self._pose = zenoh.ext.declare_advanced_publisher(
+                self.session, pose_key(gid), encoding=enc, congestion_control=drop,
+                express=True, cache=zenoh.ext.CacheConfig(self.pose_cache),
+                sample_miss_detection=zenoh.ext.MissDetectionConfig(
+                    heartbeat=None, sporadic_heartbeat=POSE_HEARTBEAT_S),
+                publisher_detection=True)
             self._agents = {
                 name: self.session.declare_publisher(
                     agent_key(gid, name), encoding=enc, congestion_control=drop, express=True)
@@ -217,7 +251,7 @@ class GatewayZenoh:
         except Exception:
             self.publish_errors += 1
 
-    def _put(self, pub: zenoh.Publisher, text: str) -> None:
+    def _put(self, pub: zenoh.Publisher | zenoh.ext.AdvancedPublisher, text: str) -> None:
         try:
             pub.put(text)
         except Exception:
