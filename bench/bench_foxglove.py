@@ -39,6 +39,8 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO))
 
+from pacing import Pacer  # noqa: E402
+
 from drivers.decoder import StreamDecoder  # noqa: E402
 from drivers.protocol import RangingRound  # noqa: E402
 from drivers.ranges import RangeConfig, RangeConverter, RoundRanges  # noqa: E402
@@ -113,13 +115,10 @@ def run_mode(cfg: GatewayConfig, gz: GatewayZenoh, rounds: list[RoundRanges],
     loop.sink = sink  # type: ignore[assignment]
     tt = time.thread_time_ns
     per: list[float] = []
-    next_t = time.perf_counter()
+    pacer = Pacer(PACE_S)
     p0 = 0.0
     for k, rr in enumerate(rounds):
-        next_t += PACE_S
-        delay = next_t - time.perf_counter()
-        if delay > 0:
-            time.sleep(delay)
+        pacer.wait()
         if k == WARM_ROUNDS:
             p0 = time.process_time()
         item = RoundItem(rr, time.perf_counter_ns(), time.time(), 0, PACE_S)

@@ -28,6 +28,7 @@ sys.path.insert(0, str(REPO))
 
 import zenoh  # noqa: E402
 import zenoh.ext  # noqa: E402
+from pacing import Pacer  # noqa: E402
 
 from gateway.messages import dumps  # noqa: E402
 from gateway.zenoh_io import (  # noqa: E402
@@ -58,16 +59,12 @@ def measure(pubs: dict[str, object], n: int, pace_s: float) -> dict[str, list[fl
     """µs of thread CPU per put, per publisher, alternating."""
     per: dict[str, list[float]] = {k: [] for k in pubs}
     tt = time.thread_time_ns
-    next_t = time.perf_counter()
+    pacer = Pacer(pace_s)
     names = list(pubs)
     for k in range(2 * n):
         name = names[k % 2]
         text = pose_text(k)
-        if pace_s:
-            next_t += pace_s
-            delay = next_t - time.perf_counter()
-            if delay > 0:
-                time.sleep(delay)
+        pacer.wait()
         t0 = tt()
         pubs[name].put(text)  # type: ignore[attr-defined]
         t1 = tt()
