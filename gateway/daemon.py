@@ -332,7 +332,11 @@ class Daemon:
         from gateway import foxglove_out
 
         out = foxglove_out.FoxgloveOut(self.cfg.body, self.cfg.gateway_id)
-        server = foxglove_out.start_live_server(out, host, port)
+        try:
+            server = foxglove_out.start_live_server(out, host, port)
+        except Exception:
+            out.close()
+            raise
         self._foxglove_server = server
         self.foxglove = out
         self.loop.sink = out
