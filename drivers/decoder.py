@@ -34,7 +34,16 @@ from dataclasses import dataclass
 
 from drivers import cobs
 from drivers.errors import FrameError, OversizeError
-from drivers.protocol import MAX_ENCODED, Frame, Hello, HubStatus, RangingRound, parse
+from drivers.protocol import (
+    MAX_ENCODED,
+    TICK_S,
+    WRAP40,
+    Frame,
+    Hello,
+    HubStatus,
+    RangingRound,
+    parse,
+)
 
 _log = logging.getLogger(__name__)
 
@@ -73,6 +82,12 @@ _RING = 64
 #: At most this many frames with a far-off seq are held at once, waiting for a frame
 #: that confirms one of them. One rogue frame right after a real jump needs two.
 MAX_CANDIDATES = 3
+#: Largest hub time per seq between two frames of one boot, s: a HELLO a few seqs
+#: ahead within this of the newest frame continues the boot (1 s: any round rate from
+#: 1 Hz; a reboot restarts seq and hub_time, so landing there by chance is ~1e-4).
+MAX_FRAME_SPACING_S = 1.0
+#: Modulus of the 40-bit hub_time counter, ticks.
+HUB_TIME_MOD = WRAP40
 #: A held frame is dropped (``seq_outliers``) once this many frames have continued the
 #: accepted stream after it: one rogue frame near the stream cannot overrule a real jump.
 OVERRULED_AFTER = 2
@@ -177,8 +192,10 @@ class StreamDecoder:
         self._log = RateLimitedLog(logger or _log, log_interval_s)
         self._counts = dict.fromkeys(COUNTER_KEYS, 0)
         self._buf = bytearray()  # the unfinished frame: at most MAX_ENCODED bytes
-        self._discarding = False  # inside an oversize run or a resync: drop to next 0x00
+        self._discarding = False  # inside an oversize run: drop to the next 0x00
+        self._partial_ok = False  # after a resync: the first frame may be a tail
         self._last_seq: int | None = None  # seq of the newest accepted frame
+        self._last_hub_ticks: int | None = None  # its hub_time, ticks
         # False while the newest seq rests on the first frame after start / reset_seq()
         # alone: a confirmed jump away from it then re-bases without counting a gap
         self._confirmed = False
@@ -251,13 +268,17 @@ class StreamDecoder:
         return dict(self._counts)
 
     def resync(self) -> None:
-        """Drop the unfinished frame and ignore bytes up to the next 0x00, uncounted.
+        """Drop the unfinished frame; the bytes up to the next 0x00 are decoded, but if
+        they are not a valid frame they are dropped uncounted.
 
-        Call it after (re)opening a port, where the first bytes are usually the tail of
-        a frame sent before the port was opened; they then cost no error count.
+        Call it after (re)opening a port: the first bytes may be the tail of a frame sent
+        before the port was opened, which then costs no error count; but the port keeps
+        what the hub sent before it opened (no input flush), so they are often a whole,
+        valid frame, which is kept.
         """
         self._buf.clear()
-        self._discarding = True
+        self._discarding = False
+        self._partial_ok = True
 
     def reset_seq(self) -> None:
         """Forget the last seq, so the next frame counts no gap (e.g. after a reconnect).
@@ -327,9 +348,13 @@ class StreamDecoder:
             return
         if not enc:
             return  # keep-alive / flush: not a frame
+        partial_ok, self._partial_ok = self._partial_ok, False
         try:
             frame = parse(cobs.decode(enc))
         except FrameError as err:
+            if partial_ok:
+                _log.debug("first bytes after a resync are no frame (%s): dropped", err)
+                return
             self._error(err, enc)
             return
         self._seq(frame, enc, out)
@@ -341,7 +366,7 @@ class StreamDecoder:
         last = self._last_seq
         if last is None:
             # the first frame: nothing to compare it with, so it is taken as it is
-            self._advance(seq, enc, 1)
+            self._advance(frame, enc, 1)
             self._emit(frame, enc, 0, False, out)
             return
         ahead = (seq - last) % SEQ_MOD
@@ -404,12 +429,12 @@ class StreamDecoder:
                 self._emit(frame, enc, 0, False, out, late=True, conflict=True)
                 return
         self._continued()
-        if is_hello and ahead != 1:
+        if is_hello and ahead != 1 and not self._hello_continues(frame, ahead):
             # the hub restarted: seq starts afresh, nothing was lost
-            self._advance(seq, enc, 0)
+            self._advance(frame, enc, 0)
             self._emit(frame, enc, 0, True, out)
             return
-        self._advance(seq, enc, ahead)
+        self._advance(frame, enc, ahead)
         self._emit(frame, enc, ahead - 1, False, out)
 
     def _continued(self) -> None:
@@ -472,13 +497,24 @@ class StreamDecoder:
             # the odd one, not a sign of lost frames; the stream re-bases here
             reboot, lost = False, 0
         self._confirmed = True
-        self._advance(seq, enc, SEQ_MOD)
+        self._advance(frame, enc, SEQ_MOD)
         self._emit(frame, enc, lost, reboot, out)
 
-    def _advance(self, seq: int, enc: bytes, ahead: int) -> None:
-        """Make ``seq`` the newest accepted seq, ``ahead`` after the previous newest
-        (0 after a reboot, anything above SEQ_WINDOW forgets the window)."""
+    def _hello_continues(self, frame: Frame, ahead: int) -> bool:
+        """A HELLO a few seqs ahead whose hub_time goes on from the newest frame's is the
+        hub's periodic HELLO after lost frames, not a reboot (which starts seq and
+        hub_time afresh): at most :data:`MAX_FRAME_SPACING_S` of hub time per seq."""
+        if not 1 < ahead <= SEQ_WINDOW + 1 or self._last_hub_ticks is None:
+            return False
+        dt = (frame.hub_time - self._last_hub_ticks) % HUB_TIME_MOD
+        return 0 < dt * TICK_S <= ahead * MAX_FRAME_SPACING_S
+
+    def _advance(self, frame: Frame, enc: bytes, ahead: int) -> None:
+        """Make ``frame``'s seq the newest accepted seq, ``ahead`` after the previous
+        newest (0 after a reboot, anything above SEQ_WINDOW forgets the window)."""
+        seq = frame.seq
         self._last_seq = seq
+        self._last_hub_ticks = frame.hub_time
         self._seen = (self._seen << ahead | 1) & _SEEN_MASK if 0 < ahead <= SEQ_WINDOW else 1
         self._raw[seq % _RING] = (enc,)
 

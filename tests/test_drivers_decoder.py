@@ -22,6 +22,7 @@ from drivers.decoder import (
 from drivers.errors import CrcError, FrameError, OversizeError
 from drivers.protocol import (
     MAX_ENCODED,
+    TICK_S,
     WRAP40,
     AgentBlock,
     Frame,
@@ -589,6 +590,19 @@ def test_resync_drops_the_partial_frame_uncounted() -> None:
     assert sum(c[k] for k in ("cobs_error", "crc_error", "bad_length", "oversize")) == 0
 
 
+def test_resync_keeps_a_whole_first_frame_and_counts_later_errors() -> None:
+    """Found by the soak: the port keeps what the hub sent before it opened, so the first
+    bytes after a (re)open are often a whole frame; resync used to drop it uncounted.
+    Only the first frame is forgiven: a corrupt one after it is counted as ever."""
+    dec = StreamDecoder()
+    w4, w5 = encode_frame(_status(4)), encode_frame(_status(5))
+    dec.resync()
+    bad = _bad_crc(6)
+    out = dec.feed(w4 + w5 + bad)
+    assert [d.frame.seq for d in out] == [4, 5]
+    assert dec.counters()["crc_error"] == 1
+
+
 # --- error handling chosen by the caller ------------------------------------------------
 def _bad_crc(seq: int) -> bytes:
     p = with_crc(encode_payload(_status(seq)))
@@ -678,3 +692,25 @@ def test_frame_error_is_a_driver_error_with_reason() -> None:
     with pytest.raises(FrameError) as info:
         dec.feed(b"\x05AB\x00")
     assert info.value.reason == "cobs_error"
+
+
+def test_a_periodic_hello_after_a_lost_frame_is_no_reboot() -> None:
+    """Found by the soak: the hub's periodic HELLO (every 10 s) right after a lost frame
+    was taken for a reboot, which hid the lost frame and, downstream, restarted the time
+    base. A HELLO a few seqs ahead whose hub_time goes on is the same boot; one whose
+    hub_time starts afresh is a reboot, as the protocol says."""
+    tick_10ms = round(0.01 / TICK_S)
+    t0 = 5 * 10**9
+    head = b"".join(encode_frame(_status(s, t=t0 + s * tick_10ms)) for s in range(10, 20))
+    # seq 20 lost; the HELLO comes with seq 21, 20 ms of hub time after seq 19
+    hello = encode_frame(Hello(21, t0 + 21 * tick_10ms, 1, 1, 4))
+    tail = encode_frame(_status(22, t=t0 + 22 * tick_10ms))
+    out, c = decode_all(head + hello + tail)
+    assert [(d.frame.seq, d.lost_before, d.reboot) for d in out[-2:]] == [(21, 1, False),
+                                                                          (22, 0, False)]
+    assert c["hub_reboots"] == 0 and c["seq_gaps"] == 1
+    # the same seq after a restart: hub_time starts near zero again
+    out, c = decode_all(head + encode_frame(Hello(21, 1234, 1, 1, 4))
+                        + encode_frame(_status(22, t=1234 + tick_10ms)))
+    assert [(d.frame.seq, d.reboot) for d in out[-2:]] == [(21, True), (22, False)]
+    assert c["hub_reboots"] == 1 and c["seq_gaps"] == 0
