@@ -355,6 +355,8 @@ class SerialDeviceTransport(_PyserialTransport):
         backoff_max_s: float = 2.0,
     ) -> None:
         self._exclusive = exclusive
+        self._rbuf = bytearray(MAX_READ)
+        self._rview = memoryview(self._rbuf)
         self._fd = -1
         self._abort: int | None = None
         self._poller = select.poll()
@@ -394,8 +396,12 @@ class SerialDeviceTransport(_PyserialTransport):
                 if rfd == self._abort:
                     os.read(rfd, 1000)  # drain the wake-up: close() follows
                     return b""
-            # everything available in one call (the descriptor is non-blocking)
-            data = os.read(fd, MAX_READ)
+            # everything available in one call (the descriptor is non-blocking), into
+            # one reused buffer: os.read's fresh 64 KiB object per call, shrunk to the
+            # few hundred bytes read, fragmented the reader thread's malloc arena
+            # (+4.5 MB resident over a 30-minute soak); a copy of n bytes does not
+            n = os.readv(fd, (self._rbuf,))
+            data = bytes(self._rview[:n])
         except BlockingIOError:
             return b""
         except InterruptedError:
