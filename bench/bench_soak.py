@@ -102,6 +102,43 @@ def mem_sample(pid: int, t_s: float) -> MemSample | None:
                      fds, int(st["Threads"][0]))
 
 
+def smaps_classes(pid: int) -> dict[str, int] | None:
+    """Resident kB of the daemon's writable memory by kind of mapping, to tell where
+    growth is: ``heap`` (brk: the main thread's malloc arena), ``anon_arena``
+    (anonymous mappings starting on a 64 MiB boundary: glibc's malloc arenas of the
+    other threads, Zenoh's and the reader's), ``anon_other`` (other anonymous mappings:
+    CPython's obmalloc arenas, large mallocs, numba), ``file`` and the kernel's own
+    (``stack``, ...); read-only and reserved mappings are left out."""
+    out: dict[str, int] = defaultdict(int)
+    try:
+        with open(f"/proc/{pid}/smaps") as fh:
+            kind: str | None = None
+            for line in fh:
+                head = line.split()
+                if not head:
+                    continue
+                if "-" in head[0] and not head[0].endswith(":"):
+                    lo, hi = (int(x, 16) for x in head[0].split("-"))
+                    name = head[5] if len(head) > 5 else ""
+                    if "w" not in head[1]:
+                        kind = None
+                    elif name == "[heap]":
+                        kind = "heap"
+                    elif name.startswith("["):
+                        kind = name.strip("[]")
+                    elif name:
+                        kind = "file"
+                    elif lo % (64 * 2**20) == 0 and hi - lo <= 64 * 2**20:
+                        kind = "anon_arena"
+                    else:
+                        kind = "anon_other"
+                elif head[0] == "Rss:" and kind is not None:
+                    out[kind] += int(head[1])
+    except OSError:
+        return None
+    return dict(out)
+
+
 # --- the run ----------------------------------------------------------------------------
 
 @dataclass
@@ -113,6 +150,8 @@ class Recording:
     statuses: int = 0
     last_status: dict[str, Any] | None = None
     mem: list[MemSample] = field(default_factory=list)
+    #: (s since the simulator started, resident kB by kind of mapping), every minute
+    smaps: list[tuple[float, dict[str, int]]] = field(default_factory=list)
     sim_lines: list[tuple[float, str]] = field(default_factory=list)  # unix time, line
     ready_unix: float | None = None
     sim_end_s: float | None = None  # s since the simulator started
@@ -241,6 +280,7 @@ def run(args: argparse.Namespace, out: Path) -> tuple[Recording, list[str], int]
         duration = args.minutes * 60.0
         next_rss = 0.0
         next_log = 0.0
+        next_smaps = 0.0
         while sim.poll() is None:
             el = time.monotonic() - t0
             if daemon.poll() is not None:
@@ -251,6 +291,11 @@ def run(args: argparse.Namespace, out: Path) -> tuple[Recording, list[str], int]
                 if m is not None:
                     rec.mem.append(m)
                 next_rss += args.rss_every
+            if el >= next_smaps:
+                sm = smaps_classes(daemon.pid)
+                if sm is not None:
+                    rec.smaps.append((el, sm))
+                next_smaps += 60.0
             if el >= next_log:
                 kb = rec.mem[-1].rss_kb if rec.mem else 0
                 base = next((m.rss_kb for m in rec.mem if m.t_s >= args.warmup), None)
@@ -269,6 +314,9 @@ def run(args: argparse.Namespace, out: Path) -> tuple[Recording, list[str], int]
         m = mem_sample(daemon.pid, time.monotonic() - t0)
         if m is not None:
             rec.mem.append(m)
+        sm = smaps_classes(daemon.pid)
+        if sm is not None:
+            rec.smaps.append((time.monotonic() - t0, sm))
         n_status = rec.statuses
         end = time.monotonic() + 5.0
         while rec.statuses == n_status and time.monotonic() < end:
@@ -556,6 +604,13 @@ def analyse(args: argparse.Namespace, out: Path, rec: Recording, argv: list[str]
             f"{warm.file_kb / 1024:.2f} -> {end.file_kb / 1024:.2f} MB; open fds "
             f"{warm.fds} -> {end.fds} (max {max(m.fds for m in mem)}), threads "
             f"{warm.threads} -> {end.threads} (max {max(m.threads for m in mem)})")
+        sw = next((x for x in rec.smaps if x[0] >= args.warmup), None)
+        if sw is not None and len(rec.smaps) >= 2:
+            se = rec.smaps[-1]
+            keys = sorted(set(sw[1]) | set(se[1]), key=lambda k: -se[1].get(k, 0))
+            say(f"  by mapping, {sw[0]:.0f} s -> {se[0]:.0f} s (MB): " + ", ".join(
+                f"{k} {sw[1].get(k, 0) / 1024:.2f} -> {se[1].get(k, 0) / 1024:.2f}"
+                f" ({(se[1].get(k, 0) - sw[1].get(k, 0)) / 1024:+.2f})" for k in keys))
     verdicts.append(f"{'PASS' if growth_mb <= 2.0 else 'FAIL'}  RSS growth after warm-up "
                     f"{growth_mb:+.3f} MB (target ≤ 2 MB)")
     with open(out / "rss.csv", "w") as fh:
@@ -839,6 +894,7 @@ def main() -> int:
         saved["poses"] = [tuple(p) for p in saved["poses"]]
         saved["sim_lines"] = [tuple(x) for x in saved["sim_lines"]]
         saved["second_sessions"] = [tuple(x) for x in saved["second_sessions"]]
+        saved["smaps"] = [tuple(x) for x in saved.get("smaps", [])]
         rec = Recording(**saved)
     else:
         try:
