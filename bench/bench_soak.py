@@ -32,7 +32,6 @@ off. Usage: ``python bench/bench_soak.py [--minutes 30] [--rate 100] [--out DIR]
 from __future__ import annotations
 
 import argparse
-import bisect
 import contextlib
 import functools
 import itertools
@@ -71,6 +70,8 @@ UNPLUG_FOR_S = 2.0
 AFTER_REPLUG_S = 3.0
 BEFORE_UNPLUG_S = 0.5
 AFTER_REBOOT_S = 3.0
+#: How far after a rise of a pose's `skipped` counter its skipped rounds may lie, s.
+SKIP_CREDIT_S = 2.0
 
 
 def log(msg: str) -> None:
@@ -599,6 +600,13 @@ def analyse(args: argparse.Namespace, out: Path, rec: Recording, argv: list[str]
             f"{max(m.rss_kb for m in mem) / 1024:.2f} MB")
         say(f"growth after warm-up {growth_mb:+.3f} MB; least-squares slope "
             f"{slope([m.rss_kb for m in after]):+.3f} MB/h over {len(after)} samples")
+        last = [m for m in after if m.t_s >= end.t_s - (end.t_s - warm.t_s) / 3]
+        if len(last) >= 3:
+            s_last = float(np.polyfit([m.t_s for m in last], [m.rss_kb for m in last],
+                                      1)[0]) * 3600 / 1024
+            say(f"  slope over the last third ({last[0].t_s:.0f}..{end.t_s:.0f} s) "
+                f"{s_last:+.3f} MB/h (a leak keeps the whole run's slope; a growth that "
+                "levels off falls towards 0)")
         say(f"  anonymous {warm.anon_kb / 1024:.2f} -> {end.anon_kb / 1024:.2f} MB (slope "
             f"{slope([m.anon_kb for m in after]):+.3f} MB/h), file-backed "
             f"{warm.file_kb / 1024:.2f} -> {end.file_kb / 1024:.2f} MB; open fds "
@@ -697,18 +705,27 @@ def analyse(args: argparse.Namespace, out: Path, rec: Recording, argv: list[str]
             f"{fmt_seqs(got_destroyed)}")
     missing = [(i, r) for i, r in enumerate(rounds) if r.delivered and i not in matched]
     first_pose_t = min((rounds[i].t_s for i in matched), default=0.0)
-    # Rounds the hand-off skipped: the pose after them carries a larger cumulative
-    # `skipped` than the pose before; up to that many missing rounds in between are
-    # attributed to it.
-    missing_idx = sorted(i for i, _r in missing)
+    # Rounds the hand-off skipped: a pose's cumulative `skipped` rises by the rounds
+    # skipped since the previous pose. The rise can come a little before the gap (the
+    # counter moves when the reader replaces a queued round, while the loop still
+    # publishes older ones), so a rise is credit for the missing rounds of its own gap
+    # and of the following SKIP_CREDIT_S seconds.
+    missing_set = {i for i, _r in missing}
     skipped_idx: set[int] = set()
+    credits: list[list[float]] = []  # [sim time of the pose, rounds not yet attributed]
     for (i_a, k_a), (i_b, k_b) in itertools.pairwise(arrivals):
-        k = k_b - k_a
-        if k <= 0 or i_b <= i_a:
+        if k_b > k_a:
+            credits.append([rounds[i_a].t_s, float(k_b - k_a)])
+        if i_b <= i_a + 1:
             continue
-        lo = bisect.bisect_right(missing_idx, i_a)
-        hi = bisect.bisect_left(missing_idx, i_b)
-        skipped_idx.update(missing_idx[max(lo, hi - k):hi])
+        for j in range(i_a + 1, i_b):
+            if j not in missing_set:
+                continue
+            credits = [c for c in credits if c[1] > 0
+                       and rounds[j].t_s - c[0] <= SKIP_CREDIT_S]
+            if credits:
+                credits[0][1] -= 1
+                skipped_idx.add(j)
     # The first frame the simulator sent after each (re)open of the pty (start, replugs)
     opens = [0.0] + [e["t_s"] for e in replugs]
     first_after_open: list[Frame] = []
@@ -727,8 +744,8 @@ def analyse(args: argparse.Namespace, out: Path, rec: Recording, argv: list[str]
         elif f is not None and f.overtaken:
             causes["arrived late (overtaken in a late burst)"].append(r)
         elif i in skipped_idx:
-            causes["skipped by the daemon's hand-off (pose 'skipped' counter rose across "
-                   "the gap)"].append(r)
+            causes["skipped by the daemon's hand-off (the poses' 'skipped' counter rose "
+                   f"within {SKIP_CREDIT_S:g} s before)"].append(r)
         elif (r.boot, r.seq, r.t_s) in first_keys:
             causes["the first frame after the pty was (re)opened"].append(r)
         elif r.t_s < first_pose_t:
@@ -740,7 +757,8 @@ def analyse(args: argparse.Namespace, out: Path, rec: Recording, argv: list[str]
         elif any(e["t_s"] <= r.t_s < e["t_s"] + AFTER_REBOOT_S for e in reboots):
             causes[f"within {AFTER_REBOOT_S:g} s after a reboot"].append(r)
         else:
-            causes["elsewhere"].append(r)
+            causes["elsewhere (published but not delivered to the subscriber, or lost "
+                   "in the daemon)"].append(r)
     say(f"intact rounds not published (no pose received): {len(missing)} of {len(intact)}")
     for cause, items in sorted(causes.items(), key=lambda kv: -len(kv[1])):
         say(f"  {len(items):6d}  {cause}: {fmt_seqs(items)}  (boot:seq@t)")
