@@ -246,6 +246,11 @@ class Reader:
         for d in self.decoder.feed(chunk):
             frame = d.frame
             if isinstance(frame, RangingRound):
+                if d.conflict:
+                    # a second frame with an accepted round's seq and other bytes: one of
+                    # the two is not the hub's, and that seq has been solved already
+                    # (counted in the decoder's seq_conflicts)
+                    continue
                 try:
                     rr = self.converter.feed(d)
                 except RangeError as exc:

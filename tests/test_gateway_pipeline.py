@@ -307,3 +307,26 @@ def test_a_pose_with_a_mirror_twin_does_not_claim_a_small_position_std() -> None
     assert wrong.sum() > 20  # the case is real
     # honest: the claimed std is of the order of the error it makes
     assert np.mean(std[wrong] >= 0.3 * err[wrong]) > 0.9
+
+
+def test_a_round_conflicting_with_an_accepted_seq_is_not_solved_twice() -> None:
+    """A rogue frame reusing the seq of a round already solved (other bytes, valid CRC)
+    is flagged by the decoder; the reader hands only the first to the solver."""
+    from drivers.protocol import encode_frame
+
+    hub = SimulatedHub(SimConfig(seed=3, rate_hz=100))
+    wires = [w for w, _ in hub.rounds(6)]
+    cfg = default_config()
+    h: NewestWins[RoundItem] = NewestWins(64)
+    reader = Reader(cfg, h, None, threading.Event())
+    reader.feed(b"".join(wires[:4]), 0, 0.0)
+    seqs = [item.ranges.seq for item in iter(lambda: h.get(0.0), None)]
+    from drivers.decoder import decode_all
+
+    frames, _ = decode_all(wires[3])
+    rr = next(d.frame for d in frames if d.frame.__class__.__name__ == "RangingRound")
+    rogue = encode_frame(replace(rr, hub_time=rr.hub_time + 1))
+    reader.feed(rogue + b"".join(wires[4:]), 0, 0.0)
+    later = [item.ranges.seq for item in iter(lambda: h.get(0.0), None)]
+    assert rr.seq in seqs and rr.seq not in later and len(later) >= 1
+    assert reader.decoder.counters()["seq_conflicts"] == 1

@@ -66,7 +66,8 @@ def _private(module: str, name: str | None) -> bool:
 
 
 def _part(module: str) -> str:
-    return "gateway.cli" if module.startswith("gateway.cli") else module.split(".")[0]
+    return "gateway.cli" if module == "gateway.cli" or module.startswith("gateway.cli.") \
+        else module.split(".")[0]
 
 
 def _module_name(path: Path) -> str:

@@ -224,7 +224,7 @@ def test_only_the_gateway_publishes_under_its_hub(pki: Pki, tmp_path: Path, acl:
     the ACL the viewer receives the gateway's samples and none of the forged ones; the
     control without it shows the same forged samples would arrive (the test can fail)."""
     sessions = Sessions()
-    col = Collector()
+    col = Collector(validate=False)  # placeholder texts: the ACL is under test
     try:
         ep = _router(pki, tmp_path, sessions, acl=acl)
         viewer = sessions.open(client_as(pki, "viewer", ep, tmp_path))
