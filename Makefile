@@ -5,7 +5,7 @@ VENV   ?= .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 
-.PHONY: demo demo-view test lint bench clean
+.PHONY: demo demo-view test lint bench soak clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -25,8 +25,12 @@ test: $(STAMP)
 	$(PY) -m mypy
 	$(PY) -m pytest
 
+# Every benchmark but the 30-minute soak (run it on its own: make soak).
 bench: $(STAMP)
-	for b in bench/bench_*.py; do $(PY) $$b || exit 1; done
+	for b in bench/bench_*.py; do [ $$b = bench/bench_soak.py ] || $(PY) $$b || exit 1; done
+
+soak: $(STAMP)
+	$(PY) bench/bench_soak.py
 
 clean:
 	rm -rf $(VENV) build *.egg-info
