@@ -227,7 +227,7 @@ def main() -> int:
         f" µs  iterations median {np.median(it_prod):.0f} p99 {np.percentile(it_prod, 99):.0f}")
     say(cpu_line(prod))
     # The solver stops when the next step is predicted below 1e-6 rad (see
-    # solver._kernels.CONTRACTION_MAX); check that against fully converged solves.
+    # solver.kernels.lm.CONTRACTION_MAX); check that against fully converged solves.
     tight = ProductionSolver(arm, step_tol_rad=1e-12, decrement_tol=1e-16, max_iterations=50)
     lim = float(arm.lengths.min())
     dist = np.array([np.abs(r.positions_m - tight.solve(Measurements(f), st).positions_m).max()

@@ -1,8 +1,9 @@
 """Many frames in one compiled call: offline replay, simulation studies, benchmarks.
 
 :func:`solve_batch` runs the production solver's per-frame kernel over every frame in a
-compiled loop (one workspace for the whole batch). Each frame starts from its own row of
-``initial`` (warm), from a global search (``initial=None``), or — ``tracking=True`` — from
+compiled loop (one workspace for the whole batch; the kernel call is
+:meth:`solver.production.ProductionSolver.solve_frames`). Each frame starts from its own
+row of ``initial`` (warm), from a global search (``initial=None``), or — ``tracking=True`` — from
 the previous frame's estimate, the way the daemon runs live.
 """
 
@@ -16,7 +17,10 @@ from numpy.typing import NDArray
 
 from solver.api import Angles
 from solver.body import Body
-from solver.production import STATUS_NAMES, ProductionSolver
+from solver.errors import OptionError, ShapeError
+from solver.kernels.common import SM_CONVERGED, SM_COST, SM_DOF, SM_ITERS, SM_STATUS, SM_SUMW
+from solver.kernels.status import STATUS_NAMES
+from solver.production import ProductionSolver
 
 FloatArray = NDArray[np.float64]
 
@@ -89,19 +93,18 @@ def solve_batch(
             (``robust``, ``step_tol_rad``, ``chi2_lost``, ``init_directions``, …).
 
     Raises:
-        ValueError: shapes that do not match the body, or bad options.
+        ShapeError: shapes that do not match the body.
+        OptionError: bad options.
+        (Both are :class:`~solver.errors.SolverError` and ``ValueError``.)
     """
     solver = ProductionSolver(body, max_iterations=max_iterations, **options)
     if isinstance(threads, bool) or not isinstance(threads, int) or threads < 1:
-        raise ValueError(f"threads: {threads!r} must be an integer ≥ 1")
+        raise OptionError(f"threads: {threads!r} must be an integer ≥ 1")
     if threads > 1 and tracking:
-        raise ValueError("threads: tracking runs frames in sequence; use threads=1")
-    k = solver._kernels()
-    na, nr = body.n_agents, body.n_anchors
-    r = np.ascontiguousarray(ranges, dtype=np.float64)
-    if r.ndim != 3 or r.shape[1:] != (na, nr):
-        raise ValueError(f"ranges: shape {r.shape}, expected (n_frames, {na}, {nr})")
-    nf = r.shape[0]
+        raise OptionError("threads: tracking runs frames in sequence; use threads=1")
+    na = body.n_agents
+    frames = solver.batch_frames(ranges, sigma_m, quality)
+    nf = frames.ranges.shape[0]
     U0 = np.zeros((nf, na, 3))
     cold = np.ones(nf, dtype=np.bool_)
     if initial is not None:
@@ -112,70 +115,32 @@ def solve_batch(
         if po.shape == (na,):
             po = np.broadcast_to(po, (nf, na))
         if az.shape != (nf, na) or po.shape != (nf, na):
-            raise ValueError(f"initial: shapes {az.shape}/{po.shape}, expected ({nf}, {na})")
+            raise ShapeError(f"initial: shapes {az.shape}/{po.shape}, expected ({nf}, {na})")
         sp = np.sin(po)
         U0[..., 0] = np.cos(az) * sp
         U0[..., 1] = np.sin(az) * sp
         U0[..., 2] = np.cos(po)
         cold = ~np.all(np.isfinite(U0), axis=(1, 2))
         U0[cold] = 0.0
-    if sigma_m is None:
-        sig = solver._sigma[None]
-    else:
-        sig = np.ascontiguousarray(sigma_m, dtype=np.float64)
-        if sig.shape == (na, nr):
-            sig = sig[None]
-        if sig.shape not in ((1, na, nr), (nf, na, nr)):
-            raise ValueError(f"sigma_m: shape {sig.shape}, expected ({na}, {nr}) or "
-                             f"({nf}, {na}, {nr})")
-    use_q = quality is not None
-    if quality is None:
-        q = np.zeros((1, 1, 1), dtype=np.uint8)
-        qpow = 0.0
-    else:
-        q = np.ascontiguousarray(quality, dtype=np.uint8)
-        if q.shape != (nf, na, nr):
-            raise ValueError(f"quality: shape {q.shape}, expected ({nf}, {na}, {nr})")
-        qpow = solver.quality_power if solver.robust == "quality" else 0.0
-    ng = max(body.n_groups, 1)
-    out_az = np.empty((nf, na))
-    out_po = np.empty((nf, na))
-    out_pos = np.empty((nf, na, 3))
-    out_off = np.full((nf, ng), np.nan)
-    out_valid = np.empty((nf, na), dtype=np.bool_)
-    summ = np.zeros((nf, 7))
-    common = (solver._args, solver._dirs, solver._chi2, r, sig, q, use_q, qpow, U0, cold)
-    tail = (max_iterations, solver._tol, solver._robust_code, solver.huber_k, solver.rank_rtol,
-            solver.init_beam, solver.init_seeds, solver._nms_cos, solver.init_iterations,
-            solver.reinitialise, out_az, out_po, out_pos, out_off, out_valid, summ)
-    if threads > 1:
-        import numba
-
-        n_threads = min(threads, int(numba.config.NUMBA_NUM_THREADS))  # type: ignore[attr-defined]
-        prev = numba.get_num_threads()
-        numba.set_num_threads(n_threads)
-        try:
-            k.solve_batch_frames_parallel(*common[0], *common[1:], 4 * n_threads, *tail)
-        finally:
-            numba.set_num_threads(prev)
-    else:
-        k.solve_batch_frames(*common[0], *common[1:], tracking, *tail)
-    cost = summ[:, 2]
-    dof = summ[:, 3]
-    sumw = summ[:, 4]
+    out = solver.solve_frames(frames, U0, cold, tracking=tracking,
+                              max_iterations=max_iterations, threads=threads)
+    summ = out.summary
+    cost = summ[:, SM_COST]
+    dof = summ[:, SM_DOF]
+    sumw = summ[:, SM_SUMW]
     with np.errstate(divide="ignore", invalid="ignore"):
         rms = np.where(sumw > 0, np.sqrt(cost / np.where(sumw > 0, sumw, 1.0)), np.nan)
         chi2 = np.where(dof > 0, cost / np.where(dof > 0, dof, 1.0), np.nan)
     return BatchResult(
-        azimuth=out_az,
-        polar=out_po,
-        positions_m=out_pos,
-        offsets_m=out_off[:, : body.n_groups],
+        azimuth=out.az,
+        polar=out.po,
+        positions_m=out.pos,
+        offsets_m=out.off[:, : body.n_groups],
         groups=body.groups,
-        iterations=summ[:, 0].astype(np.int64),
-        converged=summ[:, 1] > 0,
+        iterations=summ[:, SM_ITERS].astype(np.int64),
+        converged=summ[:, SM_CONVERGED] > 0,
         residual_rms_m=rms,
         chi2_per_dof=chi2,
-        valid=out_valid,
-        status=summ[:, 5].astype(np.int64),
+        valid=out.valid,
+        status=summ[:, SM_STATUS].astype(np.int64),
     )

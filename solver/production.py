@@ -14,9 +14,13 @@
 * runs a global initialiser on cold starts and whenever the warm-started fit fails the
   χ² residual test (status "reinitialised"/"lost").
 
-All the per-frame arithmetic is one compiled numba call (:mod:`solver._kernels`);
+All the per-frame arithmetic is one compiled numba call (:mod:`solver.kernels`);
 nothing is compiled at import. :func:`warmup` compiles (or loads the on-disk cache of)
 every kernel. The method is described in ``docs/solver.md``.
+
+The kernels' arguments are assembled in one place, :class:`KernelSetup` (fixed per
+solver) plus :meth:`ProductionSolver.frame_data` and :func:`new_outputs` (per frame);
+the single-frame, deadline and batch paths all use them.
 """
 
 from __future__ import annotations
@@ -34,14 +38,34 @@ from numpy.typing import NDArray
 
 from solver.api import Angles, Measurements, SolveResult
 from solver.body import Body
+from solver.errors import OptionError, ShapeError
 from solver.init import fibonacci_sphere, grid_spacing_rad, lost_threshold_table
+from solver.kernels.common import (
+    CS_STATUS,
+    N_CS,
+    N_SUMMARY,
+    ROBUST_HUBER,
+    ROBUST_NONE,
+    SM_CONVERGED,
+    SM_COST,
+    SM_DOF,
+    SM_ITERS,
+    SM_STATUS,
+    SM_SUMW,
+    BatchOutputs,
+    FrameData,
+    KernelBody,
+    Outputs,
+    Settings,
+)
+from solver.kernels.status import ST_DEADLINE, STATUS_NAMES
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
 
-#: Status strings by kernel status code (solver._kernels.ST_*).
-STATUS_NAMES = ("ok", "max_iterations", "reinitialised", "lost", "unobservable", "no_data",
-                "deadline")
+__all__ = ["ROBUST_MODES", "STATUS_NAMES", "KernelSetup", "PackedBody", "ProductionSolver",
+           "new_outputs", "pack_body", "warmup"]
+
 ROBUST_MODES = (None, "huber", "quality")
 
 
@@ -74,11 +98,44 @@ class PackedBody:
     max_comp_agents: int
     max_depth: int
 
-    def args(self) -> tuple[Any, ...]:
-        """The leading kernel arguments, in kernel order."""
-        return (self.anchors, self.lengths, self.base, self.parent, self.group, self.comp_ptr,
-                self.comp_agents, self.comp_gptr, self.comp_groups, self.loc, self.anc_ptr,
-                self.anc_idx)
+    def kernel_body(self) -> KernelBody:
+        """The arrays as the kernels take them."""
+        return KernelBody(self.anchors, self.lengths, self.base, self.parent, self.group,
+                          self.comp_ptr, self.comp_agents, self.comp_gptr, self.comp_groups,
+                          self.loc, self.anc_ptr, self.anc_idx)
+
+
+@dataclass(frozen=True)
+class KernelSetup:
+    """Everything the kernels take that is fixed per solver: the one place their
+    arguments are assembled from the solver's options (single-frame, deadline and batch
+    paths alike).
+
+    Attributes:
+        body: the packed body.
+        settings: the options the kernels read (covariance as configured).
+        batch_settings: the same without covariance (the batch path computes none).
+        sigma: the body's σ matrix (n_agents, n_anchors), m.
+        quality_power: exponent applied to quality bytes (0 unless robust="quality").
+        n_components: independent components of the body.
+        n_offsets: offset slots of the outputs (max(n_groups, 1)).
+    """
+
+    body: KernelBody
+    settings: Settings
+    batch_settings: Settings
+    sigma: FloatArray
+    quality_power: float
+    n_components: int
+    n_offsets: int
+
+
+def new_outputs(setup: KernelSetup, n_agents: int) -> Outputs:
+    """Fresh output arrays for one frame (offsets NaN until a group has data)."""
+    return Outputs(np.empty(n_agents), np.empty(n_agents), np.empty((n_agents, 3)),
+                   np.zeros((n_agents, 3, 3)), np.empty(n_agents, dtype=np.bool_),
+                   np.full(setup.n_offsets, np.nan), np.zeros((setup.n_components, N_CS)),
+                   np.empty(N_SUMMARY))
 
 
 def pack_body(body: Body) -> PackedBody:
@@ -189,7 +246,8 @@ class ProductionSolver:
         deadline_chunk: LM iterations per compiled call when a deadline is given.
 
     Raises:
-        ValueError: an option out of range (named in the message).
+        OptionError: an option out of range (named in the message); a
+            :class:`~solver.errors.SolverError` and a ``ValueError``.
     """
 
     name = "production"
@@ -219,14 +277,14 @@ class ProductionSolver:
         _check_pos("step_tol_rad", step_tol_rad)
         _check_pos("decrement_tol", decrement_tol)
         if robust not in ROBUST_MODES:
-            raise ValueError(f"robust: {robust!r} is not one of {ROBUST_MODES}")
+            raise OptionError(f"robust: {robust!r} is not one of {ROBUST_MODES}")
         _check_pos("huber_k", huber_k)
         if not (math.isfinite(quality_power) and quality_power >= 0):
-            raise ValueError(f"quality_power: {quality_power} must be a number ≥ 0")
+            raise OptionError(f"quality_power: {quality_power} must be a number ≥ 0")
         if not 0.0 < chi2_lost < 1.0:
-            raise ValueError(f"chi2_lost: {chi2_lost} must be a probability in (0, 1)")
+            raise OptionError(f"chi2_lost: {chi2_lost} must be a probability in (0, 1)")
         if not 0.0 < rank_rtol < 1.0:
-            raise ValueError(f"rank_rtol: {rank_rtol} must be in (0, 1)")
+            raise OptionError(f"rank_rtol: {rank_rtol} must be in (0, 1)")
         _check_int("init_directions", init_directions, 8)
         _check_int("init_beam", init_beam, 1)
         _check_int("init_seeds", init_seeds, 1)
@@ -237,8 +295,6 @@ class ProductionSolver:
         self.step_tol_rad = float(step_tol_rad)
         self.decrement_tol = float(decrement_tol)
         self.newton = bool(newton)
-        # [step tolerance (rad), decrement tolerance (χ²), Newton on/off]
-        self._tol = np.array([self.step_tol_rad, self.decrement_tol, 1.0 if newton else 0.0])
         self.robust = robust
         self.huber_k = float(huber_k)
         self.quality_power = float(quality_power)
@@ -253,38 +309,148 @@ class ProductionSolver:
         self.deadline_chunk = deadline_chunk
         pb = pack_body(body)
         self._packed = pb
-        self._args = pb.args()
         self._shape = (pb.n_agents, pb.n_anchors)
-        self._sigma = np.ascontiguousarray(body.sigma_matrix, dtype=np.float64)
         self._no_quality = np.zeros((1, 1), dtype=np.uint8)
-        self._dirs = fibonacci_sphere(init_directions)
-        # Two grid cells: candidates closer than that are the same basin for the beam.
-        self._nms_cos = math.cos(1.5 * grid_spacing_rad(init_directions))
-        self._chi2 = lost_threshold_table(self.chi2_lost, pb.max_comp_agents * pb.n_anchors)
-        self._robust_code = 1 if robust == "huber" else 0
         self._groups = body.groups
-        self._ng = max(pb.n_groups, 1)
-        self._nc = len(pb.comp_ptr) - 1
-        self._mmax = 2 * pb.max_comp_agents
+        self._setup = self._kernel_setup(pb)
         self._kern: Any = None
         self._entry: Any = None  # solve_frame's compiled overload for the common frame
         # Slowest cold solve (global search) measured so far, CPU seconds (0: none yet);
         # see solve() for how a deadline uses it.
         self._search_s = 0.0
-        self._nan_offsets = np.full(self._ng, np.nan)
+
+    def _kernel_setup(self, pb: PackedBody) -> KernelSetup:
+        """The kernels' fixed arguments from the options (see :class:`KernelSetup`)."""
+        settings = Settings(
+            dirs=fibonacci_sphere(self.init_directions),
+            chi2_thr=lost_threshold_table(self.chi2_lost, pb.max_comp_agents * pb.n_anchors),
+            # [step tolerance (rad), decrement tolerance (χ²), Newton on/off]
+            tol=np.array([self.step_tol_rad, self.decrement_tol, 1.0 if self.newton else 0.0]),
+            robust=ROBUST_HUBER if self.robust == "huber" else ROBUST_NONE,
+            huber_k=self.huber_k,
+            rank_rtol=self.rank_rtol,
+            beam=self.init_beam,
+            n_seeds=self.init_seeds,
+            # Two grid cells: candidates closer than that are the same basin for the beam.
+            nms_cos=math.cos(1.5 * grid_spacing_rad(self.init_directions)),
+            init_iter=self.init_iterations,
+            reinit=self.reinitialise,
+            want_cov=self.covariance,
+        )
+        return KernelSetup(
+            body=pb.kernel_body(),
+            settings=settings,
+            batch_settings=settings._replace(want_cov=False),
+            sigma=np.ascontiguousarray(self.body.sigma_matrix, dtype=np.float64),
+            quality_power=self.quality_power if self.robust == "quality" else 0.0,
+            n_components=len(pb.comp_ptr) - 1,
+            n_offsets=max(pb.n_groups, 1),
+        )
+
+    @property
+    def kernel_setup(self) -> KernelSetup:
+        """The kernels' fixed arguments for this solver (used by :mod:`solver.batch`)."""
+        return self._setup
 
     # ------------------------------------------------------------------------------
     def _kernels(self) -> Any:
+        """:mod:`solver.kernels.frame` (the entry points), imported on first use."""
         if self._kern is None:
-            from solver import _kernels  # deferred: importing numba costs ~0.3 s
+            from solver.kernels import frame  # deferred: importing numba costs ~0.3 s
 
-            self._kern = _kernels
+            self._kern = frame
         return self._kern
 
-    def _workspace(self) -> tuple[Any, ...]:
-        pb = self._packed
-        k = self._kernels()
-        return tuple(k.workspace_for(pb.anchors, pb.lengths, pb.group, pb.comp_ptr, pb.anc_ptr))
+    def frame_data(self, measurements: Measurements) -> FrameData:
+        """One frame's measurements as the kernels take them (contiguous float64 ranges
+        and σ — the body's when not given — and uint8 quality bytes).
+
+        Raises:
+            ShapeError: an array is not (n_agents, n_anchors) (a caller bug).
+        """
+        ranges = measurements.ranges_m
+        if ranges.shape != self._shape:
+            raise ShapeError(f"ranges_m: shape {ranges.shape}, expected {self._shape} "
+                             "(n_agents, n_anchors) in body order")
+        if ranges.dtype != np.float64 or not ranges.flags.c_contiguous:
+            ranges = np.ascontiguousarray(ranges, dtype=np.float64)
+        sigma = self._setup.sigma
+        if measurements.sigma_m is not None:
+            sigma = np.ascontiguousarray(measurements.sigma_m, dtype=np.float64)
+            if sigma.shape != self._shape:
+                raise ShapeError(f"sigma_m: shape {sigma.shape}, expected {self._shape}")
+        if measurements.quality is None:
+            return FrameData(ranges, sigma, self._no_quality, False, 0.0)
+        quality = np.ascontiguousarray(measurements.quality, dtype=np.uint8)
+        if quality.shape != self._shape:
+            raise ShapeError(f"quality: shape {quality.shape}, expected {self._shape}")
+        # quality 0 = not received, always
+        return FrameData(ranges, sigma, quality, True, self._setup.quality_power)
+
+    def batch_frames(self, ranges: FloatArray, sigma_m: FloatArray | None = None,
+                     quality: NDArray[np.uint8] | None = None) -> FrameData:
+        """Many frames as the batch kernels take them: ``ranges`` (n_frames, n_agents,
+        n_anchors) m; ``sigma_m`` (n_agents, n_anchors) or one per frame, default the
+        body's; ``quality`` bytes one per frame (0 = missing).
+
+        Raises:
+            ShapeError: an array does not match the body (named in the message).
+        """
+        na, nr = self._shape
+        r = np.ascontiguousarray(ranges, dtype=np.float64)
+        if r.ndim != 3 or r.shape[1:] != (na, nr):
+            raise ShapeError(f"ranges: shape {r.shape}, expected (n_frames, {na}, {nr})")
+        nf = r.shape[0]
+        if sigma_m is None:
+            sig = self._setup.sigma[None]
+        else:
+            sig = np.ascontiguousarray(sigma_m, dtype=np.float64)
+            if sig.shape == (na, nr):
+                sig = sig[None]
+            if sig.shape not in ((1, na, nr), (nf, na, nr)):
+                raise ShapeError(f"sigma_m: shape {sig.shape}, expected ({na}, {nr}) or "
+                                 f"({nf}, {na}, {nr})")
+        if quality is None:
+            return FrameData(r, sig, np.zeros((1, 1, 1), dtype=np.uint8), False, 0.0)
+        q = np.ascontiguousarray(quality, dtype=np.uint8)
+        if q.shape != (nf, na, nr):
+            raise ShapeError(f"quality: shape {q.shape}, expected ({nf}, {na}, {nr})")
+        return FrameData(r, sig, q, True, self._setup.quality_power)
+
+    def solve_frames(self, frames: FrameData, U0: FloatArray, cold: NDArray[np.bool_], *,
+                     tracking: bool, max_iterations: int, threads: int) -> BatchOutputs:
+        """Solve every frame of :meth:`batch_frames` output in one compiled call (no
+        covariance); the engine of :func:`solver.batch.solve_batch`.
+
+        Frame f starts from the unit vectors ``U0[f]`` (n_agents, 3), or from a global
+        search where ``cold[f]``; with ``tracking`` every frame after the first starts
+        from the previous estimate. ``threads`` > 1 splits the (independent) frames over
+        numba's worker threads, with identical results.
+        """
+        from solver.kernels import batch  # deferred: importing numba costs ~0.3 s
+
+        setup = self._setup
+        nf = frames.ranges.shape[0]
+        na = self._shape[0]
+        out = BatchOutputs(np.empty((nf, na)), np.empty((nf, na)), np.empty((nf, na, 3)),
+                           np.full((nf, setup.n_offsets), np.nan),
+                           np.empty((nf, na), dtype=np.bool_), np.zeros((nf, N_SUMMARY)))
+        pb = setup.body
+        cfg = setup.batch_settings
+        if threads <= 1:
+            batch.solve_batch_frames(pb, cfg, frames, U0, cold, tracking, max_iterations, out)
+            return out
+        import numba
+
+        n_threads = min(threads, int(numba.config.NUMBA_NUM_THREADS))  # type: ignore[attr-defined]
+        prev = numba.get_num_threads()
+        numba.set_num_threads(n_threads)
+        try:
+            batch.solve_batch_frames_parallel(pb, cfg, frames, U0, cold, 4 * n_threads,
+                                              max_iterations, out)
+        finally:
+            numba.set_num_threads(prev)
+        return out
 
     def solve(
         self,
@@ -300,30 +466,13 @@ class ProductionSolver:
         geometry, non-finite start: cold start instead).
 
         Raises:
-            ValueError: arrays of the wrong shape (a caller bug, not bad data).
+            ShapeError: arrays of the wrong shape (a caller bug, not bad data); also a
+                ``ValueError``.
+            OptionError: ``max_iterations`` < 1.
         """
         k = self._kernels()
         na = self._shape[0]
-        ranges = measurements.ranges_m
-        if ranges.shape != self._shape:
-            raise ValueError(f"ranges_m: shape {ranges.shape}, expected {self._shape} "
-                             "(n_agents, n_anchors) in body order")
-        if ranges.dtype != np.float64 or not ranges.flags.c_contiguous:
-            ranges = np.ascontiguousarray(ranges, dtype=np.float64)
-        sigma = self._sigma
-        if measurements.sigma_m is not None:
-            sigma = np.ascontiguousarray(measurements.sigma_m, dtype=np.float64)
-            if sigma.shape != self._shape:
-                raise ValueError(f"sigma_m: shape {sigma.shape}, expected {self._shape}")
-        quality = self._no_quality
-        use_quality = False
-        qpow = 0.0
-        if measurements.quality is not None:
-            quality = np.ascontiguousarray(measurements.quality, dtype=np.uint8)
-            if quality.shape != self._shape:
-                raise ValueError(f"quality: shape {quality.shape}, expected {self._shape}")
-            use_quality = True  # quality 0 = not received, always
-            qpow = self.quality_power if self.robust == "quality" else 0.0
+        frame = self.frame_data(measurements)
         U = np.empty((na, 3))
         cold = True
         if initial is not None:
@@ -334,7 +483,7 @@ class ProductionSolver:
             except AttributeError:  # sequences, not arrays
                 bad = np.shape(az) != (na,) or np.shape(po) != (na,)
             if bad:
-                raise ValueError(f"initial: azimuth/polar shapes {np.shape(az)}/{np.shape(po)}, "
+                raise ShapeError(f"initial: azimuth/polar shapes {np.shape(az)}/{np.shape(po)}, "
                                  f"expected ({na},)")
             # contiguous float64 always: another layout would make numba compile a new
             # specialisation (tens of seconds) in the middle of the stream
@@ -342,15 +491,9 @@ class ProductionSolver:
                                         np.ascontiguousarray(po, dtype=np.float64), U)
         mi = self.max_iterations if max_iterations is None else int(max_iterations)
         if mi < 1:
-            raise ValueError(f"max_iterations: {max_iterations} must be ≥ 1")
-        out_az = np.empty(na)
-        out_po = np.empty(na)
-        out_pos = np.empty((na, 3))
-        out_cov = np.zeros((na, 3, 3))
-        out_valid = np.empty(na, dtype=np.bool_)
-        out_off = self._nan_offsets.copy()
-        cstats = np.zeros((self._nc, k.N_CS))
-        summary = np.empty(7)
+            raise OptionError(f"max_iterations: {max_iterations} must be ≥ 1")
+        setup = self._setup
+        out = new_outputs(setup, na)
         # With a deadline, a warm solve still goes through the one-call path when the time
         # left covers the slowest cold solve this solver has measured: a warm solve is at
         # most its iterations plus one global search without escalation (when the track is
@@ -360,18 +503,16 @@ class ProductionSolver:
             not cold and self._search_s > 0.0
             and deadline - time.perf_counter() >= self._search_s)
         if one_call:
-            args = (*self._args, self._dirs, self._chi2, ranges, sigma, quality, use_quality,
-                    qpow, U, cold, mi, self._tol, self._robust_code, self.huber_k,
-                    self.rank_rtol, self.init_beam, self.init_seeds, self._nms_cos,
-                    self.init_iterations, self.reinitialise, self.covariance, out_az, out_po,
-                    out_pos, out_cov, out_valid, out_off, cstats, summary)
+            args = (setup.body, setup.settings, frame, U, cold, mi, out)
             # The common frame (body σ, no quality bytes, a plain float64 array, as the
             # gateway sends) always has the same argument types, so after the first call
             # the compiled overload is called directly: numba's dispatcher would otherwise
-            # type all 40 arguments every call (≈ 1.5 µs). Anything else (σ or quality
+            # type every argument every call (≈ 1.5 µs). Anything else (σ or quality
             # given, a read-only or unaligned ranges array) goes through the dispatcher.
-            common = (sigma is self._sigma and not use_quality and type(ranges) is np.ndarray
-                      and ranges.flags.writeable and ranges.flags.aligned)
+            ranges = frame.ranges
+            common = (frame.sigma is setup.sigma and not frame.use_quality
+                      and type(ranges) is np.ndarray and ranges.flags.writeable
+                      and ranges.flags.aligned)
             if cold:
                 with self._measured_search(k.solve_frame):
                     self._solve_one_call(k, args, common)
@@ -379,30 +520,21 @@ class ProductionSolver:
                 self._solve_one_call(k, args, common)
         else:
             assert deadline is not None  # one_call is True without a deadline
-            self._solve_deadline(k, self._workspace(), ranges, sigma, quality, use_quality,
-                                 qpow, U, cold, mi, deadline, out_az, out_po, out_pos,
-                                 out_cov, out_valid, out_off, cstats, summary)
-        return self._result(out_az, out_po, out_pos, out_cov, out_valid, out_off, summary)
+            self._solve_deadline(k, frame, U, cold, mi, deadline, out)
+        return self._result(out)
 
-    def _solve_deadline(self, k: Any, ws: tuple[Any, ...], ranges: FloatArray,
-                        sigma: FloatArray, quality: NDArray[np.uint8], use_quality: bool,
-                        qpow: float, U: FloatArray, cold: bool, mi: int, deadline: float,
-                        out_az: FloatArray, out_po: FloatArray, out_pos: FloatArray,
-                        out_cov: FloatArray, out_valid: NDArray[np.bool_], out_off: FloatArray,
-                        cstats: FloatArray, summary: FloatArray) -> None:
+    def _solve_deadline(self, k: Any, frame: FrameData, U: FloatArray, cold: bool, mi: int,
+                        deadline: float, out: Outputs) -> None:
         """The same phases as ``solve_frame``, in compiled chunks with the clock checked
         between them; components still iterating at the deadline get status "deadline"."""
-        args = self._args
-        k.compute_weights(ranges, sigma, quality, use_quality, qpow, ws[19])
-        lam = np.zeros((self._nc, 2))
-        active = np.ones(self._nc, dtype=np.bool_)
-        tol = self._tol
-        rc = self._robust_code
+        pb = self._setup.body
+        cfg = self._setup.settings
+        ranges = frame.ranges
+        ws = k.workspace_for(pb)
+        k.begin_frame(frame, ws, out.cstats)
         if cold:
             with self._measured_search(k.init_all):
-                k.init_all(*args, ranges, ws, self._dirs, self._chi2, self.init_beam,
-                           self.init_seeds, self._nms_cos, self.init_iterations, tol, rc,
-                           self.huber_k, U, lam, cstats)
+                k.init_all(pb, cfg, ranges, ws, U, out.cstats)
         used = 0
         hit = False
         while used < mi:
@@ -410,20 +542,14 @@ class ProductionSolver:
                 hit = True
                 break
             n = min(self.deadline_chunk, mi - used)
-            if k.iterate_all(*args, ranges, ws, n, tol, rc, self.huber_k, U, lam, active,
-                             cstats):
+            if k.iterate_all(pb, cfg, ranges, ws, n, U, out.cstats):
                 break
             used += n
         if hit:
-            for c in range(self._nc):
-                if active[c]:
-                    cstats[c, k.CS_STATUS] = k.ST_DEADLINE
-        elif self.reinitialise and not cold and time.perf_counter() < deadline:
-            k.reinit_all(*args, ranges, ws, self._dirs, self._chi2, self.init_beam,
-                         self.init_seeds, self._nms_cos, self.init_iterations, mi, tol, rc,
-                         self.huber_k, U, lam, cstats)
-        k.finalize_all(*args, ranges, ws, rc, self.huber_k, self.rank_rtol, self.covariance, U,
-                       out_az, out_po, out_pos, out_cov, out_valid, out_off, cstats, summary)
+            out.cstats[ws.active[: self._setup.n_components], CS_STATUS] = ST_DEADLINE
+        elif cfg.reinit and not cold and time.perf_counter() < deadline:
+            k.reinit_all(pb, cfg, ranges, ws, mi, U, out.cstats)
+        k.finalize_all(pb, cfg, ranges, ws, U, out)
 
     def _solve_one_call(self, k: Any, args: tuple[Any, ...], common: bool) -> None:
         """``solve_frame`` on ``args``: through its compiled overload for the common frame
@@ -447,29 +573,32 @@ class ProductionSolver:
         if len(dispatcher.overloads) == n_compiled and cpu_s > self._search_s:
             self._search_s = cpu_s
 
-    def _result(self, out_az: FloatArray, out_po: FloatArray, out_pos: FloatArray,
-                out_cov: FloatArray, out_valid: NDArray[np.bool_], out_off: FloatArray,
-                summary: FloatArray) -> SolveResult:
-        iters, conv, cost, dof, sumw, st, _nvalid = summary.tolist()
+    def _result(self, out: Outputs) -> SolveResult:
+        """The :class:`SolveResult` of the kernel outputs ``out``."""
+        summary = out.summary.tolist()
+        iters = summary[SM_ITERS]
+        cost = summary[SM_COST]
+        dof = summary[SM_DOF]
+        sumw = summary[SM_SUMW]
         # Frozen dataclasses set every field through object.__setattr__ (≈ 3 µs for the
         # ten fields here, 15 % of a warm solve); filling __dict__ directly builds the same
         # complete object. Valid because neither class has __post_init__ or __slots__
         # (checked at import below, and by a test).
         angles = _new_angles()
-        angles.__dict__.update(azimuth=out_az, polar=out_po)
+        angles.__dict__.update(azimuth=out.az, polar=out.po)
         res = _new_result()
         res.__dict__.update(
             angles=angles,
-            positions_m=out_pos,
-            # out_off has one slot even without groups: zip stops at the names
-            offsets_m=dict(zip(self._groups, out_off.tolist(), strict=False)),
+            positions_m=out.pos,
+            # out.off has one slot even without groups: zip stops at the names
+            offsets_m=dict(zip(self._groups, out.off.tolist(), strict=False)),
             iterations=int(iters),
-            converged=conv > 0.0,
+            converged=summary[SM_CONVERGED] > 0.0,
             residual_rms_m=math.sqrt(cost / sumw) if sumw > 0.0 else math.nan,
-            covariance_m2=out_cov,
-            valid=out_valid,
+            covariance_m2=out.cov,
+            valid=out.valid,
             chi2_per_dof=cost / dof if dof > 0.0 else math.nan,
-            status=STATUS_NAMES[int(st)],
+            status=STATUS_NAMES[int(summary[SM_STATUS])],
         )
         return res
 
@@ -499,22 +628,22 @@ _new_result = _fast_constructor(SolveResult)
 
 def _check_int(name: str, v: object, lo: int) -> None:
     if isinstance(v, bool) or not isinstance(v, int) or v < lo:
-        raise ValueError(f"{name}: {v!r} must be an integer ≥ {lo}")
+        raise OptionError(f"{name}: {v!r} must be an integer ≥ {lo}")
 
 
 def _check_pos(name: str, v: float) -> None:
     if not (isinstance(v, int | float) and math.isfinite(v) and v > 0):
-        raise ValueError(f"{name}: {v!r} must be a positive number")
+        raise OptionError(f"{name}: {v!r} must be a positive number")
 
 
 def warmup(body: Body, **options: Any) -> float:
     """Compile (or load from the numba cache) every kernel the solver and batch use.
 
     Solves a synthetic frame cold and warm, each also with a deadline (the chunked
-    path), with quality bytes, and as a 2-frame batch. Returns the seconds it took.
+    path), with quality bytes, and as a 2-frame batch (the kernel
+    :func:`solver.batch.solve_batch` runs). Returns the seconds it took.
     Safe to call more than once.
     """
-    from solver.batch import solve_batch
     from solver.kinematics import distances, positions
 
     t0 = time.perf_counter()
@@ -530,5 +659,7 @@ def warmup(body: Body, **options: Any) -> float:
     s.solve(m, res.angles, deadline=time.perf_counter() + 1.0)
     s.solve(m, None, deadline=time.perf_counter() + 1.0)  # cold under a deadline: init_all
     s.solve(Measurements(ranges_m=r, quality=np.full(r.shape, 200, dtype=np.uint8)), res.angles)
-    solve_batch(body, np.stack([r, r]), None)
+    cold = np.ones(2, dtype=np.bool_)
+    s.solve_frames(s.batch_frames(np.stack([r, r])), np.zeros((2, na, 3)), cold,
+                   tracking=False, max_iterations=s.max_iterations, threads=1)
     return time.perf_counter() - t0

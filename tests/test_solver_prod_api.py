@@ -12,7 +12,7 @@ from solver_prod_helpers import frame, perturb, random_pose
 
 from solver.api import Angles, Measurements
 from solver.body import builtin_body
-from solver.errors import UnknownSolverError
+from solver.errors import OptionError, ShapeError, SolverError, UnknownSolverError
 from solver.production import STATUS_NAMES, ProductionSolver
 
 
@@ -52,6 +52,19 @@ def test_importing_the_package_compiles_nothing() -> None:
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                          check=True, timeout=60)
     assert out.stdout.strip() == "False"
+
+
+@pytest.mark.parametrize(("option", "value"), [
+    ("max_iterations", 0), ("step_tol_rad", -1.0), ("robust", "cauchy"),
+    ("quality_power", float("nan")), ("chi2_lost", 1.0), ("rank_rtol", 0.0),
+    ("init_directions", 4), ("deadline_chunk", True),
+])
+def test_bad_options_raise_the_solver_error_tree(option: str, value: object) -> None:
+    """Like paper and ml, the production solver raises SolverError for a bad option; the
+    class is also a ValueError, so ``except ValueError`` callers keep working."""
+    with pytest.raises(OptionError, match=option) as info:
+        ProductionSolver(builtin_body("paper_arm"), **{option: value})  # type: ignore[arg-type]
+    assert isinstance(info.value, SolverError) and isinstance(info.value, ValueError)
 
 
 def test_chi2_quantile_matches_scipy() -> None:
@@ -135,7 +148,7 @@ def test_threaded_batch_is_bit_identical() -> None:
     np.testing.assert_array_equal(b2.azimuth, b1.azimuth)
     np.testing.assert_array_equal(b2.positions_m, b1.positions_m)
     np.testing.assert_array_equal(b2.iterations, b1.iterations)
-    with pytest.raises(ValueError, match="threads"):
+    with pytest.raises(OptionError, match="threads"):
         solve_batch(body, np.stack(frames), init, threads=0)
 
 
@@ -167,9 +180,9 @@ def test_batch_tracking_follows_a_trajectory() -> None:
         res = s.solve(Measurements(ranges[f]), prev)
         np.testing.assert_allclose(res.angles.azimuth, b.azimuth[f], rtol=0, atol=1e-7)
         prev = res.angles
-    with pytest.raises(ValueError, match="tracking"):
+    with pytest.raises(OptionError, match="tracking"):
         solve_batch(body, ranges, None, tracking=True, threads=2)
-    with pytest.raises(ValueError, match="ranges: shape"):
+    with pytest.raises(ShapeError, match="ranges: shape"):
         solve_batch(body, ranges[:, :, :3], None)
 
 
@@ -177,21 +190,34 @@ def test_warmup_runs_every_entry_point() -> None:
     """After warmup, the solves the daemon and the batch path make (cold, warm, with a
     deadline, with quality bytes, batched) add no compiled specialisation: nothing is
     left to compile in the middle of a stream."""
+    import importlib
+    import pkgutil
+
     from numba.core.registry import CPUDispatcher
 
-    from solver import _kernels
+    import solver.kernels
     from solver.batch import solve_batch
     from solver.production import warmup
 
     body = builtin_body("paper_arm")
     assert warmup(body) >= 0.0
+    modules = [importlib.import_module(f"solver.kernels.{m.name}")
+               for m in pkgutil.iter_modules(solver.kernels.__path__)]
 
     def specialisations() -> dict[str, int]:
-        return {name: len(f.signatures) for name, f in vars(_kernels).items()
-                if isinstance(f, CPUDispatcher)}
+        return {f"{mod.__name__}.{name}": len(f.signatures) for mod in modules
+                for name, f in vars(mod).items() if isinstance(f, CPUDispatcher)}
 
     before = specialisations()
     assert sum(before.values()) > 0
+    # every kernel's cache entry is keyed on the whole package (solver.kernels.jit): an
+    # edit of any kernel module invalidates the entry points that inlined its code
+    from solver.kernels.jit import SOURCE_STAMP
+
+    stamps = {f"{mod.__name__}.{name}": f._cache._cache_file._source_stamp for mod in modules
+              for name, f in vars(mod).items() if isinstance(f, CPUDispatcher)}
+    assert len(SOURCE_STAMP) == len(modules) + 1  # the modules and __init__.py
+    assert all(s == SOURCE_STAMP for s in stamps.values()), stamps
     s = ProductionSolver(body)
     rng = np.random.default_rng(8)
     az, po = random_pose(body, rng)

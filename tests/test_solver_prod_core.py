@@ -6,6 +6,7 @@ import math
 import sys
 import zlib
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -19,6 +20,7 @@ from solver_prod_helpers import (
 
 from solver.api import Angles, Measurements
 from solver.body import Agent, Anchor, Body, Joint, builtin_body
+from solver.errors import ShapeError
 from solver.kinematics import (
     angles_from_vectors,
     distances,
@@ -32,6 +34,13 @@ from solver.production import ProductionSolver
 
 CASES = ("synchronous", "group", "partial", "asynchronous")
 NO_STEP = np.zeros(64)  # a zero step for normal_equations' acceleration term
+
+
+def _diagnostics() -> Any:
+    """The kernels' test entry points (imported here: importing numba costs ~0.3 s)."""
+    from solver.kernels import diagnostics
+
+    return diagnostics
 
 
 @pytest.fixture(scope="module")
@@ -113,14 +122,14 @@ def _perturbed_frame(name: str, case: str, seed: int) -> tuple[
 @pytest.mark.parametrize("case", CASES)
 def test_compiled_normal_equations_match_kinematics_reference(name: str, case: str) -> None:
     body, ranges, start, s, U, _rng = _perturbed_frame(name, case, 11)
-    k = s._kernels()
+    k = _diagnostics()
     pb = s._packed
     n_comp = len(pb.comp_ptr) - 1
     E_all = np.zeros((body.n_agents, 2, 3))
     parts = []
     for c in range(n_comp):
-        H, g, _cost, E, _ = k.normal_equations(*pb.args(), ranges, _weights(body, ranges), U, c,
-                                               NO_STEP)
+        H, g, _cost, E, _ = k.normal_equations(s.kernel_setup.body, ranges,
+                                               _weights(body, ranges), U, c, NO_STEP)
         members = pb.comp_agents[pb.comp_ptr[c]:pb.comp_ptr[c + 1]]
         E_all[members] = E[members]
         parts.append((c, H, g))
@@ -138,7 +147,7 @@ def test_compiled_normal_equations_match_kinematics_reference(name: str, case: s
     # the projected cost of the whole body is the dense definition
     total = 0.0
     for c in range(len(s._packed.comp_ptr) - 1):
-        total += k.normal_equations(*s._packed.args(), ranges, _weights(body, ranges), U, c,
+        total += k.normal_equations(s.kernel_setup.body, ranges, _weights(body, ranges), U, c,
                                     NO_STEP)[2]
     assert total == pytest.approx(reference_cost(body, ranges, start.azimuth, start.polar),
                                   rel=1e-10)
@@ -152,7 +161,7 @@ def test_chain_jacobian_matches_finite_differences_on_the_sphere(arm: Body) -> N
     az, po = random_pose(body, rng)
     ranges, _ = frame(body, az, po, rng, noise=False)
     s = ProductionSolver(body)
-    k = s._kernels()
+    k = _diagnostics()
 
     def cost_at(U: np.ndarray) -> float:
         a, p = angles_from_vectors(U)
@@ -160,7 +169,7 @@ def test_chain_jacobian_matches_finite_differences_on_the_sphere(arm: Body) -> N
 
     start = perturb(az, po, rng, 0.3)
     U = unit_vectors(start.azimuth, start.polar)
-    H, g, _, E, _ = k.normal_equations(*s._packed.args(), ranges, _weights(body, ranges), U, 0,
+    H, g, _, E, _ = k.normal_equations(s.kernel_setup.body, ranges, _weights(body, ranges), U, 0,
                                         NO_STEP)
     h = 1e-6
     for p in range(4):
@@ -172,7 +181,7 @@ def test_chain_jacobian_matches_finite_differences_on_the_sphere(arm: Body) -> N
     assert abs(H[0:2, 2:4]).max() > 1e-3 * abs(H).max()
     # Hessian of the cost at the exact solution = 2 H (zero residual)
     U0 = unit_vectors(az, po)
-    H0, _, c0, E0, _ = k.normal_equations(*s._packed.args(), ranges, _weights(body, ranges), U0,
+    H0, _, c0, E0, _ = k.normal_equations(s.kernel_setup.body, ranges, _weights(body, ranges), U0,
                                            0, NO_STEP)
     assert c0 < 1e-16
     h = 1e-4
@@ -194,14 +203,14 @@ def test_geodesic_acceleration_is_the_residuals_second_derivative(name: str, cas
     """accel_comp's Jᵀ W P c: c the second derivative of the residuals along the curve
     t ↦ exp(tδ) (central differences of solver.kinematics), for every component."""
     body, ranges, start, s, U, rng = _perturbed_frame(name, case, 11)
-    k = s._kernels()
+    k = _diagnostics()
     pb = s._packed
     for c in range(len(pb.comp_ptr) - 1):
         glob, loc = _comp_params(s, c)
         d_loc = np.zeros(64)
         d_loc[loc] = rng.normal(0.0, 0.1, len(loc))
-        _H, _g, _cost, E, rhs = k.normal_equations(*pb.args(), ranges, _weights(body, ranges), U,
-                                                   c, d_loc)
+        _H, _g, _cost, E, rhs = k.normal_equations(s.kernel_setup.body, ranges,
+                                                   _weights(body, ranges), U, c, d_loc)
         d = np.zeros(2 * body.n_agents)
         d[glob] = d_loc[loc]
         Jd, W, P, _r = _tangent_parts(body, ranges, start.azimuth, start.polar, E)
@@ -367,9 +376,9 @@ def test_non_finite_input_is_flagged_not_raised(arm: Body) -> None:
     odd = s.solve(Measurements(np.asfortranarray(ranges)),
                   Angles(az.astype(np.float32)[::-1][::-1], np.asfortranarray(po)))
     np.testing.assert_allclose(odd.positions_m, ref.positions_m, atol=1e-6)
-    with pytest.raises(ValueError, match="ranges_m: shape"):
+    with pytest.raises(ShapeError, match="ranges_m: shape"):
         s.solve(Measurements(ranges[:, :3]), None)
-    with pytest.raises(ValueError, match="initial"):
+    with pytest.raises(ShapeError, match="initial"):
         s.solve(Measurements(ranges), Angles(az[:1], po[:1]))
 
 
@@ -378,15 +387,16 @@ def test_lm_never_increases_the_cost_from_poor_starts(arm: Body, case: str) -> N
     body = arm.with_clock_case(case)
     rng = np.random.default_rng(21)
     s = ProductionSolver(body)
-    k = s._kernels()
+    k = _diagnostics()
     w = None
     for _ in range(30):
         az, po = random_pose(body, rng)
         ranges, _ = frame(body, az, po, rng)
         w = _weights(body, ranges)
         U = unit_vectors(rng.uniform(-np.pi, np.pi, 2), np.arccos(rng.uniform(-1, 1, 2)))
-        c0 = k.normal_equations(*s._packed.args(), ranges, w, U, 0, NO_STEP)[2]
-        trace, it, _conv = k.lm_trace(*s._packed.args(), ranges, w, U, 0, 100, s._tol)
+        c0 = k.normal_equations(s.kernel_setup.body, ranges, w, U, 0, NO_STEP)[2]
+        trace, it, _conv = k.lm_trace(s.kernel_setup.body, s.kernel_setup.settings, ranges, w, U, 0,
+                                      100)
         t = np.concatenate([[c0], trace[:it]])
         assert np.all(np.diff(t) <= 1e-12 * t[:-1] + 1e-300), t
         assert np.all(np.isfinite(U)) and np.allclose(np.linalg.norm(U, axis=1), 1.0)

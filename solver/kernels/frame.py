@@ -1,0 +1,154 @@
+"""The phases of one frame and the single-frame entry point.
+
+:func:`solve_frame` chains the phases in one compiled call; the deadline path of
+:class:`solver.production.ProductionSolver` calls :func:`begin_frame`,
+:func:`init_all`, :func:`iterate_all` (in chunks), :func:`reinit_all` and
+:func:`finalize_all` separately, checking the clock in between.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from solver.kernels.common import (
+    CS_CONVERGED,
+    CS_ITERS,
+    CS_STATUS,
+    FrameData,
+    KernelBody,
+    Outputs,
+    Settings,
+    Workspace,
+)
+from solver.kernels.finalize import finalize_comp, summarise
+from solver.kernels.geometry import angles_to_unit, compute_weights
+from solver.kernels.global_init import (
+    init_comp,
+    init_escalate,
+    lost_test,
+    restore_comp,
+    save_comp,
+)
+from solver.kernels.jit import kernel
+from solver.kernels.lm import lm_comp, objective_comp
+from solver.kernels.status import ST_LOST, ST_MAX_ITER, ST_OK, ST_REINIT
+from solver.kernels.workspace import workspace_for
+
+# What the Python side calls (angles_to_unit and workspace_for re-exported for it).
+__all__ = ["angles_to_unit", "begin_frame", "finalize_all", "init_all", "iterate_all",
+           "reinit_all", "solve_frame", "solve_frame_ws", "workspace_for"]
+
+
+@kernel
+def begin_frame(frame: FrameData, ws: Workspace, cstats: np.ndarray) -> None:
+    """Measurement weights into ws.w_base (see :func:`compute_weights`); every component
+    active with fresh LM damping; statistics zeroed."""
+    compute_weights(frame.ranges, frame.sigma, frame.quality, frame.use_quality,
+                    frame.quality_power, ws.w_base)
+    for c in range(ws.lam_state.shape[0]):
+        ws.lam_state[c, 0] = 0.0
+        ws.lam_state[c, 1] = 0.0
+        ws.active[c] = True
+    cstats[:, :] = 0.0
+
+
+@kernel
+def init_all(pb: KernelBody, cfg: Settings, ranges: np.ndarray, ws: Workspace, U: np.ndarray,
+             cstats: np.ndarray) -> None:
+    """Cold start: global initialiser for every component."""
+    for c in range(pb.comp_ptr.shape[0] - 1):
+        _b, it0 = init_escalate(c, pb, cfg, U, ranges, ws)
+        cstats[c, CS_ITERS] += it0
+
+
+@kernel
+def iterate_all(pb: KernelBody, cfg: Settings, ranges: np.ndarray, ws: Workspace,
+                budget: int, U: np.ndarray, cstats: np.ndarray) -> bool:
+    """Up to ``budget`` LM iterations for every still-active component (ws.active);
+    True when all are done."""
+    all_done = True
+    for c in range(pb.comp_ptr.shape[0] - 1):
+        if not ws.active[c]:
+            continue
+        it, conv = lm_comp(c, pb, cfg, U, ranges, ws, budget, ws.no_trace)
+        cstats[c, CS_ITERS] += it
+        if conv:
+            ws.active[c] = False
+            cstats[c, CS_CONVERGED] = 1.0
+            cstats[c, CS_STATUS] = ST_OK
+        else:
+            cstats[c, CS_STATUS] = ST_MAX_ITER
+            all_done = False
+    return all_done
+
+
+@kernel
+def reinit_comp(c: int, pb: KernelBody, cfg: Settings, ranges: np.ndarray, ws: Workspace,
+                max_iter: int, U: np.ndarray, cstats: np.ndarray) -> None:
+    """Lost-track test of component c; if it fails, a global search plus up to
+    ``max_iter`` LM iterations, and the better solution is kept.
+
+    Status becomes "reinitialised" when the global search replaced the warm solution and
+    "lost" when the kept solution still fails the residual test.
+    """
+    obj = objective_comp(c, pb, cfg, U, ranges, ws)
+    if not lost_test(c, pb, cfg, ws.w_base, obj):
+        return
+    keep = np.empty((pb.comp_ptr[c + 1] - pb.comp_ptr[c], 3))
+    save_comp(c, pb, U, keep)
+    # no escalation here: most failed tests are the test's own 1-in-1000 false alarms,
+    # for which a second, larger search would only find the warm solution again
+    _b, it0 = init_comp(c, pb, cfg, U, ranges, ws, cfg.beam, cfg.n_seeds)
+    it2, conv2 = lm_comp(c, pb, cfg, U, ranges, ws, max_iter, ws.no_trace)
+    cstats[c, CS_ITERS] += it0 + it2
+    obj_i = objective_comp(c, pb, cfg, U, ranges, ws)
+    if obj_i < obj:
+        obj = obj_i
+        cstats[c, CS_CONVERGED] = 1.0 if conv2 else 0.0
+        cstats[c, CS_STATUS] = ST_REINIT if conv2 else ST_MAX_ITER
+    else:
+        restore_comp(c, pb, keep, U)
+    if lost_test(c, pb, cfg, ws.w_base, obj):
+        cstats[c, CS_STATUS] = ST_LOST
+
+
+@kernel
+def reinit_all(pb: KernelBody, cfg: Settings, ranges: np.ndarray, ws: Workspace,
+               max_iter: int, U: np.ndarray, cstats: np.ndarray) -> None:
+    """:func:`reinit_comp` for every component (warm starts only)."""
+    for c in range(pb.comp_ptr.shape[0] - 1):
+        reinit_comp(c, pb, cfg, ranges, ws, max_iter, U, cstats)
+
+
+@kernel
+def finalize_all(pb: KernelBody, cfg: Settings, ranges: np.ndarray, ws: Workspace,
+                 U: np.ndarray, out: Outputs) -> None:
+    """Outputs of every component (:func:`finalize_comp`), then the frame summary."""
+    for c in range(pb.comp_ptr.shape[0] - 1):
+        finalize_comp(c, pb, cfg, U, ranges, ws, out)
+    summarise(out.cstats, out.valid, out.summary)
+
+
+@kernel
+def solve_frame_ws(pb: KernelBody, cfg: Settings, frame: FrameData, U: np.ndarray,
+                   cold: bool, max_iter: int, ws: Workspace, out: Outputs) -> None:
+    """Solve one frame completely (no deadline) with a caller-provided workspace.
+
+    ``U`` (n_agents, 3) holds the start directions (ignored when ``cold``) and receives
+    the solution; at most ``max_iter`` LM iterations per component after any search.
+    """
+    ranges = frame.ranges
+    begin_frame(frame, ws, out.cstats)
+    if cold:
+        init_all(pb, cfg, ranges, ws, U, out.cstats)
+    iterate_all(pb, cfg, ranges, ws, max_iter, U, out.cstats)
+    if cfg.reinit and not cold:
+        reinit_all(pb, cfg, ranges, ws, max_iter, U, out.cstats)
+    finalize_all(pb, cfg, ranges, ws, U, out)
+
+
+@kernel
+def solve_frame(pb: KernelBody, cfg: Settings, frame: FrameData, U: np.ndarray, cold: bool,
+                max_iter: int, out: Outputs) -> None:
+    """Solve one frame completely (no deadline) in one call; see :func:`solve_frame_ws`."""
+    solve_frame_ws(pb, cfg, frame, U, cold, max_iter, workspace_for(pb), out)
