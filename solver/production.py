@@ -314,7 +314,9 @@ class ProductionSolver:
         self._groups = body.groups
         self._setup = self._kernel_setup(pb)
         self._kern: Any = None
-        self._entry: Any = None  # solve_frame's compiled overload for the common frame
+        # Compiled overloads of the entry points for the common frame, by entry point
+        # (see _call): solve_frame and the deadline path's phases.
+        self._entries: dict[str, Any] = {}
         # Slowest cold solve (global search) measured so far, CPU seconds (0: none yet);
         # see solve() for how a deadline uses it.
         self._search_s = 0.0
@@ -494,6 +496,14 @@ class ProductionSolver:
             raise OptionError(f"max_iterations: {max_iterations} must be ≥ 1")
         setup = self._setup
         out = new_outputs(setup, na)
+        # The common frame (body σ, no quality bytes, a plain float64 array, as the
+        # gateway sends) always has the same argument types, so after the first call the
+        # compiled overloads are called directly (see _call). Anything else (σ or quality
+        # given, a read-only or unaligned ranges array) goes through the dispatcher.
+        ranges = frame.ranges
+        common = (frame.sigma is setup.sigma and not frame.use_quality
+                  and type(ranges) is np.ndarray and ranges.flags.writeable
+                  and ranges.flags.aligned)
         # With a deadline, a warm solve still goes through the one-call path when the time
         # left covers the slowest cold solve this solver has measured: a warm solve is at
         # most its iterations plus one global search without escalation (when the track is
@@ -504,37 +514,29 @@ class ProductionSolver:
             and deadline - time.perf_counter() >= self._search_s)
         if one_call:
             args = (setup.body, setup.settings, frame, U, cold, mi, out)
-            # The common frame (body σ, no quality bytes, a plain float64 array, as the
-            # gateway sends) always has the same argument types, so after the first call
-            # the compiled overload is called directly: numba's dispatcher would otherwise
-            # type every argument every call (≈ 1.5 µs). Anything else (σ or quality
-            # given, a read-only or unaligned ranges array) goes through the dispatcher.
-            ranges = frame.ranges
-            common = (frame.sigma is setup.sigma and not frame.use_quality
-                      and type(ranges) is np.ndarray and ranges.flags.writeable
-                      and ranges.flags.aligned)
             if cold:
                 with self._measured_search(k.solve_frame):
-                    self._solve_one_call(k, args, common)
+                    self._call(k.solve_frame, args, common)
             else:
-                self._solve_one_call(k, args, common)
+                self._call(k.solve_frame, args, common)
         else:
             assert deadline is not None  # one_call is True without a deadline
-            self._solve_deadline(k, frame, U, cold, mi, deadline, out)
+            self._solve_deadline(k, frame, U, cold, mi, deadline, out, common)
         return self._result(out)
 
     def _solve_deadline(self, k: Any, frame: FrameData, U: FloatArray, cold: bool, mi: int,
-                        deadline: float, out: Outputs) -> None:
+                        deadline: float, out: Outputs, common: bool) -> None:
         """The same phases as ``solve_frame``, in compiled chunks with the clock checked
-        between them; components still iterating at the deadline get status "deadline"."""
+        between them; components still iterating at the deadline get status "deadline".
+        ``common``: the frame has the common argument types (see :meth:`_call`)."""
         pb = self._setup.body
         cfg = self._setup.settings
         ranges = frame.ranges
-        ws = k.workspace_for(pb)
-        k.begin_frame(frame, ws, out.cstats)
+        ws = self._call(k.workspace_for, (pb,), True)
+        self._call(k.begin_frame, (frame, ws, out.cstats), common)
         if cold:
             with self._measured_search(k.init_all):
-                k.init_all(pb, cfg, ranges, ws, U, out.cstats)
+                self._call(k.init_all, (pb, cfg, ranges, ws, U, out.cstats), common)
         used = 0
         hit = False
         while used < mi:
@@ -542,24 +544,28 @@ class ProductionSolver:
                 hit = True
                 break
             n = min(self.deadline_chunk, mi - used)
-            if k.iterate_all(pb, cfg, ranges, ws, n, U, out.cstats):
+            if self._call(k.iterate_all, (pb, cfg, ranges, ws, n, U, out.cstats), common):
                 break
             used += n
         if hit:
             out.cstats[ws.active[: self._setup.n_components], CS_STATUS] = ST_DEADLINE
         elif cfg.reinit and not cold and time.perf_counter() < deadline:
-            k.reinit_all(pb, cfg, ranges, ws, mi, U, out.cstats)
-        k.finalize_all(pb, cfg, ranges, ws, U, out)
+            self._call(k.reinit_all, (pb, cfg, ranges, ws, mi, U, out.cstats), common)
+        self._call(k.finalize_all, (pb, cfg, ranges, ws, U, out), common)
 
-    def _solve_one_call(self, k: Any, args: tuple[Any, ...], common: bool) -> None:
-        """``solve_frame`` on ``args``: through its compiled overload for the common frame
-        (see :meth:`solve`), else through numba's dispatcher."""
-        if common and self._entry is not None:
-            self._entry(*args)
-        else:
-            k.solve_frame(*args)
-            if common:
-                self._entry = _compiled_entry(k.solve_frame, args)
+    def _call(self, dispatcher: Any, args: tuple[Any, ...], common: bool) -> Any:
+        """``dispatcher(*args)``, through its compiled overload when ``common`` (the
+        argument types never change between such calls, see :meth:`solve`): numba's
+        dispatcher would otherwise type every argument of every call, which for the
+        kernels' named tuples (not fingerprinted by numba's fast path) costs tens of µs.
+        """
+        entry = self._entries.get(dispatcher.__name__) if common else None
+        if entry is not None:
+            return entry(*args)
+        res = dispatcher(*args)
+        if common:
+            self._entries[dispatcher.__name__] = _compiled_entry(dispatcher, args)
+        return res
 
     @contextlib.contextmanager
     def _measured_search(self, dispatcher: Any) -> Iterator[None]:

@@ -259,11 +259,16 @@ def test_direct_compiled_call_equals_the_dispatcher_and_results_are_complete() -
         ranges, _ = frame(body, az, po, rng)
         start = perturb(az, po, rng, 0.05)
         first = s.solve(Measurements(ranges), start)  # fast path after the first call
-        assert s._entry is not None
+        assert s._entries.get("solve_frame") is not None
         ro = ranges.copy()
         ro.flags.writeable = False  # another numba type: always the dispatcher
         other = s.solve(Measurements(ro), start)
         _same_result(first, other)
+        # the deadline path's phases likewise (no cold solve measured yet: chunked path)
+        far = time.perf_counter() + 60.0
+        chunked = s.solve(Measurements(ranges), start, deadline=far)
+        assert {"begin_frame", "iterate_all", "finalize_all"} <= set(s._entries)
+        _same_result(chunked, s.solve(Measurements(ro), start, deadline=far))
         # the result is the complete frozen dataclass __init__ would build
         assert set(vars(first)) == {f.name for f in dataclasses.fields(SolveResult)}
         rebuilt = dataclasses.replace(first)
