@@ -41,7 +41,7 @@ from solver.kernels.geometry import (
     resid_comp,
     unit_to_angles,
 )
-from solver.kernels.jit import kernel
+from solver.kernels.jit import inline_kernel, kernel
 from solver.kernels.status import (
     ST_NO_DATA,
     ST_OK,
@@ -50,7 +50,7 @@ from solver.kernels.status import (
 )
 
 
-@kernel
+@inline_kernel
 def evaluate_final(c: int, pb: KernelBody, cfg: Settings, U: np.ndarray, ranges: np.ndarray,
                    ws: Workspace) -> tuple[float, float]:
     """Current state of component c at U (ws.A, r, w, Sw, Swr; Huber weights at their
@@ -66,7 +66,7 @@ def evaluate_final(c: int, pb: KernelBody, cfg: Settings, U: np.ndarray, ranges:
     return cost, cost
 
 
-@kernel
+@inline_kernel
 def used_ranges(c: int, pb: KernelBody, w: np.ndarray) -> tuple[int, float]:
     """(number of used ranges, Σ w over them in m⁻²) of component c."""
     nr = pb.anchors.shape[0]
@@ -81,7 +81,7 @@ def used_ranges(c: int, pb: KernelBody, w: np.ndarray) -> tuple[int, float]:
     return n_used, sumw
 
 
-@kernel
+@inline_kernel
 def write_offsets(c: int, pb: KernelBody, ws: Workspace, out_off: np.ndarray) -> int:
     """Eliminated clock offsets (m) of component c's groups; NaN for a group without a
     range (its offset is undefined). Returns the number with data."""
@@ -96,7 +96,7 @@ def write_offsets(c: int, pb: KernelBody, ws: Workspace, out_off: np.ndarray) ->
     return n_off
 
 
-@kernel
+@inline_kernel
 def full_rank_cholesky(H: np.ndarray, Hd: np.ndarray, m: int, dmax: float,
                        rank_rtol: float) -> bool:
     """Cholesky factor of H in Hd, unpivoted; False (Hd partly written) as soon as a
@@ -109,7 +109,7 @@ def full_rank_cholesky(H: np.ndarray, Hd: np.ndarray, m: int, dmax: float,
     return cholesky_factor(Hd, m, rank_rtol * dmax, False)
 
 
-@kernel
+@inline_kernel
 def inverse_from_cholesky(L: np.ndarray, m: int, Linv: np.ndarray, C: np.ndarray) -> None:
     """C = H⁻¹ = L⁻ᵀ L⁻¹ from the factor L (lower triangle), via the columns of L⁻¹."""
     for p in range(m):
@@ -130,7 +130,7 @@ def inverse_from_cholesky(L: np.ndarray, m: int, Linv: np.ndarray, C: np.ndarray
             C[j, i] = s0
 
 
-@kernel
+@inline_kernel
 def pseudo_inverse(H: np.ndarray, m: int, dmax: float, rank_rtol: float, C: np.ndarray,
                    null_diag: np.ndarray) -> int:
     """C += pseudo-inverse of H (eigenvalues ≤ rank_rtol·λ_max dropped) and null_diag +=
@@ -166,7 +166,7 @@ def pseudo_inverse(H: np.ndarray, m: int, dmax: float, rank_rtol: float, C: np.n
     return rank
 
 
-@kernel
+@inline_kernel
 def angle_covariance(ws: Workspace, m: int, rank_rtol: float, want_cov: bool) -> int:
     """Observability of the current ws.H: ws.C = H⁻¹ (full rank, fast Cholesky path) or
     its pseudo-inverse, ws.null_diag the null-space projector's diagonal (0 at full
@@ -184,7 +184,7 @@ def angle_covariance(ws: Workspace, m: int, rank_rtol: float, want_cov: bool) ->
     return pseudo_inverse(ws.H, m, dmax, rank_rtol, ws.C, ws.null_diag)
 
 
-@kernel
+@inline_kernel
 def position_covariance(a: int, pb: KernelBody, E: np.ndarray, C: np.ndarray,
                         out_cov: np.ndarray) -> None:
     """out_cov[a] = K_a C K_aᵀ (m²), K_a[:, 2 loc(b) + k] = l_b E[b, k] over a's chain."""
@@ -204,7 +204,7 @@ def position_covariance(a: int, pb: KernelBody, E: np.ndarray, C: np.ndarray,
             out_cov[a, x, y] = s0
 
 
-@kernel
+@inline_kernel
 def publish_agents(c: int, pb: KernelBody, U: np.ndarray, ws: Workspace, want_cov: bool,
                    out: Outputs) -> bool:
     """Angles, positions, validity and (``want_cov``) position covariance of component
@@ -270,7 +270,7 @@ def finalize_comp(c: int, pb: KernelBody, cfg: Settings, U: np.ndarray, ranges: 
         cstats[c, CS_STATUS] = ST_UNOBSERVABLE
 
 
-@kernel
+@inline_kernel
 def summarise(cstats: np.ndarray, valid: np.ndarray, summary: np.ndarray) -> None:
     """The frame summary (columns SM_*) from the component statistics: iterations (max),
     converged (all, and every agent valid), Σ cost, Σ dof, Σ w, the status of highest

@@ -25,7 +25,7 @@ import math
 import numpy as np
 
 from solver.kernels.common import KernelBody, Workspace
-from solver.kernels.jit import kernel
+from solver.kernels.jit import inline_kernel, kernel
 
 
 @kernel
@@ -152,7 +152,7 @@ def forward_comp(c: int, pb: KernelBody, U: np.ndarray, A: np.ndarray) -> None:
             A[a, 2] = A[p, 2] + la * U[a, 2]
 
 
-@kernel
+@inline_kernel
 def copy_weights(c: int, pb: KernelBody, src: np.ndarray, dst: np.ndarray) -> None:
     """dst = src on component c's rows (the base weights before Huber reweighting)."""
     nr = pb.anchors.shape[0]
@@ -162,7 +162,7 @@ def copy_weights(c: int, pb: KernelBody, src: np.ndarray, dst: np.ndarray) -> No
             dst[a, i] = src[a, i]
 
 
-@kernel
+@inline_kernel
 def clear_group_sums(c: int, pb: KernelBody, Sw: np.ndarray, Swr: np.ndarray) -> None:
     """Zero the per-group sums of component c's clock groups."""
     for q in range(pb.comp_ptr[c], pb.comp_ptr[c + 1]):
@@ -267,7 +267,7 @@ def huber_reweight(c: int, pb: KernelBody, r: np.ndarray, w_base: np.ndarray,
                     Swr[g] += wi * r[a, i]
 
 
-@kernel
+@inline_kernel
 def huber_fixed_point(c: int, pb: KernelBody, A: np.ndarray, ranges: np.ndarray,
                       w_base: np.ndarray, w: np.ndarray, r: np.ndarray, Sw: np.ndarray,
                       Swr: np.ndarray, k: float) -> float:
@@ -491,7 +491,7 @@ def accel_comp(c: int, pb: KernelBody, U: np.ndarray, ws: Workspace, dlt: np.nda
                 out[p] -= ws.S[k, p] * mean
 
 
-@kernel
+@inline_kernel
 def cholesky_factor(M: np.ndarray, m: int, floor: float, require_finite: bool) -> bool:
     """Unpivoted Cholesky factor of M[:m, :m] in its lower triangle, in place; False
     (M partly overwritten) at the first pivot not above ``floor`` (or not finite, with
@@ -536,7 +536,7 @@ def cholesky_resolve(L: np.ndarray, m: int, b: np.ndarray, x: np.ndarray) -> Non
         x[i] = s / L[i, i]
 
 
-@kernel
+@inline_kernel
 def max_diag(H: np.ndarray, m: int) -> float:
     """Largest diagonal entry of H[:m, :m] (0 if none is positive)."""
     dmax = 0.0

@@ -10,7 +10,7 @@ from typing import NamedTuple
 import numpy as np
 
 from solver.kernels.common import KernelBody, Settings, Workspace
-from solver.kernels.jit import kernel
+from solver.kernels.jit import inline_kernel, kernel
 from solver.kernels.lm import lm_comp, objective_comp
 
 
@@ -41,14 +41,14 @@ def _group_cost(sw: float, swr: float, swrr: float) -> float:
     return 0.0
 
 
-@kernel
+@inline_kernel
 def new_beam(size: int, na_c: int, ngs: int) -> Beam:
     """An all-zero beam of ``size`` candidates."""
     return Beam(np.zeros((size, na_c, 3)), np.zeros((size, na_c, 3)),
                 np.zeros((size, ngs, 3)), np.zeros(size))
 
 
-@kernel
+@inline_kernel
 def local_groups(c: int, pb: KernelBody) -> np.ndarray:
     """Local group index (into component c's groups) of each of its agents; -1 for the
     anchors' clock."""
@@ -66,7 +66,7 @@ def local_groups(c: int, pb: KernelBody) -> np.ndarray:
     return lgrp
 
 
-@kernel
+@inline_kernel
 def attach_point(pb: KernelBody, a: int, pl: int, cur: Beam,
                  b: int) -> tuple[float, float, float]:
     """Where agent a's limb starts in beam entry b: its parent's position (local index
@@ -76,7 +76,7 @@ def attach_point(pb: KernelBody, a: int, pl: int, cur: Beam,
     return pb.base[a, 0], pb.base[a, 1], pb.base[a, 2]
 
 
-@kernel
+@inline_kernel
 def pool_insert(pool: Pool, ncand: int, cost: float, b: int, d: int, sw: float, swr: float,
                 swrr: float) -> int:
     """Insert a candidate into the sorted pool (dropped if the pool is full of better
@@ -106,7 +106,7 @@ def pool_insert(pool: Pool, ncand: int, cost: float, b: int, d: int, sw: float, 
     return ncand
 
 
-@kernel
+@inline_kernel
 def extend_level(pb: KernelBody, cfg: Settings, ranges: np.ndarray, w_base: np.ndarray,
                  a: int, pl: int, lg: int, cur: Beam, nb: int, pool: Pool) -> int:
     """Score every beam entry extended by every grid direction for agent a (parent's
@@ -147,7 +147,7 @@ def extend_level(pb: KernelBody, cfg: Settings, ranges: np.ndarray, w_base: np.n
     return ncand
 
 
-@kernel
+@inline_kernel
 def is_duplicate(dirs: np.ndarray, nms_cos: float, q: int, nxt: Beam, nn: int, cur: Beam,
                  b: int, d: int) -> bool:
     """Whether beam entry b extended by direction d has every direction within the NMS
@@ -168,7 +168,7 @@ def is_duplicate(dirs: np.ndarray, nms_cos: float, q: int, nxt: Beam, nn: int, c
     return False
 
 
-@kernel
+@inline_kernel
 def select_distinct(pb: KernelBody, cfg: Settings, q: int, a: int, pl: int, lg: int,
                     cur: Beam, pool: Pool, ncand: int, nxt: Beam) -> int:
     """Fill ``nxt`` with the best mutually distinct pooled candidates (non-maximum
@@ -207,7 +207,7 @@ def select_distinct(pb: KernelBody, cfg: Settings, q: int, a: int, pl: int, lg: 
     return nn
 
 
-@kernel
+@inline_kernel
 def beam_search(c: int, pb: KernelBody, cfg: Settings, ranges: np.ndarray,
                 w_base: np.ndarray, beam: int) -> tuple[Beam, int]:
     """Level by level (parents first), every kept partial solution of component c is
@@ -233,7 +233,7 @@ def beam_search(c: int, pb: KernelBody, cfg: Settings, ranges: np.ndarray,
     return cur, nb
 
 
-@kernel
+@inline_kernel
 def set_comp_directions(c: int, pb: KernelBody, src: np.ndarray, dst: np.ndarray) -> None:
     """dst[a] = src[a] for component c's agents (save or restore a solution)."""
     for q in range(pb.comp_ptr[c], pb.comp_ptr[c + 1]):
@@ -242,7 +242,7 @@ def set_comp_directions(c: int, pb: KernelBody, src: np.ndarray, dst: np.ndarray
             dst[a, x] = src[a, x]
 
 
-@kernel
+@inline_kernel
 def save_comp(c: int, pb: KernelBody, U: np.ndarray, keep: np.ndarray) -> None:
     """keep[q − p0] = U[a] for component c's agents a = comp_agents[q] (compact copy)."""
     p0 = pb.comp_ptr[c]
@@ -252,7 +252,7 @@ def save_comp(c: int, pb: KernelBody, U: np.ndarray, keep: np.ndarray) -> None:
             keep[q - p0, x] = U[a, x]
 
 
-@kernel
+@inline_kernel
 def restore_comp(c: int, pb: KernelBody, keep: np.ndarray, U: np.ndarray) -> None:
     """The inverse of :func:`save_comp`."""
     p0 = pb.comp_ptr[c]
@@ -298,7 +298,7 @@ def init_comp(c: int, pb: KernelBody, cfg: Settings, U: np.ndarray, ranges: np.n
     return best, total_it
 
 
-@kernel
+@inline_kernel
 def sweep_candidates(c: int, pb: KernelBody, cfg: Settings, U: np.ndarray,
                      ranges: np.ndarray, ws: Workspace, a: int, cur0: float, cur1: float,
                      cur2: float, top_o: np.ndarray, top_d: np.ndarray) -> int:

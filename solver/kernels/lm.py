@@ -27,7 +27,7 @@ from solver.kernels.geometry import (
     resid_comp,
     second_order_comp,
 )
-from solver.kernels.jit import kernel
+from solver.kernels.jit import inline_kernel, kernel
 
 # LM iterations of plain Gauss-Newton before the exact Hessian is tried (newton=True).
 # From a warm start 0.03-0.2 rad away, GN's first step is the safer one, and on (near)
@@ -115,7 +115,7 @@ def model_decrease(H: np.ndarray, Sn: np.ndarray, g: np.ndarray, dlt: np.ndarray
     return pred
 
 
-@kernel
+@inline_kernel
 def linearise(c: int, pb: KernelBody, cfg: Settings, U: np.ndarray, ranges: np.ndarray,
               ws: Workspace) -> tuple[float, int]:
     """State and normal equations of component c at U from the base weights (Huber-
@@ -130,7 +130,7 @@ def linearise(c: int, pb: KernelBody, cfg: Settings, U: np.ndarray, ranges: np.n
     return cost, m
 
 
-@kernel
+@inline_kernel
 def damped_solve(ws: Workspace, m: int, lam: float, floor: float,
                  use_newton: bool) -> tuple[bool, bool]:
     """ws.dlt from the Marquardt-damped system (M + λ diag H) δ = g, M = H − Sn (Newton,
@@ -155,7 +155,7 @@ def damped_solve(ws: Workspace, m: int, lam: float, floor: float,
     return cholesky_solve(Hd, m, ws.g, ws.dlt), False
 
 
-@kernel
+@inline_kernel
 def step_norms(c: int, pb: KernelBody, dlt: np.ndarray) -> tuple[float, float]:
     """(largest limb rotation of the step (rad), squared Euclidean norm of the step)."""
     step = 0.0
@@ -169,7 +169,7 @@ def step_norms(c: int, pb: KernelBody, dlt: np.ndarray) -> tuple[float, float]:
     return math.sqrt(step), nd2
 
 
-@kernel
+@inline_kernel
 def add_geodesic_accel(c: int, pb: KernelBody, U: np.ndarray, ws: Workspace, m: int,
                        nd2: float, newton: bool, dec: float) -> float:
     """Correct ws.dlt by half its geodesic acceleration when the step is long enough
@@ -191,7 +191,7 @@ def add_geodesic_accel(c: int, pb: KernelBody, U: np.ndarray, ws: Workspace, m: 
     return dec
 
 
-@kernel
+@inline_kernel
 def trial_cost(c: int, pb: KernelBody, U: np.ndarray, ranges: np.ndarray, ws: Workspace,
                alpha: float) -> float:
     """Trial state U ⊕ alpha·δ of component c in ws.Ut, At, rt, Swt, Swrt; its cost.
@@ -207,7 +207,7 @@ def trial_cost(c: int, pb: KernelBody, U: np.ndarray, ranges: np.ndarray, ws: Wo
     return cost_comp(c, pb, ws.rt, ws.w, ws.Swt, ws.Swrt)
 
 
-@kernel
+@inline_kernel
 def nielsen_lambda(lam: float, cost: float, cost_t: float, pred: float) -> float:
     """Nielsen's λ after an accepted step: scaled by max(1/3, 1 − (2ρ − 1)³), ρ the ratio
     of the actual to the predicted decrease; at least 1e-12."""
@@ -219,7 +219,7 @@ def nielsen_lambda(lam: float, cost: float, cost_t: float, pred: float) -> float
     return lam
 
 
-@kernel
+@inline_kernel
 def contracted(step: float, prev_step: float, newton_pair: bool, step_tol: float) -> bool:
     """Converged by the contraction of two consecutive Newton steps (``CONTRACTION_MAX``)."""
     if newton_pair and prev_step > 0.0:
@@ -229,7 +229,7 @@ def contracted(step: float, prev_step: float, newton_pair: bool, step_tol: float
     return False
 
 
-@kernel
+@inline_kernel
 def line_search(c: int, pb: KernelBody, cfg: Settings, U: np.ndarray, ranges: np.ndarray,
                 ws: Workspace, m: int, cost: float, cost_t: float) -> tuple[float, bool]:
     """After a rejected step: the minimiser of the 1-D quadratic through F(0),
@@ -249,7 +249,7 @@ def line_search(c: int, pb: KernelBody, cfg: Settings, U: np.ndarray, ranges: np
     return cost, False
 
 
-@kernel
+@inline_kernel
 def record_cost(trace: np.ndarray, it: int, cost: float) -> None:
     """trace[it − 1] = cost when the trace is that long (tests; empty in the solver)."""
     if it - 1 < trace.shape[0]:
