@@ -531,7 +531,7 @@ def expected_counters(frames: list[Frame], n_reboots: int) -> Expected:
         if (f.kind == "Hello" and not f.reboot_hello and f.intact and prev is not None
                 and not prev.intact):
             notes.append(f"periodic HELLO seq {f.seq} (boot {f.boot}, t {f.t_s:.2f} s) follows "
-                         f"lost frame seq {prev.seq}: the decoder counts a reboot, no gap")
+                         f"lost frame seq {prev.seq}: the same boot (a gap, not a reboot)")
         if f.reboot_hello and not f.intact:
             notes.append(f"the HELLO of boot {f.boot} did not arrive intact: the decoder "
                          "cannot see that reboot")
