@@ -17,6 +17,7 @@ import signal
 import sys
 import tempfile
 import time
+from collections.abc import Callable
 from pathlib import Path
 from types import FrameType
 from typing import TYPE_CHECKING, Any
@@ -139,31 +140,45 @@ def main(args: argparse.Namespace) -> int:
             sim_argv += ["--clock-case", args.clock_case]
         print(f"demo: simulated hub ({args.body}, {args.motion}, {args.rate:g} Hz) on a pty, "
               f"gateway on it, Zenoh on {ep}")
-        sim = ChildProcess(sim_argv, env, "sim")
+        sim: ChildProcess | None = None
         gw: ChildProcess | None = None
         watcher: Watcher | None = None
         summary: dict[str, Any] = {}
         ok = False
         try:
-            if not sim.wait_line("ready", 60):
-                print(f"demo: the simulator did not start:\n{sim.tail()}", file=sys.stderr)
-                return 1
+            # The gateway first, the hub once it is ready (its liveliness token): as when
+            # a hub is plugged in, so a first start's compile does not leave minutes of
+            # the hub's frames unread (the port keeps what it can; the rest are lost)
             gw = ChildProcess([sys.executable, "-m", "gateway.cli", "run", "--config", str(cfg),
                                "--port", str(link), "--listen", ep], env, "gateway")
             watcher = Watcher("demo", connect=[ep], truth=truth)
-            print("demo: waiting for the first pose (the very first start compiles the "
+            print("demo: waiting for the gateway (the very first start compiles the "
                   "solver, which can take a minute)...")
             t_wait = time.monotonic()
             end = t_wait + args.startup_timeout
             next_note = t_wait + 10.0
-            while time.monotonic() < end and not any(v.poses for v in watcher.views.values()):
-                watcher.pump(timeout_s=0.2)
-                if gw.p.poll() is not None:
-                    break
-                if time.monotonic() >= next_note:  # a first start is a silent minute else
-                    next_note += 10.0
-                    print(f"demo: ... {time.monotonic() - t_wait:.0f} s", flush=True)
-            if not any(v.poses for v in watcher.views.values()):
+
+            def waiting(done: Callable[[], bool]) -> bool:
+                """Pump the watcher until ``done()``, the start-up timeout or the gateway's
+                exit; a line every 10 s, else a first start is a silent minute."""
+                nonlocal next_note
+                while time.monotonic() < end and not done():
+                    watcher.pump(timeout_s=0.2)
+                    if gw.p.poll() is not None:
+                        return False
+                    if time.monotonic() >= next_note:
+                        next_note += 10.0
+                        print(f"demo: ... {time.monotonic() - t_wait:.0f} s", flush=True)
+                return done()
+
+            if not waiting(lambda: any(v.alive for v in watcher.views.values())):
+                print(f"demo: the gateway did not start:\n{gw.tail()}", file=sys.stderr)
+                return 1
+            sim = ChildProcess(sim_argv, env, "sim")
+            if not sim.wait_line("ready", 60):
+                print(f"demo: the simulator did not start:\n{sim.tail()}", file=sys.stderr)
+                return 1
+            if not waiting(lambda: any(v.poses for v in watcher.views.values())):
                 print(f"demo: no pose from the gateway:\n{gw.tail()}", file=sys.stderr)
                 return 1
             watcher.started = time.monotonic()
@@ -179,7 +194,7 @@ def main(args: argparse.Namespace) -> int:
                 watcher.pump()
                 summary = watcher.summary()
             gw_rc = gw.stop() if gw is not None else 0
-            sim_rc = sim.stop()
+            sim_rc = sim.stop() if sim is not None else 0
             if watcher is not None:
                 watcher.close()
             if view is not None:
