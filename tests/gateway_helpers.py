@@ -72,6 +72,17 @@ def open_test_session(*, listen: list[str] | None = None, connect: list[str] | N
                                     shared_memory=False))
 
 
+def until(pred: Callable[[], bool], timeout_s: float = 30.0) -> bool:
+    """Poll ``pred`` every 20 ms until it holds (True) or ``timeout_s`` passes (False):
+    for conditions a real session reaches at its own pace (no duration is asserted)."""
+    end = time.monotonic() + timeout_s
+    while time.monotonic() < end:
+        if pred():
+            return True
+        time.sleep(0.02)
+    return False
+
+
 class Collector:
     """Subscriber callback target: JSON samples into a queue (short callback).
 

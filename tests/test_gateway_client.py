@@ -7,7 +7,6 @@ from __future__ import annotations
 import json
 import math
 import queue
-import time
 from typing import Any
 
 import numpy as np
@@ -16,6 +15,7 @@ from gateway_helpers import (
     endpoint,
     free_port,
     open_test_session,
+    until,
     zenoh_runtime,  # noqa: F401 - session fixture, see its docstring
 )
 from hypothesis import given, settings
@@ -185,15 +185,6 @@ def test_status_fields_clients_use_are_typed_and_the_rest_kept() -> None:
         parse_status(json.dumps({**msg, "serial": "up"}))
 
 
-def _until(cond: Any, timeout_s: float = 15.0) -> bool:
-    end = time.monotonic() + timeout_s
-    while time.monotonic() < end:
-        if cond():
-            return True
-        time.sleep(0.05)
-    return False
-
-
 FORGED = ["[]", '{"seq":"x"}', '{"agents":[{}]}', '{"agents":5}']
 
 
@@ -213,7 +204,7 @@ def test_the_watcher_counts_and_skips_forged_samples_and_keeps_going() -> None:
             pub.put("uwb/g1/pose", json.dumps(good))
             w.pump(timeout_s=0.1)
             return "g1" in w.views and w.views["g1"].poses > 0
-        assert _until(seen)
+        assert until(seen)
         w.pump(timeout_s=0.2)
         v = w.views["g1"]
         assert w.malformed >= len(FORGED) and w.malformed % len(FORGED) == 0
@@ -250,7 +241,7 @@ def test_a_raising_callback_is_counted_and_later_samples_still_arrive() -> None:
                 return got.get(timeout=0.1) == 2
             except queue.Empty:
                 return False
-        assert _until(delivered)
+        assert until(delivered)
         assert sub.counts.callback_errors >= 1 and sub.counts.malformed == 0
     finally:
         pub.close()

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import json
 import time
-from collections.abc import Callable
 from dataclasses import replace
 from pathlib import Path
 
@@ -15,6 +14,7 @@ from gateway_helpers import (
     endpoint,
     free_port,
     open_test_session,
+    until,
     zenoh_runtime,  # noqa: F401 - session fixture, see its docstring
 )
 
@@ -117,15 +117,6 @@ def test_publish_liveliness_and_info() -> None:
         watcher.close()
 
 
-def _until(pred: Callable[[], bool], timeout_s: float = 30.0) -> bool:
-    end = time.monotonic() + timeout_s
-    while time.monotonic() < end:
-        if pred():
-            return True
-        time.sleep(0.02)
-    return False
-
-
 def test_per_agent_samples_are_wanted_only_while_someone_subscribes() -> None:
     """The gateway encodes and sends uwb/<id>/agent/<name>/position only while a
     subscriber matches it (Zenoh's matching listeners, over a real session): nothing
@@ -140,13 +131,13 @@ def test_per_agent_samples_are_wanted_only_while_someone_subscribes() -> None:
         assert not gz.any_agent_wanted
         assert not gz.agent_wanted("elbow") and not gz.agent_wanted("wrist")
         one = watcher.declare_subscriber(agent_key("t4", "wrist"), lambda s: None)
-        assert _until(lambda: gz.agent_wanted("wrist"))
+        assert until(lambda: gz.agent_wanted("wrist"))
         assert gz.any_agent_wanted and not gz.agent_wanted("elbow")
         every = watcher.declare_subscriber("uwb/t4/agent/*/position", lambda s: None)
-        assert _until(lambda: gz.agent_wanted("elbow"))
+        assert until(lambda: gz.agent_wanted("elbow"))
         one.undeclare()
         every.undeclare()
-        assert _until(lambda: not gz.any_agent_wanted)
+        assert until(lambda: not gz.any_agent_wanted)
         assert not gz.agent_wanted("wrist") and not gz.agent_wanted("elbow")
     finally:
         watcher.close()
@@ -199,10 +190,10 @@ def test_watch_shows_a_loop_that_is_behind() -> None:
             w.pump(timeout_s=0.1)
             return needle in w.render()
 
-        assert _until(lambda: shown("skipped 7"))
+        assert until(lambda: shown("skipped 7"))
         assert "BEHIND" not in w.render()
         status["rounds"]["keeping_up"] = False
-        assert _until(lambda: shown("BEHIND"))
+        assert until(lambda: shown("BEHIND"))
     finally:
         pub.close()
         w.close()
