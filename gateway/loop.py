@@ -39,7 +39,7 @@ class PosePublisher(Protocol):
         ...
 
 
-class RoundSink(Protocol):
+class RoundOutput(Protocol):
     """A second place rounds go, besides the publisher (:class:`gateway.foxglove_out.
     FoxgloveOut` for ``run --foxglove``)."""
 
@@ -68,7 +68,7 @@ class RoundLoop:
         self.pipeline = pipeline
         self.handoff = handoff
         self.publisher = publisher
-        self.sink: RoundSink | None = None
+        self.sink: RoundOutput | None = None
         self.encoder = PoseEncoder(cfg.body, cfg.gateway_id)
         self.load = LoadTracker()
         self._limits_period = cfg.solver.initial_period_s
