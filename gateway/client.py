@@ -288,6 +288,65 @@ def status_from_dict(d: Mapping[str, Any]) -> Status:
     )
 
 
+def _point(v: object, where: str) -> list[float]:
+    """A position that must be finite: ``[x, y, z]`` in metres."""
+    xyz = _vec3(v, where)
+    if xyz is None:
+        raise SampleError(f"{where}: expected [x, y, z] in metres, got a null coordinate")
+    return list(xyz)
+
+
+def _name(v: object, where: str) -> str:
+    if not _str(v, where):
+        raise SampleError(f"{where}: expected a non-empty string")
+    return str(v)
+
+
+def _array(d: Mapping[str, Any], key: str, where: str) -> list[Any]:
+    v = d.get(key, [])
+    if not isinstance(v, list):
+        raise SampleError(f"{where}{key}: expected an array, got {_kind(v)}")
+    return v
+
+
+def parse_info_body(payload: bytes | str) -> dict[str, Any]:
+    """The body geometry of an ``uwb/<id>/info`` reply (``config.body``), checked.
+
+    Returns ``{"name", "anchors": [{"name", "position"}], "joints": [...],
+    "agents": [{"name", "parent", "length_m"}]}``, positions in metres, body frame.
+
+    Raises:
+        SampleError: not JSON, no ``config.body``, or a field of the geometry missing or
+            of the wrong type (named, e.g. ``body.anchors[2].position_m``).
+    """
+    d = _loads(payload, "info")
+    config = d.get("config")
+    body = config.get("body") if isinstance(config, dict) else None
+    if not isinstance(body, dict):
+        raise SampleError("info: no config.body object")
+    points = {}
+    for kind in ("anchors", "joints"):
+        points[kind] = [
+            {"name": _name(p.get("name") if isinstance(p, dict) else None,
+                           f"body.{kind}[{k}].name"),
+             "position": _point(p.get("position_m") if isinstance(p, dict) else None,
+                                f"body.{kind}[{k}].position_m")}
+            for k, p in enumerate(_array(body, kind, "body."))
+        ]
+    agents = []
+    for k, a in enumerate(_array(body, "agents", "body.")):
+        if not isinstance(a, dict):
+            raise SampleError(f"body.agents[{k}]: expected an object, got {_kind(a)}")
+        length = _num(a.get("length_m"), f"body.agents[{k}].length_m")
+        if length <= 0:
+            raise SampleError(f"body.agents[{k}].length_m: {length} must be positive (m)")
+        agents.append({"name": _name(a.get("name"), f"body.agents[{k}].name"),
+                       "parent": _name(a.get("parent"), f"body.agents[{k}].parent"),
+                       "length_m": length})
+    name = body.get("name")
+    return {"name": name if isinstance(name, str) else "", **points, "agents": agents}
+
+
 def parse_status(payload: bytes | str) -> Status:
     """Decode and validate one ``uwb/<id>/status`` payload.
 

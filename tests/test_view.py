@@ -31,9 +31,9 @@ from gateway_helpers import (  # noqa: F401 - zenoh_runtime, warm_solver_cache: 
     zenoh_runtime,
 )
 
-from gateway.client import parse_pose, parse_status
+from gateway.client import SampleError, parse_info_body, parse_pose, parse_status
 from gateway.config import default_config
-from gateway.view.model import InfoError, ViewModel, body_from_info, health_from_status
+from gateway.view.model import ViewModel, health_from_status
 from gateway.view.server import ViewError, ViewServer, asset, parse_http_address
 from gateway.zenoh_io import client_config
 
@@ -105,7 +105,7 @@ def test_poses_are_coalesced_into_the_newest() -> None:
     full = m.frame_since(other)
     assert full is not None and {"pose", "health"} <= set(full["gateways"][0])
     assert "body" not in full["gateways"][0]  # not fetched yet: the page says so
-    m.set_body("a", body_from_info(info_json("a")))
+    m.set_body("a", parse_info_body(info_json("a")))
     for conn in (sent, other):
         frame = m.frame_since(conn)
         assert frame is not None and frame["gateways"][0]["body"]["name"] == "paper_arm"
@@ -166,7 +166,7 @@ def test_health_ignores_free_form_fields_of_the_wrong_type() -> None:
 
 
 def test_body_from_the_info_reply() -> None:
-    body = body_from_info(info_json())
+    body = parse_info_body(info_json())
     assert body["name"] == "paper_arm"
     assert [a["name"] for a in body["anchors"]] == ["R1", "R2", "R3", "R4"]
     assert body["joints"] == [{"name": "left_shoulder", "position": [0.0, 0.0, 0.0]}]
@@ -185,8 +185,8 @@ def test_body_from_the_info_reply() -> None:
     ('{"config": {"body": {"joints": [{"position_m": [0, 0, 0]}]}}}', "body.joints[0].name"),
 ])
 def test_a_bad_info_reply_names_the_field(payload: str, message: str) -> None:
-    with pytest.raises(InfoError, match=message.replace("[", r"\[").replace("]", r"\]")):
-        body_from_info(payload)
+    with pytest.raises(SampleError, match=message.replace("[", r"\[").replace("]", r"\]")):
+        parse_info_body(payload)
 
 
 def test_http_address_and_assets() -> None:

@@ -7,11 +7,12 @@ connection remembers the versions it has sent and asks :meth:`ViewModel.frame_si
 what changed, at most at display rate: every pose in between is coalesced into the newest
 one, and a slow browser sees fresh poses late-free instead of an ever-growing backlog.
 
-The pose and status arrive already validated by :mod:`gateway.client`. The ``info``
-reply carries the body; :func:`body_from_info` checks the few fields the page draws and
-raises :class:`InfoError` naming the one at fault. :func:`health_from_status` picks the
-health figures out of a status, keeping only numbers and strings of the expected type:
-the rest of a status is free-form and untrusted.
+The pose and status arrive already validated by :mod:`gateway.client`, and so does the
+body of the ``info`` reply (:func:`gateway.client.parse_info_body`, which raises
+:class:`~gateway.client.SampleError` naming the field at fault).
+:func:`health_from_status` picks the health figures out of a status, keeping only
+numbers and strings of the expected type: the rest of a status is free-form and
+untrusted.
 """
 
 from __future__ import annotations
@@ -23,10 +24,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
-import orjson
-
 from gateway.client import Pose, Status, key_gateway
-from gateway.errors import GatewayError
 from gateway.stats import RateMeter
 
 #: Range-conversion counters that mean a range was refused (``drivers.ranges``).
@@ -36,71 +34,6 @@ REJECTED_RANGE_KEYS: tuple[str, ...] = ("unknown_agents", "tx_invalid", "missing
 
 #: Seconds without a pose after which a gateway's pose rate shows as 0.
 STALE_S = 2.0
-
-
-class InfoError(GatewayError):
-    """An ``info`` reply without a usable body; the message names the field at fault."""
-
-
-def _vec3(v: object, where: str) -> list[float]:
-    if (not isinstance(v, list) or len(v) != 3
-            or not all(isinstance(x, int | float) and not isinstance(x, bool)
-                       and math.isfinite(x) for x in v)):
-        raise InfoError(f"{where}: expected [x, y, z] in metres")
-    return [float(x) for x in v]
-
-
-def _name(v: object, where: str) -> str:
-    if not isinstance(v, str) or not v:
-        raise InfoError(f"{where}: expected a non-empty string")
-    return v
-
-
-def _list(d: Mapping[str, Any], key: str, where: str) -> list[Any]:
-    v = d.get(key, [])
-    if not isinstance(v, list):
-        raise InfoError(f"{where}{key}: expected an array")
-    return v
-
-
-def body_from_info(payload: bytes | str) -> dict[str, Any]:
-    """The body geometry the page draws, from an ``uwb/<id>/info`` reply.
-
-    Returns ``{"name", "anchors": [{"name", "position"}], "joints": [...],
-    "agents": [{"name", "parent", "length_m"}]}``, positions in metres, body frame.
-
-    Raises:
-        InfoError: not JSON, no ``config.body``, or a field the page needs is missing or
-            of the wrong type (the message names it, e.g. ``body.anchors[2].position_m``).
-    """
-    try:
-        d = orjson.loads(payload)
-    except orjson.JSONDecodeError as exc:
-        raise InfoError(f"info: not JSON ({exc})") from exc
-    body = d.get("config", {}).get("body") if isinstance(d, dict) else None
-    if not isinstance(body, dict) or not isinstance(d.get("config"), dict):
-        raise InfoError("info: no config.body object")
-    points = {}
-    for kind in ("anchors", "joints"):
-        points[kind] = [
-            {"name": _name(p.get("name") if isinstance(p, dict) else None,
-                           f"body.{kind}[{k}].name"),
-             "position": _vec3(p.get("position_m"), f"body.{kind}[{k}].position_m")}
-            for k, p in enumerate(_list(body, kind, "body."))
-        ]
-    agents = []
-    for k, a in enumerate(_list(body, "agents", "body.")):
-        if not isinstance(a, dict):
-            raise InfoError(f"body.agents[{k}]: expected an object")
-        length = a.get("length_m")
-        if (isinstance(length, bool) or not isinstance(length, int | float)
-                or not math.isfinite(length) or length <= 0):
-            raise InfoError(f"body.agents[{k}].length_m: expected a positive number (m)")
-        agents.append({"name": _name(a.get("name"), f"body.agents[{k}].name"),
-                       "parent": _name(a.get("parent"), f"body.agents[{k}].parent"),
-                       "length_m": float(length)})
-    name = body.get("name")
-    return {"name": name if isinstance(name, str) else "", **points, "agents": agents}
 
 
 def _get(d: Mapping[str, Any], *path: str) -> Any:

@@ -34,9 +34,9 @@ from typing import Any
 
 import orjson
 
-from gateway.client import Subscription, subscribe
+from gateway.client import SampleError, Subscription, parse_info_body, subscribe
 from gateway.errors import GatewayError
-from gateway.view.model import InfoError, ViewModel, body_from_info
+from gateway.view.model import ViewModel
 from gateway.zenoh_io import info_key, open_session, zenoh_message
 
 _log = logging.getLogger(__name__)
@@ -287,8 +287,8 @@ class ViewServer:
                 error = "info query answered with an error"
                 continue
             try:
-                return body_from_info(ok.payload.to_bytes()), None
-            except InfoError as exc:
+                return parse_info_body(ok.payload.to_bytes()), None
+            except SampleError as exc:
                 error = str(exc)
         return None, error
 
