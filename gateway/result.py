@@ -67,11 +67,6 @@ class RoundResult:
     twin_mse_m2: FloatArray | None = None
 
     @property
-    def valid(self) -> BoolArray:
-        """(n_agents,) whether each agent's estimate is usable."""
-        return self.solution.valid
-
-    @property
     def n_invalid(self) -> int:
         """Agents whose estimate is not usable in this round."""
         v = self.solution.valid
