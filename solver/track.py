@@ -1,0 +1,449 @@
+"""The tracker: the gateway's published estimate, one robust MAP update per round.
+
+Each round's single-frame solve (any :class:`~solver.api.Solver`, kept as ``raw``) only
+seeds and checks the track; the published pose is the posterior of a motion and clock
+model combined with the round's ranges:
+
+* **State** per agent: its limb direction (a unit vector, errors in a transported tangent
+  basis) and angular rate; per clock group: the range offset and its rate. Components
+  (agents linked by the chain or a clock group) are independent, as in the solver.
+* **Motion model**: nearly constant angular rate, white angular acceleration of density
+  ``angle_accel_psd`` (rad²/s³). Why this default: a limb swinging at 1 Hz with 1 rad of
+  amplitude accelerates by up to 40 rad/s², walking arms by 5–20; for a white-noise model
+  the density is about a² · T with T the update period, 25 rad²/s³ at 100 Hz covers calm
+  motion, and the adaptive factor (below) raises it for brisk motion (a 3 Hz, 1 rad swing
+  is 355 rad/s², a factor ≈ 50).
+* **Clock model**: a group's range offset is what the driver leaves after its coarse
+  reference (``drivers.ranges``: the median rx − tx of the group's reference blink), i.e.
+  minus the median range of that blink plus its noise: it moves with the reference
+  agent's motion. It is modelled as white acceleration ``offset_accel_psd`` (m²/s³)
+  plus white phase noise ``offset_phase_std_m`` per round. The median jumps when the
+  reference blink loses an anchor or one of its receptions is NLOS; an offset whose
+  ranges' robust (median) residual is beyond 5 σ of its prior is therefore freed for the
+  round (:mod:`solver.track_kernel`), which degrades it to the free per-round offset the
+  single-frame solve has. (The hub's clocks themselves are not observable through this
+  reference: tracking them needs the driver to keep a continuous reference.)
+* **Adaptation**: per agent and group the squared correction, normalised by its prior,
+  is compared with its expectation every round; the process noise scale s moves as
+  log s += ``adapt_gain`` · (min(ratio, 4) − 1), within [``adapt_min``, ``adapt_max``]:
+  brisk motion raises it within a few rounds, calm motion lets it decay to a prior as
+  tight as the motion allows. Measured (paper arm, 100 Hz, ``uwb-sim --motion random``):
+  the scale settles at 0.05–0.3 and the tracked RMSE is half the single-frame bound.
+* **Robust weights**: see :mod:`solver.track_kernel`; the prior probability of NLOS of
+  each range comes from its quality byte by the logistic map of :class:`TrackerSettings`.
+* **Lost track**: a component whose ranges mostly disagree with it, or whose raw solve
+  disagrees (beyond a χ² gate on both covariances) while fitting its ranges well, for
+  ``reinit_after`` rounds in a row, is re-initialised from the raw solve. A single
+  mirror jump of the raw solve therefore never moves the track.
+* **Coasting and validity**: an agent with fewer ranges accepted than its unknowns
+  (two angles, plus its group's offset when it alone carries it) coasts on the prior; it
+  stays ``valid`` while its position σ (√ trace of the covariance) is at most
+  ``max_position_std_m``, and is flagged ``coasting``.
+
+Units: SI throughout (m, s, rad).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, fields
+
+import numpy as np
+from numpy.typing import NDArray
+
+from solver.api import Angles, Measurements, SolveResult
+from solver.body import Body
+from solver.errors import OptionError
+from solver.track_kernel import FREE_OFFSET_VAR_M2 as _FREE_VAR
+
+FloatArray = NDArray[np.float64]
+IntArray = NDArray[np.int64]
+BoolArray = NDArray[np.bool_]
+
+#: χ² gate (per agent, 3 dof, p = 0.999) for the raw solve against the track.
+RAW_GATE_CHI2 = 16.3
+#: Initial standard deviations of a new track: from the raw solve's covariance, but at
+#: least these (rad, rad/s, m, m/s).
+INIT_ANGLE_STD_RAD = 0.01
+INIT_RATE_STD_RAD_S = 3.0
+INIT_OFFSET_STD_M = 0.02
+INIT_OFFSET_RATE_STD_M_S = 1.0
+
+
+@dataclass(frozen=True)
+class TrackerSettings:
+    """The tracker's model and its robust weights (``[tracker]`` in the gateway's
+    configuration; each field documented there and in ``docs/tracking.md``).
+
+    Raises (from :meth:`validated`): OptionError naming the field.
+    """
+
+    angle_accel_psd: float = 25.0
+    offset_accel_psd: float = 2.0
+    offset_phase_std_m: float = 0.01
+    adapt_gain: float = 0.05
+    adapt_min: float = 0.05
+    adapt_max: float = 400.0
+    nlos_mean_m: float = 0.08
+    nlos_prior_good: float = 0.03
+    nlos_prior_bad: float = 0.9
+    quality_mid: float = 110.0
+    quality_width: float = 15.0
+    max_position_std_m: float = 0.05
+    reinit_after: int = 5
+
+    def validated(self) -> TrackerSettings:
+        """This value, after checking every field's range."""
+        for f in fields(self):
+            v = getattr(self, f.name)
+            if f.name == "reinit_after":
+                if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+                    raise OptionError(f"reinit_after: {v!r} must be an integer ≥ 1")
+                continue
+            if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
+                raise OptionError(f"{f.name}: {v!r} must be a finite number")
+        for name in ("angle_accel_psd", "offset_accel_psd", "nlos_mean_m", "quality_width",
+                     "max_position_std_m"):
+            if getattr(self, name) <= 0:
+                raise OptionError(f"{name}: {getattr(self, name)} must be > 0")
+        if self.offset_phase_std_m < 0 or self.adapt_gain < 0:
+            raise OptionError("offset_phase_std_m and adapt_gain must be ≥ 0")
+        if not 0 < self.adapt_min <= 1 <= self.adapt_max:
+            raise OptionError(f"adapt_min, adapt_max: {self.adapt_min}, {self.adapt_max} "
+                              "must satisfy 0 < adapt_min ≤ 1 ≤ adapt_max")
+        for name in ("nlos_prior_good", "nlos_prior_bad"):
+            if not 0.0 <= getattr(self, name) < 1.0:
+                raise OptionError(f"{name}: {getattr(self, name)} must be in [0, 1)")
+        return self
+
+    def nlos_prior_table(self) -> FloatArray:
+        """Prior probability of NLOS for each quality byte 0..255 (256 values): a logistic
+        step from ``nlos_prior_bad`` (low quality) to ``nlos_prior_good``, centred on
+        ``quality_mid`` with width ``quality_width``. Quality 0 (not received) is 0: such
+        a range has no weight anyway."""
+        q = np.arange(256, dtype=np.float64)
+        step = 1.0 / (1.0 + np.exp((q - self.quality_mid) / self.quality_width))
+        table = self.nlos_prior_good + (self.nlos_prior_bad - self.nlos_prior_good) * step
+        table[0] = 0.0
+        return np.ascontiguousarray(table)
+
+
+@dataclass(frozen=True)
+class TrackResult:
+    """The tracker's estimate of one round, agents in body order.
+
+    Attributes:
+        solution: the tracked estimate as a :class:`SolveResult` (angles, positions,
+            position covariance m², offsets m, validity); iterations, convergence,
+            status and fit figures are the raw solve's.
+        raw: the round's single-frame solve.
+        raw_residual_m: per agent, RMS of the raw solve's range residuals, m.
+        coasting: per agent, fewer ranges accepted than unknowns (the prior carried it).
+        ranges_used: per agent, ranges accepted (line-of-sight responsibility ≥ ½).
+        ranges_rejected: per agent, ranges received but rejected as NLOS this round.
+        state: per agent "tracking", "init" (first round of a track) or "none".
+        reinitialised: components re-initialised from the raw solve before this round.
+    """
+
+    solution: SolveResult
+    raw: SolveResult
+    raw_residual_m: FloatArray
+    coasting: BoolArray
+    ranges_used: IntArray
+    ranges_rejected: IntArray
+    state: tuple[str, ...]
+    reinitialised: int
+
+
+class Tracker:
+    """The per-gateway tracker for one body (see the module docstring).
+
+    Args:
+        body: the body model.
+        settings: model and robust-weight settings.
+
+    Raises:
+        OptionError: a setting out of range (named).
+    """
+
+    def __init__(self, body: Body, settings: TrackerSettings | None = None) -> None:
+        from solver.production import pack_body
+
+        self.body = body
+        self.settings = (settings or TrackerSettings()).validated()
+        pb = pack_body(body)
+        self._pb = pb
+        na, ng, nr = pb.n_agents, pb.n_groups, pb.n_anchors
+        nc = len(pb.comp_ptr) - 1
+        self._nc = nc
+        self._comp_of = np.empty(na, dtype=np.int64)
+        glocal = np.full(na, -1, dtype=np.int64)
+        npos_max = 1
+        for c in range(nc):
+            agents = pb.comp_agents[pb.comp_ptr[c]:pb.comp_ptr[c + 1]]
+            groups = list(pb.comp_groups[pb.comp_gptr[c]:pb.comp_gptr[c + 1]])
+            self._comp_of[agents] = c
+            for a in agents:
+                if pb.group[a] >= 0:
+                    glocal[a] = groups.index(int(pb.group[a]))
+            npos_max = max(npos_max, 2 * len(agents) + len(groups))
+        self._glocal = glocal
+        self._comp_agents = [pb.comp_agents[pb.comp_ptr[c]:pb.comp_ptr[c + 1]].copy()
+                             for c in range(nc)]
+        self._comp_groups = [pb.comp_groups[pb.comp_gptr[c]:pb.comp_gptr[c + 1]].copy()
+                             for c in range(nc)]
+        # which agents alone carry their group's offset (an extra unknown of their own)
+        members = np.bincount(pb.group[pb.group >= 0], minlength=max(ng, 1))
+        self._unknowns = np.where((pb.group >= 0) & (members[np.maximum(pb.group, 0)] == 1),
+                                  3, 2)
+        self._sigma = np.ascontiguousarray(body.sigma_matrix, dtype=np.float64)
+        self._nlos_table = self.settings.nlos_prior_table()
+        nb = max(ng, 1)
+        n2 = 2 * npos_max
+        # posterior and predicted state (see solver.track_kernel)
+        self._U = np.zeros((na, 3))
+        self._E = np.zeros((na, 2, 3))
+        self._W = np.zeros((na, 2))
+        self._B = np.zeros(nb)
+        self._BR = np.zeros(nb)
+        self._P = np.zeros((nc, n2, n2))
+        self._Up = np.zeros((na, 3))
+        self._Ep = np.zeros((na, 2, 3))
+        self._Wp = np.zeros((na, 2))
+        self._Bp = np.zeros(nb)
+        self._BRp = np.zeros(nb)
+        self._Pp = np.zeros((nc, n2, n2))
+        self._scale_agent = np.ones(na)
+        self._scale_group = np.ones(nb)
+        self._pos = np.full((na, 3), np.nan)
+        self._cov = np.full((na, 3, 3), np.nan)
+        self._n_used = np.zeros(na, dtype=np.int64)
+        self._nis_a = np.zeros(na)
+        self._eta_a = np.zeros(na)
+        self._nis_g = np.zeros(nb)
+        self._eta_g = np.zeros(nb)
+        self._cost = np.zeros(nc)
+        self._raw_res = np.full(na, np.nan)
+        #: cumulative rejected ranges per (agent, anchor), for the status
+        self.rejected = np.zeros((na, nr), dtype=np.int64)
+        self._live = np.zeros(nc, dtype=bool)  # component has a track
+        self._age = np.zeros(nc, dtype=np.int64)  # rounds since (re)initialised
+        self._disagree = np.zeros(nc, dtype=np.int64)
+        self._t: float | None = None
+        self._predicted = False
+        self.reinitialisations = 0
+        self._kern = None
+
+    # -- lifecycle -----------------------------------------------------------------
+    def reset(self) -> None:
+        """Forget every track (hub reboot, long gap): the next round starts from its raw
+        solve."""
+        self._live[:] = False
+        self._age[:] = 0
+        self._disagree[:] = 0
+        self._scale_agent[:] = 1.0
+        self._scale_group[:] = 1.0
+        self._t = None
+        self._predicted = False
+
+    def _k(self):  # type: ignore[no-untyped-def]
+        if self._kern is None:
+            from solver import track_kernel  # deferred: numba import and compilation
+
+            self._kern = track_kernel
+        return self._kern
+
+    # -- per round -----------------------------------------------------------------
+    def predict(self, t_s: float) -> Angles | None:
+        """The state moved on to hub time ``t_s`` (s); its angles are the raw solve's warm
+        start (None while no component has a track; NaN for components without one)."""
+        if self._t is None or not self._live.any():
+            self._predicted = False
+            return None
+        s = self.settings
+        dt = max(float(t_s - self._t), 0.0)
+        pb = self._pb
+        self._k().predict(dt, self._U, self._E, self._W, self._B, self._BR, self._P,
+                          pb.comp_ptr, pb.comp_agents, pb.comp_gptr, pb.comp_groups,
+                          s.angle_accel_psd, s.offset_accel_psd, s.offset_phase_std_m ** 2,
+                          self._scale_agent, self._scale_group,
+                          self._Up, self._Ep, self._Wp, self._Bp, self._BRp, self._Pp)
+        self._predicted = True
+        u = self._Up
+        az = np.arctan2(u[:, 1], u[:, 0])
+        po = np.arccos(np.clip(u[:, 2], -1.0, 1.0))
+        dead = ~self._live[self._comp_of]
+        if dead.any():
+            az[dead] = np.nan
+            po[dead] = np.nan
+        return Angles(azimuth=az, polar=po)
+
+    def update(self, t_s: float, measurements: Measurements, raw: SolveResult) -> TrackResult:
+        """Combine the round's ranges with the prediction (call :meth:`predict` first).
+
+        Args:
+            t_s: the round's hub time, s.
+            measurements: the round's ranges (body order, m) and quality bytes.
+            raw: the round's single-frame solve (warm-started from :meth:`predict`).
+        """
+        k = self._k()
+        pb = self._pb
+        s = self.settings
+        if not self._predicted:
+            # no prediction for this round: the components without a live track only
+            self._live[:] = False
+        self._predicted = False
+        ranges = np.ascontiguousarray(measurements.ranges_m, dtype=np.float64)
+        sigma = (self._sigma if measurements.sigma_m is None
+                 else np.ascontiguousarray(measurements.sigma_m, dtype=np.float64))
+        if measurements.quality is not None:
+            q = np.asarray(measurements.quality)
+            prior = self._nlos_table[q]
+            # quality 0 = not received: no range at all
+            ranges = np.where(q > 0, ranges, np.nan)
+        else:
+            prior = np.full(ranges.shape, s.nlos_prior_good)
+        reinit = 0
+        raw_valid = np.asarray(raw.valid, dtype=bool)
+        for c in range(self._nc):
+            if not self._live[c]:
+                if raw_valid[self._comp_agents[c]].all():
+                    self._start(c, raw)
+                    reinit += 1
+        k.update(ranges, sigma, prior, s.nlos_mean_m,
+                 self._Up, self._Ep, self._Wp, self._Bp, self._BRp, self._Pp,
+                 pb.comp_ptr, pb.comp_agents, pb.comp_gptr, pb.comp_groups, pb.loc,
+                 self._glocal, pb.parent, pb.group, pb.anc_ptr, pb.anc_idx, pb.anchors,
+                 pb.lengths, pb.base,
+                 self._U, self._E, self._W, self._B, self._BR, self._P, self._pos, self._cov,
+                 self._n_used, self.rejected, self._nis_a, self._eta_a, self._nis_g,
+                 self._eta_g, self._cost)
+        live_agents = self._live[self._comp_of]
+        # components without a track keep no state: their predicted arrays were junk
+        if not live_agents.all():
+            self._pos[~live_agents] = np.nan
+            self._cov[~live_agents] = np.nan
+        self._adapt()
+        used = self._n_used.copy()
+        rejected_now = np.where(live_agents, np.count_nonzero(np.isfinite(ranges), axis=1)
+                                - used, 0)
+        self._check_lost(raw, raw_valid, used, rejected_now)
+        self._age[self._live] += 1
+        self._t = float(t_s)
+        offsets = np.full(self._B.shape, np.nan)
+        offsets[:] = self._B
+        k.agent_residuals(ranges, sigma, np.ascontiguousarray(raw.positions_m, dtype=np.float64),
+                          pb.group, np.array([raw.offsets_m.get(g, np.nan)
+                                              for g in self.body.groups] or [0.0]),
+                          pb.anchors, self._raw_res)
+        return self._result(raw, used, rejected_now, live_agents, reinit)
+
+    # -- helpers -------------------------------------------------------------------
+    def _start(self, c: int, raw: SolveResult) -> None:
+        """A new track of component c from the raw solve, as this round's prediction."""
+        from solver.track_kernel import _tangent_basis
+
+        agents = self._comp_agents[c]
+        groups = self._comp_groups[c]
+        u = _unit(raw.angles.azimuth[agents], raw.angles.polar[agents])
+        self._Pp[c] = 0.0
+        npos = 2 * len(agents) + len(groups)
+        cov = np.asarray(raw.covariance_m2)
+        for k, a in enumerate(agents):
+            self._Up[a] = u[k]
+            _tangent_basis(self._Up[a], self._Ep[a])
+            self._Wp[a] = 0.0
+            self._scale_agent[a] = 1.0
+            tr = float(np.trace(cov[a])) if np.isfinite(cov[a]).all() else 0.0
+            var = max(2.0 * tr / self.body.lengths[a] ** 2, INIT_ANGLE_STD_RAD ** 2)
+            self._Pp[c, 2 * k, 2 * k] = self._Pp[c, 2 * k + 1, 2 * k + 1] = var
+            for i in (2 * k, 2 * k + 1):
+                self._Pp[c, npos + i, npos + i] = INIT_RATE_STD_RAD_S ** 2
+        names = self.body.groups
+        for m, g in enumerate(groups):
+            b = raw.offsets_m.get(names[g], math.nan)
+            i = 2 * len(agents) + m
+            self._Bp[g] = b if math.isfinite(b) else 0.0
+            self._BRp[g] = 0.0
+            self._scale_group[g] = 1.0
+            self._Pp[c, i, i] = INIT_OFFSET_STD_M ** 2 if math.isfinite(b) else _FREE_VAR
+            self._Pp[c, npos + i, npos + i] = INIT_OFFSET_RATE_STD_M_S ** 2
+        self._live[c] = True
+        self._age[c] = 0
+        self._disagree[c] = 0
+        self.reinitialisations += 1
+
+    def _adapt(self) -> None:
+        """The process-noise scales from the normalised corrections (module docstring)."""
+        gain = self.settings.adapt_gain
+        if gain == 0.0:
+            return
+        hi = self.settings.adapt_max
+        lo = self.settings.adapt_min
+        for nis, eta, scale in ((self._nis_a, self._eta_a, self._scale_agent),
+                                (self._nis_g, self._eta_g, self._scale_group)):
+            ok = eta > 0.05
+            ratio = np.where(ok, nis / np.where(ok, eta, 1.0), 1.0)
+            np.clip(scale * np.exp(gain * (np.minimum(ratio, 4.0) - 1.0)), lo, hi, out=scale)
+
+    def _check_lost(self, raw: SolveResult, raw_valid: BoolArray, used: IntArray,
+                    rejected_now: IntArray) -> None:
+        """Count rounds in which a component's track disagrees with its data (most of its
+        ranges rejected) or with a well-fitting raw solve (beyond :data:`RAW_GATE_CHI2`
+        on the two covariances), and drop the track after ``reinit_after`` in a row."""
+        raw_ok = raw.status in ("ok", "max_iterations", "deadline", "reinitialised")
+        d = np.asarray(raw.positions_m) - self._pos
+        c_sum = np.asarray(raw.covariance_m2) + self._cov
+        for c in range(self._nc):
+            if not self._live[c]:
+                continue
+            agents = self._comp_agents[c]
+            n_rej = int(rejected_now[agents].sum())
+            disagree = n_rej > int(used[agents].sum())
+            if not disagree and raw_ok and raw_valid[agents].all():
+                for a in agents:
+                    try:
+                        m2 = float(d[a] @ np.linalg.solve(c_sum[a], d[a]))
+                    except np.linalg.LinAlgError:
+                        continue
+                    if m2 > RAW_GATE_CHI2:
+                        disagree = True
+                        break
+            self._disagree[c] = self._disagree[c] + 1 if disagree else 0
+            if self._disagree[c] >= self.settings.reinit_after:
+                self._live[c] = False
+
+    def _result(self, raw: SolveResult, used: IntArray, rejected_now: IntArray,
+                live_agents: BoolArray, reinit: int) -> TrackResult:
+        u = self._U
+        az = np.arctan2(u[:, 1], u[:, 0])
+        po = np.arccos(np.clip(u[:, 2], -1.0, 1.0))
+        std = np.sqrt(np.maximum(np.trace(self._cov, axis1=1, axis2=2), 0.0))
+        valid = live_agents & (std <= self.settings.max_position_std_m)
+        az = np.where(live_agents, az, np.nan)
+        po = np.where(live_agents, po, np.nan)
+        age = self._age[self._comp_of]
+        state = tuple("none" if not lv else ("init" if g <= 1 else "tracking")
+                      for lv, g in zip(live_agents.tolist(), age.tolist(), strict=True))
+        solution = SolveResult(
+            angles=Angles(azimuth=az, polar=po),
+            positions_m=self._pos.copy(),
+            offsets_m={g: float(self._B[i]) for i, g in enumerate(self.body.groups)},
+            iterations=raw.iterations,
+            converged=raw.converged,
+            residual_rms_m=raw.residual_rms_m,
+            covariance_m2=self._cov.copy(),
+            valid=valid,
+            chi2_per_dof=raw.chi2_per_dof,
+            status=raw.status,
+        )
+        return TrackResult(
+            solution=solution, raw=raw, raw_residual_m=self._raw_res.copy(),
+            coasting=live_agents & (used < self._unknowns),
+            ranges_used=used, ranges_rejected=rejected_now, state=state,
+            reinitialised=reinit)
+
+
+def _unit(az: FloatArray, po: FloatArray) -> FloatArray:
+    st, ct, sp, cp = np.sin(az), np.cos(az), np.sin(po), np.cos(po)
+    return np.stack([ct * sp, st * sp, cp], axis=-1)

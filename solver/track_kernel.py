@@ -1,0 +1,583 @@
+"""Compiled arithmetic of the tracker (:mod:`solver.track`): prediction and the robust
+MAP update of one round, component by component, into preallocated arrays.
+
+State of one component (agents linked by the kinematic chain or a clock group, as in
+:func:`solver.production.pack_body`) with A agents and G clock groups, in this order:
+
+* "positions" (n_p = 2A + G): each agent's direction error δ (2 coordinates in its
+  tangent basis ``E[a]``, rad), then each group's range offset b (m);
+* their rates (n_p): angular rate in the same basis (rad/s), offset rate (m/s).
+
+The model is a nearly-constant-velocity one per coordinate: x' = x + Δt ẋ, with white
+acceleration of spectral density q (rad²/s³ for angles, m²/s³ for offsets) scaled by an
+adaptive factor per agent / group, plus white phase noise on each offset (m², per round).
+
+Ranges only see the positions, so an update works in n_p dimensions: the prior's
+position block is combined with the round's robustly weighted ranges in Gauss–Newton
+steps (the iterated EKF), the rates follow by the prior's regression on the positions.
+
+Robust weights (per range, each Gauss–Newton step): a two-component mixture, line of
+sight N(e; 0, v) against non-line-of-sight, e = σ·z + bias with an exponential bias of
+mean μ (the exponentially modified Gaussian), prior probability π(quality byte). The
+weight is σ⁻² times the posterior probability of line of sight (EM's responsibility), so
+a range that is too long for its prior and its neighbours is dropped, one that is short
+is never taken for NLOS (a positive bias cannot make it short).
+
+Every function takes plain arrays and scalars: numba references every array of a
+named tuple each time a function binds one (see ``solver/kernels/lm.py``).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+_OPTS = {"cache": True, "nogil": True, "fastmath": False, "error_model": "numpy"}
+
+#: Most Gauss–Newton / reweighting steps per round and component.
+MAX_STEPS = 4
+#: Converged when no coordinate moves by more than this (rad or m) in a step.
+STEP_TOL = 1e-7
+#: An offset whose ranges' median residual exceeds this many σ of its prior is freed.
+JUMP_GATE = 5.0
+#: Variance of a median of n Gaussian values, in units of σ²/n (asymptotically π/2).
+MEDIAN_VAR = 1.571
+#: Variance given to a freed offset (m²): no constraint on any range.
+FREE_OFFSET_VAR_M2 = 1.0
+#: Responsibility below which a range counts as rejected (status counters).
+REJECT_GAMMA = 0.5
+
+
+@njit(**_OPTS)
+def _tangent_basis(u, e):
+    """An orthonormal basis (e[0], e[1]) of the plane orthogonal to unit vector u."""
+    # the axis least aligned with u gives a well-conditioned cross product
+    ax = 0
+    if abs(u[1]) < abs(u[ax]):
+        ax = 1
+    if abs(u[2]) < abs(u[ax]):
+        ax = 2
+    k = np.zeros(3)
+    k[ax] = 1.0
+    # e0 = normalise(k - (k·u) u)
+    d = u[ax]
+    n = 0.0
+    for c in range(3):
+        e[0, c] = k[c] - d * u[c]
+        n += e[0, c] * e[0, c]
+    n = math.sqrt(n)
+    for c in range(3):
+        e[0, c] /= n
+    e[1, 0] = u[1] * e[0, 2] - u[2] * e[0, 1]
+    e[1, 1] = u[2] * e[0, 0] - u[0] * e[0, 2]
+    e[1, 2] = u[0] * e[0, 1] - u[1] * e[0, 0]
+
+
+@njit(**_OPTS)
+def _rotate_along(u, t, angle, out_u, e):
+    """Move unit vector u by ``angle`` (rad) along the great circle towards tangent unit
+    vector t; parallel-transport the basis ``e`` (2, 3) with it, so that rates in basis
+    coordinates keep their meaning. Writes the new direction into ``out_u``."""
+    ca = math.cos(angle)
+    sa = math.sin(angle)
+    # the rotation in the (u, t) plane: u -> ca u + sa t, t -> -sa u + ca t; vectors
+    # orthogonal to both are fixed
+    for i in range(2):
+        eu = e[i, 0] * u[0] + e[i, 1] * u[1] + e[i, 2] * u[2]  # 0 for a tangent basis
+        et = e[i, 0] * t[0] + e[i, 1] * t[1] + e[i, 2] * t[2]
+        for c in range(3):
+            perp = e[i, c] - eu * u[c] - et * t[c]
+            e[i, c] = perp + eu * (ca * u[c] + sa * t[c]) + et * (-sa * u[c] + ca * t[c])
+    for c in range(3):
+        out_u[c] = ca * u[c] + sa * t[c]
+    # re-orthonormalise against round-off (Gram–Schmidt in the new tangent plane)
+    nu = math.sqrt(out_u[0] ** 2 + out_u[1] ** 2 + out_u[2] ** 2)
+    for c in range(3):
+        out_u[c] /= nu
+    for i in range(2):
+        d = e[i, 0] * out_u[0] + e[i, 1] * out_u[1] + e[i, 2] * out_u[2]
+        for c in range(3):
+            e[i, c] -= d * out_u[c]
+        if i == 1:
+            d = e[1, 0] * e[0, 0] + e[1, 1] * e[0, 1] + e[1, 2] * e[0, 2]
+            for c in range(3):
+                e[1, c] -= d * e[0, c]
+        n = math.sqrt(e[i, 0] ** 2 + e[i, 1] ** 2 + e[i, 2] ** 2)
+        for c in range(3):
+            e[i, c] /= n
+
+
+@njit(**_OPTS)
+def _move(u, e, d0, d1, out_u):
+    """Direction u moved by the tangent vector d0 e0 + d1 e1 (geodesic, |d| rad), basis
+    transported; ``u``/``e`` are read, ``out_u`` written, ``e`` updated in place."""
+    n = math.sqrt(d0 * d0 + d1 * d1)
+    if n < 1e-15:
+        for c in range(3):
+            out_u[c] = u[c]
+        return
+    t = np.empty(3)
+    for c in range(3):
+        t[c] = (d0 * e[0, c] + d1 * e[1, c]) / n
+    _rotate_along(u, t, n, out_u, e)
+
+
+@njit(**_OPTS)
+def _chol(a, n):
+    """In-place Cholesky factor (lower) of the leading n×n block; False if not PD."""
+    for j in range(n):
+        s = a[j, j]
+        for k in range(j):
+            s -= a[j, k] * a[j, k]
+        if not s > 0.0:
+            return False
+        s = math.sqrt(s)
+        a[j, j] = s
+        for i in range(j + 1, n):
+            t = a[i, j]
+            for k in range(j):
+                t -= a[i, k] * a[j, k]
+            a[i, j] = t / s
+    return True
+
+
+@njit(**_OPTS)
+def _chol_solve(l, n, b):
+    """Solve (L Lᵀ) x = b in place (b: vector of length ≥ n)."""
+    for i in range(n):
+        s = b[i]
+        for k in range(i):
+            s -= l[i, k] * b[k]
+        b[i] = s / l[i, i]
+    for i in range(n - 1, -1, -1):
+        s = b[i]
+        for k in range(i + 1, n):
+            s -= l[k, i] * b[k]
+        b[i] = s / l[i, i]
+
+
+@njit(**_OPTS)
+def _chol_inverse(l, n, out):
+    """(L Lᵀ)⁻¹ of the leading n×n block into ``out``."""
+    col = np.empty(n)
+    for j in range(n):
+        for i in range(n):
+            col[i] = 0.0
+        col[j] = 1.0
+        _chol_solve(l, n, col)
+        for i in range(n):
+            out[i, j] = col[i]
+
+
+@njit(**_OPTS)
+def predict(dt, U, E, W, B, BR, P, comp_ptr, comp_agents, comp_gptr, comp_groups,
+            q_angle, q_offset, phase_var, scale_agent, scale_group,
+            Up, Ep, Wp, Bp, BRp, Pp):
+    """The state moved on by ``dt`` seconds into the ``*p`` arrays (the inputs stay).
+
+    ``q_angle`` rad²/s³ and ``q_offset`` m²/s³ are the white-acceleration densities,
+    multiplied by each agent's / group's adaptive ``scale_*``; ``phase_var`` (m²) is the
+    white phase noise added to every offset's variance per round.
+    """
+    na = U.shape[0]
+    for a in range(na):
+        w0 = W[a, 0]
+        w1 = W[a, 1]
+        Ep[a, :, :] = E[a, :, :]
+        Wp[a, 0] = w0
+        Wp[a, 1] = w1
+        _move(U[a], Ep[a], dt * w0, dt * w1, Up[a])
+    for g in range(B.shape[0]):
+        Bp[g] = B[g] + dt * BR[g]
+        BRp[g] = BR[g]
+    dt2 = dt * dt
+    dt3 = dt2 * dt
+    for c in range(comp_ptr.shape[0] - 1):
+        na_c = comp_ptr[c + 1] - comp_ptr[c]
+        ng_c = comp_gptr[c + 1] - comp_gptr[c]
+        npos = 2 * na_c + ng_c
+        for i in range(npos):
+            for j in range(npos):
+                pp = P[c, i, j]
+                pv = P[c, i, npos + j]
+                vp = P[c, npos + i, j]
+                vv = P[c, npos + i, npos + j]
+                Pp[c, i, j] = pp + dt * (pv + vp) + dt2 * vv
+                Pp[c, i, npos + j] = pv + dt * vv
+                Pp[c, npos + i, j] = vp + dt * vv
+                Pp[c, npos + i, npos + j] = vv
+        for i in range(npos):
+            if i < 2 * na_c:
+                q = q_angle * scale_agent[comp_agents[comp_ptr[c] + i // 2]]
+                white = 0.0
+            else:
+                q = q_offset * scale_group[comp_groups[comp_gptr[c] + i - 2 * na_c]]
+                white = phase_var
+            Pp[c, i, i] += q * dt3 / 3.0 + white
+            Pp[c, i, npos + i] += q * dt2 / 2.0
+            Pp[c, npos + i, i] += q * dt2 / 2.0
+            Pp[c, npos + i, npos + i] += q * dt
+
+
+@njit(**_OPTS)
+def _emg_pdf(e, sd, mu):
+    """Density of sd·z + x, z standard normal, x exponential of mean mu (both > 0)."""
+    lam = 1.0 / mu
+    arg = (sd * sd * lam - e) / (math.sqrt(2.0) * sd)
+    # erfc underflows far in the tail; the density is then ~0, which is the right limit
+    return 0.5 * lam * math.exp(0.5 * sd * sd * lam * lam - lam * e) * math.erfc(arg) \
+        if arg < 25.0 else 0.0
+
+
+@njit(**_OPTS)
+def _los_gamma(e, v, prior_nlos, mu):
+    """Posterior probability of line of sight for residual e (m), LOS variance v (m²)."""
+    if prior_nlos <= 0.0:
+        return 1.0
+    sd = math.sqrt(v)
+    p_los = math.exp(-0.5 * e * e / v) / (math.sqrt(2.0 * math.pi) * sd)
+    p_nlos = _emg_pdf(e, sd, mu)
+    num = (1.0 - prior_nlos) * p_los
+    den = num + prior_nlos * p_nlos
+    if not den > 0.0:
+        # both densities underflowed: far out; the NLOS tail is the heavier one for e > 0
+        return 0.0 if e > 0.0 else 1.0
+    return num / den
+
+
+@njit(**_OPTS)
+def _forward(c, comp_ptr, comp_agents, loc, parent, base, lengths, Up, Ep, dpos,
+             u_it, pos, ju):
+    """Directions, positions and direction Jacobians of component c at error state
+    ``dpos`` (its first 2A entries are the agents' tangent coordinates)."""
+    k0 = comp_ptr[c]
+    for k in range(comp_ptr[c + 1] - k0):
+        a = comp_agents[k0 + k]
+        d0 = dpos[2 * k]
+        d1 = dpos[2 * k + 1]
+        # retraction u = normalise(ū + d0 e0 + d1 e1): its Jacobian is exact and cheap
+        n2 = 0.0
+        v = np.empty(3)
+        for x in range(3):
+            v[x] = Up[a, x] + d0 * Ep[a, 0, x] + d1 * Ep[a, 1, x]
+            n2 += v[x] * v[x]
+        n = math.sqrt(n2)
+        for x in range(3):
+            u_it[a, x] = v[x] / n
+        for i in range(2):
+            dot = 0.0
+            for x in range(3):
+                dot += u_it[a, x] * Ep[a, i, x]
+            for x in range(3):
+                ju[a, x, i] = (Ep[a, i, x] - dot * u_it[a, x]) / n
+        p = parent[a]
+        for x in range(3):
+            b = base[a, x] if p < 0 else pos[p, x]
+            pos[a, x] = b + lengths[a] * u_it[a, x]
+
+
+@njit(**_OPTS)
+def _release_jumped_offsets(c, ranges, sigma, comp_ptr, comp_agents, comp_gptr, comp_groups,
+                            loc,
+                            glocal, parent, base, lengths, anchors, Up, Ep, Bp, Pp,
+                            dpos, u_it, pos, ju, M0):
+    """Free each offset of component c whose ranges, at the predicted pose, all move
+    together beyond what its prior allows (median residual over ``JUMP_GATE`` σ).
+
+    The driver's coarse reference is the median range of the group's reference blink,
+    which jumps by centimetres when that blink's set of anchors or one of its ranges
+    changes (a miss, an NLOS reception): the offset then starts afresh for the round
+    instead of dragging every range of the group into rejection.
+    """
+    _forward(c, comp_ptr, comp_agents, loc, parent, base, lengths, Up, Ep, dpos,
+             u_it, pos, ju)
+    k0 = comp_ptr[c]
+    na_c = comp_ptr[c + 1] - k0
+    ng_c = comp_gptr[c + 1] - comp_gptr[c]
+    npos = 2 * na_c + ng_c
+    nr = anchors.shape[0]
+    res = np.empty(na_c * nr)
+    for l in range(ng_c):
+        n = 0
+        s_min = math.inf
+        for k in range(na_c):
+            a = comp_agents[k0 + k]
+            if glocal[a] != l:
+                continue
+            for j in range(nr):
+                z = ranges[a, j]
+                if math.isfinite(z) and sigma[a, j] > 0.0:
+                    dx = pos[a, 0] - anchors[j, 0]
+                    dy = pos[a, 1] - anchors[j, 1]
+                    dz = pos[a, 2] - anchors[j, 2]
+                    res[n] = z - math.sqrt(dx * dx + dy * dy + dz * dz)
+                    s_min = min(s_min, sigma[a, j])
+                    n += 1
+        if n == 0:
+            continue
+        i = 2 * na_c + l
+        g_res = np.median(res[:n]) - Bp[comp_groups[comp_gptr[c] + l]]
+        spread = math.sqrt(Pp[c, i, i] + s_min * s_min)
+        if abs(g_res) > JUMP_GATE * spread:
+            for j in range(2 * npos):
+                if j != i:
+                    Pp[c, i, j] = 0.0
+                    Pp[c, j, i] = 0.0
+            Pp[c, i, i] = FREE_OFFSET_VAR_M2
+        # The first weights are judged with the offset at this robust estimate and its
+        # own spread (a median's variance ≈ (π/2) σ²/n) instead of its prior, which may
+        # be wide: a free offset would otherwise hide every outlier of its group.
+        if Pp[c, i, i] > MEDIAN_VAR * s_min * s_min / n:
+            dpos[i] = g_res
+            for j in range(npos):
+                M0[i, j] = 0.0
+                M0[j, i] = 0.0
+            M0[i, i] = MEDIAN_VAR * s_min * s_min / n
+
+
+@njit(**_OPTS)
+def update(ranges, sigma, prior_nlos, nlos_mean_m, Up, Ep, Wp, Bp, BRp, Pp,
+           comp_ptr, comp_agents, comp_gptr, comp_groups, loc, glocal, parent, group,
+           anc_ptr, anc_idx, anchors, lengths, base,
+           U, E, W, B, BR, P, pos_out, cov_out, n_used, rejected, nis_agent, eta_agent,
+           nis_group, eta_group, comp_cost):
+    """The robust MAP update of every component from the predicted ``*p`` state and the
+    round's ``ranges`` (m, NaN = missing) with ``sigma`` (m) and per-range NLOS prior
+    probabilities ``prior_nlos``.
+
+    Writes the posterior state (U, E, W, B, BR, P), positions ``pos_out`` (m) and their
+    covariance ``cov_out`` (m²), per agent the ranges used (responsibility ≥ ½, counted
+    in ``n_used``; the others in ``rejected`` per range), the normalised correction of
+    each agent / group (``nis_*``) with its expectation (``eta_*``), and per component
+    the robust cost of its ranges (χ² units, ``comp_cost``).
+    """
+    na = Up.shape[0]
+    nr = anchors.shape[0]
+    nmax = P.shape[1] // 2
+    M = np.empty((nmax, nmax))
+    L = np.empty((nmax, nmax))
+    Lp = np.empty((nmax, nmax))
+    Ppost = np.empty((nmax, nmax))
+    rhs = np.empty(nmax)
+    dpos = np.zeros(nmax)
+    dnew = np.empty(nmax)
+    prior_pp_inv = np.empty((nmax, nmax))
+    u_it = np.empty((na, 3))
+    pos = np.empty((na, 3))
+    ju = np.empty((na, 3, 2))
+    h = np.zeros(nmax)
+    gam = np.ones((na, nr))
+    for a in range(na):
+        n_used[a] = 0
+    for c in range(comp_ptr.shape[0] - 1):
+        k0 = comp_ptr[c]
+        na_c = comp_ptr[c + 1] - k0
+        ng_c = comp_gptr[c + 1] - comp_gptr[c]
+        npos = 2 * na_c + ng_c
+        for i in range(npos):
+            dpos[i] = 0.0
+            for j in range(npos):
+                M[i, j] = Pp[c, i, j]
+        _release_jumped_offsets(c, ranges, sigma, comp_ptr, comp_agents, comp_gptr,
+                                comp_groups, loc,
+                                glocal, parent, base, lengths, anchors, Up, Ep, Bp, Pp,
+                                dpos, u_it, pos, ju, M)
+        for i in range(npos):
+            for j in range(npos):
+                L[i, j] = Pp[c, i, j]
+        if not _chol(L, npos):
+            # a broken prior (should not happen): keep the prediction
+            continue
+        _chol_inverse(L, npos, prior_pp_inv)
+        cost = 0.0
+        for step in range(MAX_STEPS):
+            _forward(c, comp_ptr, comp_agents, loc, parent, base, lengths, Up, Ep, dpos,
+                     u_it, pos, ju)
+            # normal equations: (Λ + HᵀWH) δ = HᵀW (z − h(δᵢ) + H δᵢ)
+            Lp[:npos, :npos] = prior_pp_inv[:npos, :npos]
+            for i in range(npos):
+                rhs[i] = 0.0
+            cost = 0.0
+            for k in range(na_c):
+                a = comp_agents[k0 + k]
+                g = glocal[a]
+                for j in range(nr):
+                    z = ranges[a, j]
+                    s = sigma[a, j]
+                    if not (math.isfinite(z) and s > 0.0):
+                        gam[a, j] = 0.0
+                        continue
+                    dx = pos[a, 0] - anchors[j, 0]
+                    dy = pos[a, 1] - anchors[j, 1]
+                    dz = pos[a, 2] - anchors[j, 2]
+                    d = math.sqrt(dx * dx + dy * dy + dz * dz)
+                    nx = dx / d
+                    ny = dy / d
+                    nz = dz / d
+                    for i in range(npos):
+                        h[i] = 0.0
+                    pred = d
+                    if g >= 0:
+                        pred += Bp[group[a]] + dpos[2 * na_c + g]
+                        h[2 * na_c + g] = 1.0
+                    for t in range(anc_ptr[a], anc_ptr[a + 1]):
+                        m = anc_idx[t]
+                        km = loc[m]
+                        for i in range(2):
+                            h[2 * km + i] = lengths[m] * (nx * ju[m, 0, i] + ny * ju[m, 1, i]
+                                                          + nz * ju[m, 2, i])
+                    e = z - pred
+                    # the residual's spread: noise plus the state's current uncertainty
+                    hv = 0.0
+                    for i in range(npos):
+                        if h[i] != 0.0:
+                            for j2 in range(npos):
+                                hv += h[i] * M[i, j2] * h[j2]
+                    gm = _los_gamma(e, s * s + hv, prior_nlos[a, j], nlos_mean_m)
+                    gam[a, j] = gm
+                    w = gm / (s * s)
+                    cost += w * e * e
+                    hd = 0.0
+                    for i in range(npos):
+                        hd += h[i] * dpos[i]
+                    r = e + hd
+                    for i in range(npos):
+                        if h[i] != 0.0:
+                            rhs[i] += w * h[i] * r
+                            for j2 in range(npos):
+                                Lp[i, j2] += w * h[i] * h[j2]
+            if not _chol(Lp, npos):
+                break
+            for i in range(npos):
+                dnew[i] = rhs[i]
+            _chol_solve(Lp, npos, dnew)
+            _chol_inverse(Lp, npos, M)
+            moved = 0.0
+            for i in range(npos):
+                moved = max(moved, abs(dnew[i] - dpos[i]))
+                dpos[i] = dnew[i]
+            if moved < STEP_TOL:
+                break
+        comp_cost[c] = cost
+        # final geometry at the solution
+        _forward(c, comp_ptr, comp_agents, loc, parent, base, lengths, Up, Ep, dpos,
+                 u_it, pos, ju)
+        Ppost[:npos, :npos] = M[:npos, :npos]
+        # the rates by regression on the positions: δv = P_vp P_pp⁻¹ δp, and
+        # P⁺ = P − G (P_pp − P⁺_pp) Gᵀ with G = [I; P_vp P_pp⁻¹]
+        G = np.zeros((2 * npos, npos))
+        for i in range(npos):
+            G[i, i] = 1.0
+            for j in range(npos):
+                s = 0.0
+                for t in range(npos):
+                    s += Pp[c, npos + i, t] * prior_pp_inv[t, j]
+                G[npos + i, j] = s
+        D = np.empty((npos, npos))
+        for i in range(npos):
+            for j in range(npos):
+                D[i, j] = Pp[c, i, j] - Ppost[i, j]
+        GD = G @ D
+        nfull = 2 * npos
+        for i in range(nfull):
+            for j in range(nfull):
+                s = 0.0
+                for t in range(npos):
+                    s += GD[i, t] * G[j, t]
+                P[c, i, j] = Pp[c, i, j] - s
+        for i in range(nfull):  # symmetric against round-off
+            for j in range(i):
+                x = 0.5 * (P[c, i, j] + P[c, j, i])
+                P[c, i, j] = x
+                P[c, j, i] = x
+        dvel = np.zeros(npos)
+        for i in range(npos):
+            s = 0.0
+            for j in range(npos):
+                s += G[npos + i, j] * dpos[j]
+            dvel[i] = s
+        # normalised corrections against their expectation (adaptive process noise)
+        # (the marginal prior of each agent's two angles: the inverse of its 2×2 block)
+        for k in range(na_c):
+            a = comp_agents[k0 + k]
+            i0 = 2 * k
+            p00 = Pp[c, i0, i0]
+            p01 = Pp[c, i0, i0 + 1]
+            p11 = Pp[c, i0 + 1, i0 + 1]
+            det = p00 * p11 - p01 * p01
+            if not det > 0.0:
+                nis_agent[a] = 0.0
+                eta_agent[a] = 0.0
+                continue
+            i00 = p11 / det
+            i01 = -p01 / det
+            i11 = p00 / det
+            d0 = dpos[i0]
+            d1 = dpos[i0 + 1]
+            nis_agent[a] = d0 * d0 * i00 + 2.0 * d0 * d1 * i01 + d1 * d1 * i11
+            eta_agent[a] = 2.0 - (i00 * Ppost[i0, i0] + 2.0 * i01 * Ppost[i0, i0 + 1]
+                                  + i11 * Ppost[i0 + 1, i0 + 1])
+        for l in range(ng_c):
+            g = comp_groups[comp_gptr[c] + l]
+            i0 = 2 * na_c + l
+            nis_group[g] = dpos[i0] * dpos[i0] / Pp[c, i0, i0]
+            eta_group[g] = 1.0 - Ppost[i0, i0] / Pp[c, i0, i0]
+        # commit: directions moved, bases transported, rates updated
+        for k in range(na_c):
+            a = comp_agents[k0 + k]
+            E[a, :, :] = Ep[a, :, :]
+            _move(Up[a], E[a], dpos[2 * k], dpos[2 * k + 1], U[a])
+            W[a, 0] = Wp[a, 0] + dvel[2 * k]
+            W[a, 1] = Wp[a, 1] + dvel[2 * k + 1]
+            for x in range(3):
+                pos_out[a, x] = pos[a, x]
+            for j in range(nr):
+                if gam[a, j] >= REJECT_GAMMA:
+                    n_used[a] += 1
+                elif math.isfinite(ranges[a, j]) and sigma[a, j] > 0.0:
+                    rejected[a, j] += 1
+        for l in range(ng_c):
+            g = comp_groups[comp_gptr[c] + l]
+            B[g] = Bp[g] + dpos[2 * na_c + l]
+            BR[g] = BRp[g] + dvel[2 * na_c + l]
+        # position covariance: K P_δδ Kᵀ over each agent's chain
+        for k in range(na_c):
+            a = comp_agents[k0 + k]
+            for x in range(3):
+                for y in range(3):
+                    s = 0.0
+                    for t1 in range(anc_ptr[a], anc_ptr[a + 1]):
+                        m1 = anc_idx[t1]
+                        i1 = 2 * loc[m1]
+                        for t2 in range(anc_ptr[a], anc_ptr[a + 1]):
+                            m2 = anc_idx[t2]
+                            i2 = 2 * loc[m2]
+                            for p1 in range(2):
+                                for p2 in range(2):
+                                    s += (lengths[m1] * ju[m1, x, p1]
+                                          * Ppost[i1 + p1, i2 + p2]
+                                          * lengths[m2] * ju[m2, y, p2])
+                    cov_out[a, x, y] = s
+
+
+@njit(**_OPTS)
+def agent_residuals(ranges, sigma, pos, group, offsets, anchors, out):
+    """Per agent, the RMS of the range residuals z − ‖p − anchor‖ − b (m) of a solution
+    with positions ``pos`` and group offsets ``offsets`` (NaN without ranges)."""
+    for a in range(pos.shape[0]):
+        g = group[a]
+        b = offsets[g] if g >= 0 else 0.0
+        s = 0.0
+        n = 0
+        for j in range(anchors.shape[0]):
+            z = ranges[a, j]
+            if math.isfinite(z) and sigma[a, j] > 0.0:
+                dx = pos[a, 0] - anchors[j, 0]
+                dy = pos[a, 1] - anchors[j, 1]
+                dz = pos[a, 2] - anchors[j, 2]
+                e = z - math.sqrt(dx * dx + dy * dy + dz * dz) - b
+                s += e * e
+                n += 1
+        out[a] = math.sqrt(s / n) if n > 0 and math.isfinite(b) else math.nan
