@@ -3,7 +3,7 @@
 Sections (each key's type, range, default and meaning: ``docs/config.md``)::
 
     [gateway]  [body]  [clock_groups]  [serial]  [antenna_delays]  [solver]  [predictor]
-    [zenoh]  [record]
+    [tracker]  [zenoh]  [record]
 
 Every key is declared once, as a field of the frozen dataclasses below:
 ``name: type = setting(default, doc, lo=..., hi=..., unit=..., choices=...)`` keeps its TOML
@@ -58,6 +58,7 @@ from solver.body import (
     load_body,
 )
 from solver.errors import BodyError
+from solver.track import TrackerSettings
 from solver.registry import DEFAULT_PREDICTOR, DEFAULT_SOLVER, PREDICTORS, SOLVERS
 
 #: Solver names of the registry (``solver.registry.SOLVERS``).
@@ -348,6 +349,66 @@ class PredictorConfig:
         "the filter's estimate (`smoothed`, see `docs/zenoh-api.md`)")
 
 
+_TRACK = TrackerSettings()
+
+
+@dataclass(frozen=True)
+class TrackerConfig:
+    """The tracker ([tracker], ``solver.track``): the published pose is the robust MAP
+    estimate of a motion model combined with each round's ranges; the single-round solve
+    stays in each agent's ``raw``. Off, the pose is the single-round solve, warm-started
+    by ``[predictor]``. Model and defaults: ``docs/tracking.md``."""
+
+    enabled: bool = setting(True, "publish the tracked estimate (off: the single-round "
+                            "solve, as before the tracker)")
+    angle_accel_psd: float = setting(
+        _TRACK.angle_accel_psd, "white angular-acceleration density of the limb model at "
+        "adaptive scale 1", lo=1e-6, hi=1e6, unit="rad²/s³")
+    adapt_min: float = setting(_TRACK.adapt_min, "lowest adaptive scale of that density "
+                               "(calm motion)", lo=1e-4, hi=1.0)
+    adapt_max: float = setting(_TRACK.adapt_max, "highest adaptive scale (brisk motion)",
+                               lo=1.0, hi=1e6)
+    adapt_gain: float = setting(_TRACK.adapt_gain, "step of the scale's logarithm per "
+                                "round and unit of excess normalised correction; 0 = fixed",
+                                lo=0.0, hi=1.0)
+    offset_accel_psd: float = setting(
+        _TRACK.offset_accel_psd, "white acceleration density of each clock group's range "
+        "offset", lo=1e-9, hi=1e6, unit="m²/s³")
+    offset_phase_std_m: float = setting(
+        _TRACK.offset_phase_std_m, "white noise of each offset per round", lo=0.0, hi=1.0,
+        unit="m")
+    nlos_mean_m: float = setting(_TRACK.nlos_mean_m, "mean extra length of an NLOS range "
+                                 "(exponential)", lo=1e-4, hi=10.0, unit="m")
+    nlos_prior_good: float = setting(
+        _TRACK.nlos_prior_good, "prior probability that a range with a high quality byte "
+        "is NLOS", lo=0.0, hi=0.999)
+    nlos_prior_bad: float = setting(
+        _TRACK.nlos_prior_bad, "prior probability that a range with a low quality byte is "
+        "NLOS", lo=0.0, hi=0.999)
+    quality_mid: float = setting(_TRACK.quality_mid, "quality byte half-way between the two "
+                                 "(logistic map)", lo=1.0, hi=255.0)
+    quality_width: float = setting(_TRACK.quality_width, "width of that logistic step",
+                                   lo=0.1, hi=255.0, unit="quality bytes")
+    max_position_std_m: float = setting(
+        _TRACK.max_position_std_m, "an agent is `valid` while its position σ (√ trace of "
+        "its covariance) is at most this", lo=1e-4, hi=10.0, unit="m")
+    reinit_after: int = setting(
+        _TRACK.reinit_after, "rounds in a row of disagreement between a track and its data "
+        "(or a well-fitting single-round solve) before it restarts from that solve",
+        lo=1, hi=10_000, unit="rounds")
+
+    def settings(self) -> TrackerSettings:
+        """The tracker's settings of this section.
+
+        Raises:
+            solver.errors.OptionError: an inconsistent combination (e.g. adapt bounds).
+        """
+        from dataclasses import fields as _fields
+
+        return TrackerSettings(**{f.name: getattr(self, f.name)
+                                  for f in _fields(TrackerSettings)}).validated()
+
+
 @dataclass(frozen=True)
 class ZenohConfig:
     """Zenoh session settings ([zenoh]). ``None`` means "not set here": the user's Zenoh
@@ -433,6 +494,7 @@ class GatewayConfig:
     serial: SerialConfig = field(default_factory=SerialConfig)
     solver: SolverConfig = field(default_factory=SolverConfig)
     predictor: PredictorConfig = field(default_factory=PredictorConfig)
+    tracker: TrackerConfig = field(default_factory=TrackerConfig)
     zenoh: ZenohConfig = field(default_factory=ZenohConfig)
     record: RecordConfig = field(default_factory=RecordConfig)
     source: str = "<defaults>"
@@ -543,6 +605,7 @@ SECTIONS: tuple[Section, ...] = (
     _ANTENNA_DELAYS,
     _plain_section("solver", SolverConfig, "solver"),
     _plain_section("predictor", PredictorConfig, "predictor"),
+    _plain_section("tracker", TrackerConfig, "tracker"),
     _plain_section("zenoh", ZenohConfig, "zenoh"),
     _plain_section("record", RecordConfig, "record"),
 )
@@ -627,7 +690,19 @@ def _build(data: Mapping[str, Any], base: Path, where: str) -> GatewayConfig:
                 values[s.attr] = s.cls(**kw)
                 if s.attr == "solver":
                     _check_solver(values["solver"], values["body"])
+                elif s.attr == "tracker":
+                    _check_tracker(values["tracker"])
     return GatewayConfig(**values, source=where)
+
+
+def _check_tracker(tracker: TrackerConfig) -> None:
+    """The checks across [tracker] keys (each key's own range is checked on parsing)."""
+    from solver.errors import OptionError
+
+    try:
+        tracker.settings()
+    except OptionError as exc:
+        raise ConfigError(f"tracker.{exc}") from exc
 
 
 def _check_solver(solver: SolverConfig, body: Body) -> None:

@@ -62,6 +62,8 @@ class Delivery:
 
 #: The per-agent fields repeated in the agent's own position message.
 _AGENT_FIELDS = ("id", "name", "position", "azimuth", "polar", "valid")
+#: ... and those of the tracker, when it is on.
+_TRACK_FIELDS = ("position_std", "track", "coasting")
 
 
 class PoseEncoder:
@@ -115,6 +117,8 @@ class PoseEncoder:
         for a in pose["agents"]:
             if agent_wanted(a["name"]):
                 msg = {**head, **{k: a[k] for k in _AGENT_FIELDS}}
+                if "track" in a:
+                    msg.update({k: a[k] for k in _TRACK_FIELDS})
                 if "smoothed" in a:
                     msg["smoothed"] = a["smoothed"]
                 per_agent[a["name"]] = dumps(msg)
@@ -144,6 +148,9 @@ class PoseEncoder:
             for rid, name, pk, a, b, v, sd in zip(self._ids, self._names, pos, az, po, valid,
                                                    std, strict=True)
         ]
+        tr = result.track
+        if tr is not None:
+            self._add_track(agents, result)
         sm = result.smoothed
         if sm is not None:
             spos = np.asarray(sm.positions_m, dtype=np.float64).tolist()
@@ -155,3 +162,31 @@ class PoseEncoder:
                     agent["smoothed"] = {"position": [_num(x) for x in pk],
                                          "azimuth": _num(a), "polar": _num(b)}
         return agents
+
+    @staticmethod
+    def _add_track(agents: list[dict[str, Any]], result: RoundResult) -> None:
+        """The tracker's per-agent fields: the full position covariance, the track's
+        state, coasting, the ranges it used, and the single-round solve as ``raw``."""
+        tr = result.track
+        assert tr is not None
+        raw = tr.raw
+        rpos = np.asarray(raw.positions_m, dtype=np.float64).tolist()
+        rvalid = np.asarray(raw.valid, dtype=bool).tolist()
+        rres = tr.raw_residual_m.tolist()
+        cov = np.asarray(result.solution.covariance_m2, dtype=np.float64).tolist()
+        coasting = tr.coasting.tolist()
+        used = tr.ranges_used.tolist()
+        rejected = tr.ranges_rejected.tolist()
+        isfinite = math.isfinite
+        for agent, pk, v, res, ck, co, n_used, n_rej, st in zip(
+                agents, rpos, rvalid, rres, cov, coasting, used, rejected, tr.state,
+                strict=True):
+            agent["position_cov"] = ([[x if isfinite(x) else None for x in row] for row in ck]
+                                     if st != "none" else None)
+            agent["track"] = st
+            agent["coasting"] = co
+            agent["ranges_used"] = n_used
+            agent["ranges_rejected"] = n_rej
+            agent["raw"] = {"position": [x if isfinite(x) else None for x in pk],
+                            "valid": v, "residual": res if isfinite(res) else None}
+

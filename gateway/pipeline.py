@@ -25,6 +25,7 @@ from gateway.config import GatewayConfig
 from gateway.result import RoundResult, Smoothed
 from solver.api import Angles, Measurements, Solver, SolveResult
 from solver.predict import ACCEPTED_STATUSES, Predictor
+from solver.track import Tracker
 
 #: Predictors that filter (their ``smoothed()`` is an estimate of its own).
 SMOOTHING_PREDICTORS = frozenset({"alpha_beta", "kalman"})
@@ -55,11 +56,16 @@ class Pipeline:
             predictor = make_predictor(cfg.predictor.name, cfg.body)
         self.solver = solver
         self.predictor = predictor
-        # A body with a mirror plane: each round's twin enters its position_std.
+        self.tracker: Tracker | None = None
+        if cfg.tracker.enabled:
+            self.tracker = Tracker(cfg.body, cfg.tracker.settings())
+        # A body with a mirror plane: each round's twin enters its position_std (the
+        # tracker's prior tells the twins apart, so not when it is on).
         from solver.observability import MirrorCheck, body_geometry
 
         geometry = body_geometry(cfg.body)
-        self._mirror = MirrorCheck(cfg.body, geometry) if geometry.has_mirror else None
+        self._mirror = (MirrorCheck(cfg.body, geometry)
+                        if geometry.has_mirror and self.tracker is None else None)
         # Only a filter has an estimate of its own; the others' would repeat the solve's.
         self._smoothed = (cfg.predictor.publish_smoothed
                           and getattr(predictor, "name", None) in SMOOTHING_PREDICTORS)
@@ -74,7 +80,8 @@ class Pipeline:
 
     def warm_up(self) -> float:
         """Solve a synthetic frame cold and warm so JIT compilation (or cache loading) is
-        done before the first real round; the predictor is not touched. Returns seconds."""
+        done before the first real round; the predictor and tracker are not touched.
+        Returns seconds."""
         from solver.kinematics import distances, positions
 
         t0 = time.perf_counter()
@@ -113,6 +120,14 @@ class Pipeline:
                 scratch.predict(0.01 * (k + 1))
         except Exception:  # only a warm-up: a predictor that cannot be cloned is fine
             pass
+        # The tracker's kernels, on a scratch tracker (a start, predictions, updates).
+        if self.tracker is not None:
+            scratch_t = Tracker(self.body, self.tracker.settings)
+            for k in range(3):
+                scratch_t.predict(0.01 * k)
+                r = self.solver.solve(meas, Angles(az, po),
+                                      max_iterations=self.cfg.solver.max_iterations)
+                scratch_t.update(0.01 * k, meas, r)
         return time.perf_counter() - t0
 
     def measurements(self, rr: RoundRanges) -> Measurements:
@@ -150,6 +165,8 @@ class Pipeline:
         self._epoch = epoch
         if reason is not None:
             self.predictor.reset()
+            if self.tracker is not None:
+                self.tracker.reset()
             self.resets[reason] += 1
             self._invalid_run = 0
         return reason
@@ -167,13 +184,20 @@ class Pipeline:
         t = rr.hub_time_s
         reset = self._maybe_reset(t, epoch)
         meas = self.measurements(rr)
-        initial: Angles | None = self.predictor.predict(t)
+        tracker = self.tracker
+        initial = tracker.predict(t) if tracker is not None else self.predictor.predict(t)
         t0 = time.perf_counter()
         result = self.solver.solve(meas, initial, max_iterations=self.cfg.solver.max_iterations,
                                    deadline=deadline)
         solve_s = time.perf_counter() - t0
+        track = None
         smoothed = None
-        if result.valid.any():
+        if tracker is not None:
+            track = tracker.update(t, meas, result)
+            solve_s = time.perf_counter() - t0  # the estimate's time includes the tracker
+            result = track.solution
+            self._invalid_run = 0 if result.valid.any() else self._invalid_run + 1
+        elif result.valid.any():
             self.predictor.update(t, result)
             self._invalid_run = 0
             # a result the filter did not take (a lost track) must not carry its old state
@@ -190,8 +214,7 @@ class Pipeline:
             seq=int(rr.seq), hub_time_s=float(t),
             received_unix_s=time.time() if received_unix_s is None else received_unix_s,
             solution=result, warm_start=initial is not None, solve_s=solve_s,
-            predictor_reset=reset, smoothed=smoothed, twin_mse_m2=twin)
-
+            predictor_reset=reset, smoothed=smoothed, twin_mse_m2=twin, track=track)
 
     def _smoothed_estimate(self, result: SolveResult) -> Smoothed | None:
         """The filter's estimate at this round (just updated with it), carried by every

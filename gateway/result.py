@@ -14,6 +14,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from solver.api import Angles, SolveResult
+from solver.track import TrackResult
 
 FloatArray = NDArray[np.float64]
 BoolArray = NDArray[np.bool_]
@@ -43,17 +44,22 @@ class RoundResult:
         hub_time_s: the round's hub time, s.
         received_unix_s: Unix time at which the round was received (or solved, in a
             replay), s.
-        solution: the solver's estimate (angles, positions, covariance, offsets,
-            validity, iterations, status, residuals).
+        solution: the published estimate (angles, positions, covariance, offsets,
+            validity, iterations, status, residuals): the tracker's when it is on,
+            else the round's single-frame solve.
         warm_start: whether the solve started from the predictor's estimate.
-        solve_s: wall time of the solve, s.
+        solve_s: wall time of the estimate, s: the solve, and the tracker's update
+            when it is on.
         predictor_reset: why the predictor was reset before this round ("reboot",
             "gap", "lost_track"), or None.
         smoothed: the filter's estimate, when the configuration publishes one and the
             filter took this round; None otherwise.
         twin_mse_m2: per agent, the extra mean squared position error of a mirror twin
             that fits the round nearly as well (:class:`solver.observability.MirrorCheck`,
-            bodies with near-coplanar anchors only), m²; None when the body has none.
+            bodies with near-coplanar anchors only), m²; None when the body has none or
+            the tracker (whose prior tells the twins apart) is on.
+        track: the tracker's extras (the single-frame solve as ``raw``, coasting,
+            ranges accepted and rejected, track state); None when the tracker is off.
     """
 
     seq: int
@@ -65,6 +71,7 @@ class RoundResult:
     predictor_reset: str | None = None
     smoothed: Smoothed | None = None
     twin_mse_m2: FloatArray | None = None
+    track: TrackResult | None = None
 
     @property
     def n_invalid(self) -> int:

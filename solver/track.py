@@ -47,6 +47,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, fields
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -54,7 +55,6 @@ from numpy.typing import NDArray
 from solver.api import Angles, Measurements, SolveResult
 from solver.body import Body
 from solver.errors import OptionError
-from solver.track_kernel import FREE_OFFSET_VAR_M2 as _FREE_VAR
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
@@ -62,12 +62,16 @@ BoolArray = NDArray[np.bool_]
 
 #: χ² gate (per agent, 3 dof, p = 0.999) for the raw solve against the track.
 RAW_GATE_CHI2 = 16.3
+#: Raw solve statuses whose fit may overrule a track (the solver fitted the round).
+_RAW_FIT_STATUSES = frozenset({"ok", "max_iterations", "deadline", "reinitialised"})
 #: Initial standard deviations of a new track: from the raw solve's covariance, but at
 #: least these (rad, rad/s, m, m/s).
 INIT_ANGLE_STD_RAD = 0.01
 INIT_RATE_STD_RAD_S = 3.0
 INIT_OFFSET_STD_M = 0.02
 INIT_OFFSET_RATE_STD_M_S = 1.0
+#: Variance of a new track's offset when the raw solve has none (m²): unconstrained.
+UNKNOWN_OFFSET_VAR_M2 = 1.0
 
 
 @dataclass(frozen=True)
@@ -194,8 +198,8 @@ class Tracker:
                              for c in range(nc)]
         # which agents alone carry their group's offset (an extra unknown of their own)
         members = np.bincount(pb.group[pb.group >= 0], minlength=max(ng, 1))
-        self._unknowns = np.where((pb.group >= 0) & (members[np.maximum(pb.group, 0)] == 1),
-                                  3, 2)
+        self._unknowns = np.ascontiguousarray(np.where((pb.group >= 0) & (members[np.maximum(pb.group, 0)] == 1),
+                                  3, 2), dtype=np.int64)
         self._sigma = np.ascontiguousarray(body.sigma_matrix, dtype=np.float64)
         self._nlos_table = self.settings.nlos_prior_table()
         nb = max(ng, 1)
@@ -223,7 +227,11 @@ class Tracker:
         self._nis_g = np.zeros(nb)
         self._eta_g = np.zeros(nb)
         self._cost = np.zeros(nc)
-        self._raw_res = np.full(na, np.nan)
+        self._raw_offsets = np.zeros(nb)
+        self._masked = np.empty((na, nr))
+        self._prior = np.empty((na, nr))
+        self._finite = np.zeros(na, dtype=np.int64)
+        self._no_quality = np.zeros((na, nr), dtype=np.uint8)
         #: cumulative rejected ranges per (agent, anchor), for the status
         self.rejected = np.zeros((na, nr), dtype=np.int64)
         self._live = np.zeros(nc, dtype=bool)  # component has a track
@@ -233,6 +241,8 @@ class Tracker:
         self._predicted = False
         self.reinitialisations = 0
         self._kern = None
+        self._entries: dict[Any, Any] = {}
+        self._state_names: dict[bytes, tuple[str, ...]] = {}
 
     # -- lifecycle -----------------------------------------------------------------
     def reset(self) -> None:
@@ -245,6 +255,22 @@ class Tracker:
         self._scale_group[:] = 1.0
         self._t = None
         self._predicted = False
+
+    def _call(self, kernel: Any, *args: Any) -> Any:
+        """``kernel(*args)`` through its compiled entry point after the first call:
+        numba's dispatcher would type each of the ~40 arguments on every call (≈ 20 µs
+        a round). Every call site passes the same types every time (contiguous float64
+        / int64 / uint8 arrays, Python floats, ints and bools), which is what makes the
+        cached entry point valid."""
+        entry = self._entries.get(kernel)
+        if entry is not None:
+            return entry(*args)
+        res = kernel(*args)
+        sig = tuple(kernel.typeof_pyval(a) for a in args)
+        cres = kernel.overloads.get(sig)
+        if cres is not None:
+            self._entries[kernel] = cres.entry_point
+        return res
 
     def _k(self):  # type: ignore[no-untyped-def]
         if self._kern is None:
@@ -263,19 +289,15 @@ class Tracker:
         s = self.settings
         dt = max(float(t_s - self._t), 0.0)
         pb = self._pb
-        self._k().predict(dt, self._U, self._E, self._W, self._B, self._BR, self._P,
-                          pb.comp_ptr, pb.comp_agents, pb.comp_gptr, pb.comp_groups,
-                          s.angle_accel_psd, s.offset_accel_psd, s.offset_phase_std_m ** 2,
-                          self._scale_agent, self._scale_group,
-                          self._Up, self._Ep, self._Wp, self._Bp, self._BRp, self._Pp)
+        na = pb.n_agents
+        az, po = np.empty(na), np.empty(na)
+        self._call(self._k().predict, dt, self._U, self._E, self._W, self._B, self._BR,
+                   self._P, pb.comp_ptr, pb.comp_agents, pb.comp_gptr, pb.comp_groups,
+                   s.angle_accel_psd, s.offset_accel_psd, s.offset_phase_std_m ** 2,
+                   self._scale_agent, self._scale_group,
+                   self._Up, self._Ep, self._Wp, self._Bp, self._BRp, self._Pp,
+                   self._live[self._comp_of], az, po)
         self._predicted = True
-        u = self._Up
-        az = np.arctan2(u[:, 1], u[:, 0])
-        po = np.arccos(np.clip(u[:, 2], -1.0, 1.0))
-        dead = ~self._live[self._comp_of]
-        if dead.any():
-            az[dead] = np.nan
-            po[dead] = np.nan
         return Angles(azimuth=az, polar=po)
 
     def update(self, t_s: float, measurements: Measurements, raw: SolveResult) -> TrackResult:
@@ -293,24 +315,30 @@ class Tracker:
             # no prediction for this round: the components without a live track only
             self._live[:] = False
         self._predicted = False
-        ranges = np.ascontiguousarray(measurements.ranges_m, dtype=np.float64)
+        ranges = measurements.ranges_m
+        if ranges.dtype != np.float64 or not ranges.flags.c_contiguous:
+            ranges = np.ascontiguousarray(ranges, dtype=np.float64)
         sigma = (self._sigma if measurements.sigma_m is None
                  else np.ascontiguousarray(measurements.sigma_m, dtype=np.float64))
-        if measurements.quality is not None:
-            q = np.asarray(measurements.quality)
-            prior = self._nlos_table[q]
-            # quality 0 = not received: no range at all
-            ranges = np.where(q > 0, ranges, np.nan)
-        else:
-            prior = np.full(ranges.shape, s.nlos_prior_good)
+        quality = measurements.quality
+        has_q = quality is not None
+        if quality is None:
+            quality = self._no_quality
+        elif quality.dtype != np.uint8 or not quality.flags.c_contiguous:
+            quality = np.ascontiguousarray(quality, dtype=np.uint8)
+        masked, prior, finite = self._masked, self._prior, self._finite
+        self._call(k.prepare, ranges, sigma, quality, has_q, self._nlos_table, s.nlos_prior_good,
+                  masked, prior, finite)
         reinit = 0
-        raw_valid = np.asarray(raw.valid, dtype=bool)
-        for c in range(self._nc):
-            if not self._live[c]:
+        raw_valid = raw.valid
+        if not self._live.all():
+            for c in np.flatnonzero(~self._live).tolist():
                 if raw_valid[self._comp_agents[c]].all():
                     self._start(c, raw)
                     reinit += 1
-        k.update(ranges, sigma, prior, s.nlos_mean_m,
+        raw_pos = _f64(raw.positions_m)
+        raw_cov = _f64(raw.covariance_m2)
+        self._call(k.update, masked, sigma, prior, s.nlos_mean_m,
                  self._Up, self._Ep, self._Wp, self._Bp, self._BRp, self._Pp,
                  pb.comp_ptr, pb.comp_agents, pb.comp_gptr, pb.comp_groups, pb.loc,
                  self._glocal, pb.parent, pb.group, pb.anc_ptr, pb.anc_idx, pb.anchors,
@@ -318,27 +346,55 @@ class Tracker:
                  self._U, self._E, self._W, self._B, self._BR, self._P, self._pos, self._cov,
                  self._n_used, self.rejected, self._nis_a, self._eta_a, self._nis_g,
                  self._eta_g, self._cost)
+        if s.adapt_gain > 0.0:
+            self._call(k.adapt, self._nis_a, self._eta_a, self._scale_agent, s.adapt_gain, s.adapt_min,
+                    s.adapt_max)
+            self._call(k.adapt, self._nis_g, self._eta_g, self._scale_group, s.adapt_gain, s.adapt_min,
+                    s.adapt_max)
+        # tracks alive in this round (those dropped by check_lost still published it)
         live_agents = self._live[self._comp_of]
-        # components without a track keep no state: their predicted arrays were junk
-        if not live_agents.all():
-            self._pos[~live_agents] = np.nan
-            self._cov[~live_agents] = np.nan
-        self._adapt()
-        used = self._n_used.copy()
-        rejected_now = np.where(live_agents, np.count_nonzero(np.isfinite(ranges), axis=1)
-                                - used, 0)
-        self._check_lost(raw, raw_valid, used, rejected_now)
-        self._age[self._live] += 1
+        self._call(k.check_lost, pb.comp_ptr, pb.comp_agents, self._live, self._disagree, self._n_used,
+                     finite, raw.status in _RAW_FIT_STATUSES, raw_valid, raw_pos, raw_cov,
+                     self._pos, self._cov, RAW_GATE_CHI2, s.reinit_after)
         self._t = float(t_s)
-        offsets = np.full(self._B.shape, np.nan)
-        offsets[:] = self._B
-        k.agent_residuals(ranges, sigma, np.ascontiguousarray(raw.positions_m, dtype=np.float64),
-                          pb.group, np.array([raw.offsets_m.get(g, np.nan)
-                                              for g in self.body.groups] or [0.0]),
-                          pb.anchors, self._raw_res)
-        return self._result(raw, used, rejected_now, live_agents, reinit)
+        na = pb.n_agents
+        az, po, std = np.empty(na), np.empty(na), np.empty(na)
+        valid, coasting = np.empty(na, dtype=np.bool_), np.empty(na, dtype=np.bool_)
+        rejected_now = np.empty(na, dtype=np.int64)
+        pos = self._pos.copy()
+        cov = self._cov.copy()
+        codes = np.empty(na, dtype=np.int8)
+        self._call(k.outputs, self._U, pos, cov, live_agents, s.max_position_std_m,
+                   self._n_used, finite, self._unknowns, self._comp_of, self._live, self._age,
+                   az, po, std, valid, coasting, rejected_now, codes)
+        raw_res = np.empty(na)
+        offsets = self._raw_offsets
+        for i, g in enumerate(self.body.groups):
+            offsets[i] = raw.offsets_m.get(g, math.nan)
+        self._call(k.agent_residuals, masked, sigma, raw_pos, pb.group, offsets, pb.anchors, raw_res)
+        state = self._states(codes)
+        solution = SolveResult(
+            angles=Angles(azimuth=az, polar=po), positions_m=pos,
+            offsets_m=dict(zip(self.body.groups, self._B.tolist(), strict=False)),
+            iterations=raw.iterations, converged=raw.converged,
+            residual_rms_m=raw.residual_rms_m, covariance_m2=cov, valid=valid,
+            chi2_per_dof=raw.chi2_per_dof, status=raw.status)
+        return TrackResult(solution=solution, raw=raw, raw_residual_m=raw_res,
+                           coasting=coasting, ranges_used=self._n_used.copy(),
+                           ranges_rejected=rejected_now, state=state, reinitialised=reinit)
 
-    # -- helpers -------------------------------------------------------------------
+    # -- helpers -------
+    def _states(self, codes: NDArray[np.int8]) -> tuple[str, ...]:
+        """Each agent's track state by name, from the kernel's codes (one tuple per
+        distinct combination, built once)."""
+        key = codes.tobytes()
+        state = self._state_names.get(key)
+        if state is None:
+            names = self._k().STATE_NAMES
+            state = tuple(names[c] for c in codes.tolist())
+            self._state_names[key] = state
+        return state
+
     def _start(self, c: int, raw: SolveResult) -> None:
         """A new track of component c from the raw solve, as this round's prediction."""
         from solver.track_kernel import _tangent_basis
@@ -366,84 +422,22 @@ class Tracker:
             self._Bp[g] = b if math.isfinite(b) else 0.0
             self._BRp[g] = 0.0
             self._scale_group[g] = 1.0
-            self._Pp[c, i, i] = INIT_OFFSET_STD_M ** 2 if math.isfinite(b) else _FREE_VAR
+            self._Pp[c, i, i] = INIT_OFFSET_STD_M ** 2 if math.isfinite(b) else UNKNOWN_OFFSET_VAR_M2
             self._Pp[c, npos + i, npos + i] = INIT_OFFSET_RATE_STD_M_S ** 2
         self._live[c] = True
         self._age[c] = 0
         self._disagree[c] = 0
         self.reinitialisations += 1
 
-    def _adapt(self) -> None:
-        """The process-noise scales from the normalised corrections (module docstring)."""
-        gain = self.settings.adapt_gain
-        if gain == 0.0:
-            return
-        hi = self.settings.adapt_max
-        lo = self.settings.adapt_min
-        for nis, eta, scale in ((self._nis_a, self._eta_a, self._scale_agent),
-                                (self._nis_g, self._eta_g, self._scale_group)):
-            ok = eta > 0.05
-            ratio = np.where(ok, nis / np.where(ok, eta, 1.0), 1.0)
-            np.clip(scale * np.exp(gain * (np.minimum(ratio, 4.0) - 1.0)), lo, hi, out=scale)
-
-    def _check_lost(self, raw: SolveResult, raw_valid: BoolArray, used: IntArray,
-                    rejected_now: IntArray) -> None:
-        """Count rounds in which a component's track disagrees with its data (most of its
-        ranges rejected) or with a well-fitting raw solve (beyond :data:`RAW_GATE_CHI2`
-        on the two covariances), and drop the track after ``reinit_after`` in a row."""
-        raw_ok = raw.status in ("ok", "max_iterations", "deadline", "reinitialised")
-        d = np.asarray(raw.positions_m) - self._pos
-        c_sum = np.asarray(raw.covariance_m2) + self._cov
-        for c in range(self._nc):
-            if not self._live[c]:
-                continue
-            agents = self._comp_agents[c]
-            n_rej = int(rejected_now[agents].sum())
-            disagree = n_rej > int(used[agents].sum())
-            if not disagree and raw_ok and raw_valid[agents].all():
-                for a in agents:
-                    try:
-                        m2 = float(d[a] @ np.linalg.solve(c_sum[a], d[a]))
-                    except np.linalg.LinAlgError:
-                        continue
-                    if m2 > RAW_GATE_CHI2:
-                        disagree = True
-                        break
-            self._disagree[c] = self._disagree[c] + 1 if disagree else 0
-            if self._disagree[c] >= self.settings.reinit_after:
-                self._live[c] = False
-
-    def _result(self, raw: SolveResult, used: IntArray, rejected_now: IntArray,
-                live_agents: BoolArray, reinit: int) -> TrackResult:
-        u = self._U
-        az = np.arctan2(u[:, 1], u[:, 0])
-        po = np.arccos(np.clip(u[:, 2], -1.0, 1.0))
-        std = np.sqrt(np.maximum(np.trace(self._cov, axis1=1, axis2=2), 0.0))
-        valid = live_agents & (std <= self.settings.max_position_std_m)
-        az = np.where(live_agents, az, np.nan)
-        po = np.where(live_agents, po, np.nan)
-        age = self._age[self._comp_of]
-        state = tuple("none" if not lv else ("init" if g <= 1 else "tracking")
-                      for lv, g in zip(live_agents.tolist(), age.tolist(), strict=True))
-        solution = SolveResult(
-            angles=Angles(azimuth=az, polar=po),
-            positions_m=self._pos.copy(),
-            offsets_m={g: float(self._B[i]) for i, g in enumerate(self.body.groups)},
-            iterations=raw.iterations,
-            converged=raw.converged,
-            residual_rms_m=raw.residual_rms_m,
-            covariance_m2=self._cov.copy(),
-            valid=valid,
-            chi2_per_dof=raw.chi2_per_dof,
-            status=raw.status,
-        )
-        return TrackResult(
-            solution=solution, raw=raw, raw_residual_m=self._raw_res.copy(),
-            coasting=live_agents & (used < self._unknowns),
-            ranges_used=used, ranges_rejected=rejected_now, state=state,
-            reinitialised=reinit)
-
 
 def _unit(az: FloatArray, po: FloatArray) -> FloatArray:
     st, ct, sp, cp = np.sin(az), np.cos(az), np.sin(po), np.cos(po)
     return np.stack([ct * sp, st * sp, cp], axis=-1)
+
+
+def _f64(a: FloatArray) -> FloatArray:
+    """``a`` as a C-contiguous float64 array (itself when it already is one)."""
+    if a.dtype == np.float64 and a.flags.c_contiguous:
+        return a
+    return np.ascontiguousarray(a, dtype=np.float64)
+

@@ -36,6 +36,8 @@ from numba import njit
 
 _OPTS = {"cache": True, "nogil": True, "fastmath": False, "error_model": "numpy"}
 
+#: Track state of an agent by code, as :func:`outputs` writes it.
+STATE_NAMES = ("none", "init", "tracking")
 #: Most Gauss–Newton / reweighting steps per round and component.
 MAX_STEPS = 4
 #: Converged when no coordinate moves by more than this (rad or m) in a step.
@@ -174,8 +176,10 @@ def _chol_inverse(l, n, out):
 @njit(**_OPTS)
 def predict(dt, U, E, W, B, BR, P, comp_ptr, comp_agents, comp_gptr, comp_groups,
             q_angle, q_offset, phase_var, scale_agent, scale_group,
-            Up, Ep, Wp, Bp, BRp, Pp):
-    """The state moved on by ``dt`` seconds into the ``*p`` arrays (the inputs stay).
+            Up, Ep, Wp, Bp, BRp, Pp, live_agent, az, po):
+    """The state moved on by ``dt`` seconds into the ``*p`` arrays (the inputs stay), and
+    the predicted directions as azimuth ``az`` / polar ``po`` (rad; NaN for agents
+    without a live track).
 
     ``q_angle`` rad²/s³ and ``q_offset`` m²/s³ are the white-acceleration densities,
     multiplied by each agent's / group's adaptive ``scale_*``; ``phase_var`` (m²) is the
@@ -189,6 +193,12 @@ def predict(dt, U, E, W, B, BR, P, comp_ptr, comp_agents, comp_gptr, comp_groups
         Wp[a, 0] = w0
         Wp[a, 1] = w1
         _move(U[a], Ep[a], dt * w0, dt * w1, Up[a])
+        if live_agent[a]:
+            az[a] = math.atan2(Up[a, 1], Up[a, 0])
+            po[a] = math.acos(min(1.0, max(-1.0, Up[a, 2])))
+        else:
+            az[a] = math.nan
+            po[a] = math.nan
     for g in range(B.shape[0]):
         Bp[g] = B[g] + dt * BR[g]
         BRp[g] = BR[g]
@@ -581,3 +591,117 @@ def agent_residuals(ranges, sigma, pos, group, offsets, anchors, out):
                 s += e * e
                 n += 1
         out[a] = math.sqrt(s / n) if n > 0 and math.isfinite(b) else math.nan
+
+
+@njit(**_OPTS)
+def prepare(ranges, sigma, quality, has_quality, nlos_table, prior_good, masked, prior,
+            finite):
+    """The ranges the update uses (``masked``: NaN where the quality byte says "not
+    received"), each range's prior probability of NLOS from its quality byte, and per
+    agent the number of usable ranges (``finite``)."""
+    na, nr = ranges.shape
+    for a in range(na):
+        finite[a] = 0
+        for j in range(nr):
+            if has_quality:
+                q = quality[a, j]
+                masked[a, j] = ranges[a, j] if q > 0 else math.nan
+                prior[a, j] = nlos_table[q]
+            else:
+                masked[a, j] = ranges[a, j]
+                prior[a, j] = prior_good
+            if math.isfinite(masked[a, j]) and sigma[a, j] > 0.0:
+                finite[a] += 1
+
+
+@njit(**_OPTS)
+def adapt(nis, eta, scale, gain, lo, hi):
+    """Process-noise scales from normalised corrections: log s += gain (min(ν/η, 4) − 1)
+    where η > 0.05 (a correction the data could make), within [lo, hi]."""
+    for i in range(scale.shape[0]):
+        if eta[i] > 0.05:
+            r = min(nis[i] / eta[i], 4.0)
+            scale[i] = min(max(scale[i] * math.exp(gain * (r - 1.0)), lo), hi)
+
+
+@njit(**_OPTS)
+def _mahalanobis3(d, c):
+    """dᵀ c⁻¹ d for a 3-vector and a 3×3 covariance (inf when c is singular)."""
+    a = np.empty((3, 3))
+    for i in range(3):
+        for j in range(3):
+            a[i, j] = c[i, j]
+    b = np.empty(3)
+    for i in range(3):
+        b[i] = d[i]
+    if not _chol(a, 3):
+        return math.inf
+    _chol_solve(a, 3, b)
+    return d[0] * b[0] + d[1] * b[1] + d[2] * b[2]
+
+
+@njit(**_OPTS)
+def check_lost(comp_ptr, comp_agents, live, disagree, used, finite, raw_ok, raw_valid,
+               raw_pos, raw_cov, pos, cov, gate, reinit_after):
+    """Per live component: a round of disagreement is one where more of its ranges were
+    rejected than accepted, or where the raw solve (when ``raw_ok`` and valid for every
+    agent of it) lies beyond ``gate`` (χ², 3 dof per agent) of the track; after
+    ``reinit_after`` in a row the component's track is dropped (``live`` False)."""
+    d = np.empty(3)
+    c3 = np.empty((3, 3))
+    for c in range(comp_ptr.shape[0] - 1):
+        if not live[c]:
+            continue
+        n_used = 0
+        n_rej = 0
+        all_raw = raw_ok
+        for t in range(comp_ptr[c], comp_ptr[c + 1]):
+            a = comp_agents[t]
+            n_used += used[a]
+            n_rej += finite[a] - used[a]
+            all_raw = all_raw and raw_valid[a]
+        bad = n_rej > n_used
+        if not bad and all_raw:
+            for t in range(comp_ptr[c], comp_ptr[c + 1]):
+                a = comp_agents[t]
+                for x in range(3):
+                    d[x] = raw_pos[a, x] - pos[a, x]
+                    for y in range(3):
+                        c3[x, y] = raw_cov[a, x, y] + cov[a, x, y]
+                if _mahalanobis3(d, c3) > gate:
+                    bad = True
+                    break
+        disagree[c] = disagree[c] + 1 if bad else 0
+        if disagree[c] >= reinit_after:
+            live[c] = False
+
+
+@njit(**_OPTS)
+def outputs(U, pos, cov, live_agent, max_std, n_used, finite, unknowns, comp_of, live,
+            age, az, po, std, valid, coasting, rejected_now, state):
+    """Per agent: angles of the tracked direction, position σ (√ trace, m), validity
+    (a live track with σ ≤ ``max_std``), coasting (fewer ranges accepted than unknowns)
+    and the ranges rejected this round; NaN angles and σ for an agent without a track."""
+    for c in range(live.shape[0]):
+        if live[c]:
+            age[c] += 1
+    for a in range(U.shape[0]):
+        c = comp_of[a]
+        state[a] = 0 if not live_agent[a] else (1 if age[c] <= 1 else 2)
+        if not live_agent[a]:
+            pos[a, :] = math.nan
+            cov[a, :, :] = math.nan
+            az[a] = math.nan
+            po[a] = math.nan
+            std[a] = math.nan
+            valid[a] = False
+            coasting[a] = False
+            rejected_now[a] = 0
+            continue
+        az[a] = math.atan2(U[a, 1], U[a, 0])
+        po[a] = math.acos(min(1.0, max(-1.0, U[a, 2])))
+        tr = cov[a, 0, 0] + cov[a, 1, 1] + cov[a, 2, 2]
+        std[a] = math.sqrt(tr) if tr > 0.0 else 0.0
+        valid[a] = std[a] <= max_std
+        coasting[a] = n_used[a] < unknowns[a]
+        rejected_now[a] = finite[a] - n_used[a]

@@ -173,7 +173,8 @@ def test_reader_sizes_the_handoff_for_the_measured_period() -> None:
 def test_filter_estimate_is_published_beside_the_solve(name: str, publish: bool,
                                                        expected: bool) -> None:
     base = default_config()
-    cfg = replace(base, predictor=replace(base.predictor, name=name, publish_smoothed=publish))
+    cfg = replace(base, predictor=replace(base.predictor, name=name, publish_smoothed=publish),
+                  tracker=replace(base.tracker, enabled=False))
     pipe = Pipeline(cfg)
     want = positions(cfg.body, np.array([0.4, 0.9]), np.array([1.3, 1.0]))
     for k in range(5):
@@ -194,7 +195,8 @@ def test_no_smoothed_estimate_from_a_round_the_filter_did_not_take() -> None:
     real solver loses the track on a round no pose fits: one range 0.5 m too long (a
     multipath outlier), which fails the χ² test even after the global search."""
     base = default_config()
-    cfg = replace(base, predictor=replace(base.predictor, name="kalman"))
+    cfg = replace(base, predictor=replace(base.predictor, name="kalman"),
+                  tracker=replace(base.tracker, enabled=False))
     pipe = Pipeline(cfg)
     rounds = [_round(cfg.body, k, 0.01 * k, (1, 2)) for k in range(4)]
     outlier = rounds[3].ranges_m.copy()
