@@ -36,7 +36,7 @@ and one constant random clock offset per group (N(0, 0.3 m)). For each clock cas
 Printed per case and agent: mean squared position error (cm²) of each solver, the mean
 CRLB trace, production/CRLB (target ≤ 1.10) and production/ML (target ≤ 1.02) — with a
 filtering predictor (``--predictor alpha_beta`` or ``kalman``) also that of the filter's
-estimate the gateway publishes as ``agents[].smoothed``; and the
+estimate (``Predictor.smoothed()``); and the
 warm-started iteration counts to a 1e-6 rad step (target median ≤ 3, p99 ≤ 6), with the
 paper method's beside them.
 
@@ -69,7 +69,6 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from gateway.config import PredictorConfig
-from gateway.pipeline import SMOOTHING_PREDICTORS
 from solver import kinematics
 from solver.api import Angles, Measurements, Solver, SolveResult
 from solver.body import Body, builtin_body
@@ -78,6 +77,9 @@ from solver.ml import MlSolver, ml_cost
 from solver.paper import PaperSolver
 from solver.predict import make_predictor
 from solver.registry import make_solver
+
+#: Predictors that filter: their ``smoothed()`` is an estimate of its own.
+FILTERING_PREDICTORS = frozenset({"alpha_beta", "kalman"})
 
 RATE_HZ = 100.0
 
@@ -127,7 +129,7 @@ def run_tracked(solver: Solver, body: Body, poses: list[Angles], frames: list[Me
                 predictor: str, label: str) -> Run:
     """Solve every frame, warm-started from the predictor (cold on the first frame)."""
     pred = make_predictor(predictor, body)
-    filtering = predictor in SMOOTHING_PREDICTORS
+    filtering = predictor in FILTERING_PREDICTORS
     sq, its, conv, sm = [], [], [], []
     dist: list[float] = []
     est: list[Angles] = []
@@ -399,7 +401,7 @@ def report(by_case: dict[str, list[CaseRun]], args: argparse.Namespace) -> None:
                 smooth_rows.append((case, label, float(sm_all.mean() / bound_all.mean())))
     print("targets: prod/CRLB <= 1.10, prod/ml <= 1.02")
     for case, label, ratio_s in smooth_rows:
-        print(f"  smoothed ({args.predictor}'s estimate, published as agents[].smoothed) "
+        print(f"  smoothed ({args.predictor}'s estimate, the filter's own estimate) "
               f"{case} {label}: {ratio_s:.3f} × CRLB (all frames)")
     print("ml = per frame the lowest-cost of: ML refined from truth / ML global search / "
           "ML refined from production")

@@ -30,6 +30,9 @@ _log = logging.getLogger(__name__)
 #: The version of the pose and status schemas this client reads (``docs/zenoh-api.md``).
 SCHEMA_VERSION = 1
 
+#: Track states an agent may carry (``agents[].track``, tracker on).
+TRACK_STATES = ("tracking", "init", "none")
+
 #: Largest 16-bit sequence number.
 _SEQ_MAX = 0xFFFF
 
@@ -51,7 +54,10 @@ class AgentPose:
         azimuth_rad, polar_rad: the limb's orientation, rad; None where not finite.
         valid: the estimate is usable (then ``position_m`` is not None).
         position_std_m: √trace of the position covariance, m (None: unknown).
-        smoothed_position_m: the filter's estimate, m, when the gateway publishes one.
+        track: the tracker's state of the agent ("tracking", "init", "none"); None with
+            the tracker off.
+        coasting: the tracker carried the agent on its motion model this round.
+        raw_position_m, raw_valid: the round's single-frame solve (tracker on only).
     """
 
     id: int
@@ -61,7 +67,10 @@ class AgentPose:
     polar_rad: float | None
     valid: bool
     position_std_m: float | None = None
-    smoothed_position_m: Vec3 | None = None
+    track: str | None = None
+    coasting: bool | None = None
+    raw_position_m: Vec3 | None = None
+    raw_valid: bool | None = None
 
 
 @dataclass(frozen=True)
@@ -186,13 +195,19 @@ def _agent(a: object, where: str) -> AgentPose:
     valid = _bool(_require(a, "valid", f"{where}."), f"{where}.valid")
     if valid and pos is None:
         raise SampleError(f"{where}: valid without a finite position")
-    smoothed = None
-    sm = a.get("smoothed")
-    if sm is not None:
-        if not isinstance(sm, dict):
-            raise SampleError(f"{where}.smoothed: expected an object, got {_kind(sm)}")
-        smoothed = _vec3(_require(sm, "position", f"{where}.smoothed."),
-                         f"{where}.smoothed.position")
+    track = a.get("track")
+    if track is not None and track not in TRACK_STATES:
+        raise SampleError(f"{where}.track: {track!r} is not one of {', '.join(TRACK_STATES)}")
+    coasting = a.get("coasting")
+    if coasting is not None:
+        coasting = _bool(coasting, f"{where}.coasting")
+    raw_pos = raw_valid = None
+    raw = a.get("raw")
+    if raw is not None:
+        if not isinstance(raw, dict):
+            raise SampleError(f"{where}.raw: expected an object, got {_kind(raw)}")
+        raw_pos = _vec3(_require(raw, "position", f"{where}.raw."), f"{where}.raw.position")
+        raw_valid = _bool(_require(raw, "valid", f"{where}.raw."), f"{where}.raw.valid")
     return AgentPose(
         id=_int(_require(a, "id", f"{where}."), f"{where}.id"),
         name=_str(_require(a, "name", f"{where}."), f"{where}.name"),
@@ -201,7 +216,10 @@ def _agent(a: object, where: str) -> AgentPose:
         polar_rad=_opt_num(a.get("polar"), f"{where}.polar"),
         valid=valid,
         position_std_m=_opt_num(a.get("position_std"), f"{where}.position_std"),
-        smoothed_position_m=smoothed,
+        track=track,
+        coasting=coasting,
+        raw_position_m=raw_pos,
+        raw_valid=raw_valid,
     )
 
 

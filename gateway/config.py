@@ -331,22 +331,21 @@ class SolverConfig:
 
 @dataclass(frozen=True)
 class PredictorConfig:
-    """Warm-start predictor ([predictor]). It is reset after a hub reboot, after a gap in
-    hub time longer than ``reset_gap_s`` and after ``reset_after_invalid`` consecutive
-    rounds without a valid agent; shorter gaps (lost frames) are coasted through by
+    """Warm-start predictor ([predictor]) of the single-round solve when the tracker is
+    off. The resets apply to the tracker too: after a hub reboot, after a gap in hub time
+    longer than ``reset_gap_s`` and after ``reset_after_invalid`` consecutive rounds
+    without a valid agent; shorter gaps (lost frames) are coasted through by
     prediction."""
 
-    name: str = setting(DEFAULT_PREDICTOR, "warm start (`solver.predict`)",
+    name: str = setting(DEFAULT_PREDICTOR, "warm start of the single-round solve with "
+                        "`[tracker] enabled = false` (`solver.predict`)",
                         choices=KNOWN_PREDICTORS)
     reset_gap_s: float = setting(0.5, "a gap in hub time longer than this restarts cold",
                                  lo=0.0, hi=3600.0, unit="s")
     reset_after_invalid: int = setting(
         5, "this many rounds in a row without a valid agent restart cold",
         lo=1, hi=1_000_000, unit="rounds")
-    publish_smoothed: bool = setting(
-        True,
-        "with `alpha_beta` or `kalman`, each valid agent of `uwb/<id>/pose` also carries "
-        "the filter's estimate (`smoothed`, see `docs/zenoh-api.md`)")
+
 
 
 _TRACK = TrackerSettings()

@@ -181,6 +181,7 @@ class Daemon:
             "period_s": period,
             "deadline_s": self.pipeline.deadline_budget_s(period),
             "predictor_resets": dict(self.pipeline.resets),
+            "tracker": self.pipeline.tracker_status(),
             "latency_us": lp.latency_us.summary(),
             "solve_us": lp.solve_us.summary(),
             "iterations": lp.iterations.summary(),

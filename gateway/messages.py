@@ -119,8 +119,6 @@ class PoseEncoder:
                 msg = {**head, **{k: a[k] for k in _AGENT_FIELDS}}
                 if "track" in a:
                     msg.update({k: a[k] for k in _TRACK_FIELDS})
-                if "smoothed" in a:
-                    msg["smoothed"] = a["smoothed"]
                 per_agent[a["name"]] = dumps(msg)
         return dumps(pose), per_agent
 
@@ -151,16 +149,6 @@ class PoseEncoder:
         tr = result.track
         if tr is not None:
             self._add_track(agents, result)
-        sm = result.smoothed
-        if sm is not None:
-            spos = np.asarray(sm.positions_m, dtype=np.float64).tolist()
-            saz = np.asarray(sm.angles.azimuth, dtype=np.float64).tolist()
-            spo = np.asarray(sm.angles.polar, dtype=np.float64).tolist()
-            for agent, carry, pk, a, b in zip(agents, sm.agents.tolist(), spos, saz, spo,
-                                              strict=True):
-                if carry:
-                    agent["smoothed"] = {"position": [_num(x) for x in pk],
-                                         "azimuth": _num(a), "polar": _num(b)}
         return agents
 
     @staticmethod

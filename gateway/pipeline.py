@@ -22,13 +22,10 @@ import numpy as np
 
 from drivers.ranges import RoundRanges
 from gateway.config import GatewayConfig
-from gateway.result import RoundResult, Smoothed
-from solver.api import Angles, Measurements, Solver, SolveResult
-from solver.predict import ACCEPTED_STATUSES, Predictor
+from gateway.result import RoundResult
+from solver.api import Angles, Measurements, Solver
+from solver.predict import Predictor
 from solver.track import Tracker
-
-#: Predictors that filter (their ``smoothed()`` is an estimate of its own).
-SMOOTHING_PREDICTORS = frozenset({"alpha_beta", "kalman"})
 
 
 class Pipeline:
@@ -59,16 +56,12 @@ class Pipeline:
         self.tracker: Tracker | None = None
         if cfg.tracker.enabled:
             self.tracker = Tracker(cfg.body, cfg.tracker.settings())
-        # A body with a mirror plane: each round's twin enters its position_std (the
-        # tracker's prior tells the twins apart, so not when it is on).
+        # A body with a mirror plane: each round's twin enters its position_std. With the
+        # tracker only in a track's first round: later its prior tells the twins apart.
         from solver.observability import MirrorCheck, body_geometry
 
         geometry = body_geometry(cfg.body)
-        self._mirror = (MirrorCheck(cfg.body, geometry)
-                        if geometry.has_mirror and self.tracker is None else None)
-        # Only a filter has an estimate of its own; the others' would repeat the solve's.
-        self._smoothed = (cfg.predictor.publish_smoothed
-                          and getattr(predictor, "name", None) in SMOOTHING_PREDICTORS)
+        self._mirror = MirrorCheck(cfg.body, geometry) if geometry.has_mirror else None
         self._row = {rid: k for k, rid in enumerate(self.body.radio_ids)}
         self._names = self.body.agent_names
         self._ids = self.body.radio_ids
@@ -148,6 +141,20 @@ class Pipeline:
                 quality[k] = rr.quality[src]
         return Measurements(ranges_m=ranges, quality=quality)
 
+    def tracker_status(self) -> dict[str, Any] | None:
+        """The tracker's counters for the status (None when it is off): tracks started
+        and, per agent and anchor name, the ranges rejected as NLOS since start."""
+        tr = self.tracker
+        if tr is None:
+            return None
+        anchors = [a.name for a in self.body.anchors]
+        rejected = tr.rejected.tolist()
+        return {
+            "tracks_started": tr.tracks_started,
+            "rejected_ranges": {name: dict(zip(anchors, row, strict=True))
+                                for name, row in zip(self._names, rejected, strict=True)},
+        }
+
     def deadline_budget_s(self, period_s: float | None) -> float:
         """Time allowed for one solve, from the measured period (or the initial guess)."""
         s = self.cfg.solver
@@ -191,7 +198,6 @@ class Pipeline:
                                    deadline=deadline)
         solve_s = time.perf_counter() - t0
         track = None
-        smoothed = None
         if tracker is not None:
             track = tracker.update(t, meas, result)
             solve_s = time.perf_counter() - t0  # the estimate's time includes the tracker
@@ -200,29 +206,19 @@ class Pipeline:
         elif result.valid.any():
             self.predictor.update(t, result)
             self._invalid_run = 0
-            # a result the filter did not take (a lost track) must not carry its old state
-            if self._smoothed and result.status in ACCEPTED_STATUSES:
-                smoothed = self._smoothed_estimate(result)
         else:
             self._invalid_run += 1
         self._last_t = t
         twin = None
         if self._mirror is not None:
-            twin = self._mirror.extra_mse_m2(meas, result.angles.azimuth,
-                                             result.angles.polar)
+            fresh = None if track is None else np.array([s == "init" for s in track.state])
+            if fresh is None or fresh.any():
+                twin = self._mirror.extra_mse_m2(meas, result.angles.azimuth,
+                                                 result.angles.polar)
+                if fresh is not None:
+                    twin = np.where(fresh, twin, 0.0)
         return RoundResult(
             seq=int(rr.seq), hub_time_s=float(t),
             received_unix_s=time.time() if received_unix_s is None else received_unix_s,
             solution=result, warm_start=initial is not None, solve_s=solve_s,
-            predictor_reset=reset, smoothed=smoothed, twin_mse_m2=twin, track=track)
-
-    def _smoothed_estimate(self, result: SolveResult) -> Smoothed | None:
-        """The filter's estimate at this round (just updated with it), carried by every
-        agent valid in it."""
-        from solver.kinematics import positions
-
-        est = self.predictor.smoothed()
-        if est is None:
-            return None
-        return Smoothed(angles=est, positions_m=positions(self.body, est.azimuth, est.polar),
-                        agents=np.asarray(result.valid, dtype=bool))
+            predictor_reset=reset, twin_mse_m2=twin, track=track)

@@ -13,26 +13,11 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from solver.api import Angles, SolveResult
+from solver.api import SolveResult
 from solver.track import TrackResult
 
 FloatArray = NDArray[np.float64]
 BoolArray = NDArray[np.bool_]
-
-
-@dataclass(frozen=True)
-class Smoothed:
-    """The warm-start filter's own estimate at the round (``alpha_beta``, ``kalman``).
-
-    Attributes:
-        angles: azimuth/polar per agent in body order, rad.
-        positions_m: (n_agents, 3) agent positions of those angles, m.
-        agents: (n_agents,) which agents carry it (those valid in the round).
-    """
-
-    angles: Angles
-    positions_m: FloatArray
-    agents: BoolArray
 
 
 @dataclass(frozen=True)
@@ -52,12 +37,11 @@ class RoundResult:
             when it is on.
         predictor_reset: why the predictor was reset before this round ("reboot",
             "gap", "lost_track"), or None.
-        smoothed: the filter's estimate, when the configuration publishes one and the
-            filter took this round; None otherwise.
         twin_mse_m2: per agent, the extra mean squared position error of a mirror twin
             that fits the round nearly as well (:class:`solver.observability.MirrorCheck`,
-            bodies with near-coplanar anchors only), m²; None when the body has none or
-            the tracker (whose prior tells the twins apart) is on.
+            bodies with near-coplanar anchors only), m²; None when the body has none.
+            With the tracker on, only for the agents whose track starts in this round
+            (later the prior tells the twins apart), 0 for the others.
         track: the tracker's extras (the single-frame solve as ``raw``, coasting,
             ranges accepted and rejected, track state); None when the tracker is off.
     """
@@ -69,7 +53,6 @@ class RoundResult:
     warm_start: bool
     solve_s: float
     predictor_reset: str | None = None
-    smoothed: Smoothed | None = None
     twin_mse_m2: FloatArray | None = None
     track: TrackResult | None = None
 

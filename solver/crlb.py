@@ -163,3 +163,110 @@ def crlb(
         )
     weights = np.where(present, 1.0 / np.where(present, sigma, 1.0) ** 2, 0.0)
     return information_bound(body, az, po, weights)
+
+
+@dataclass(frozen=True)
+class PosteriorBound:
+    """The posterior Cramér–Rao bound of a tracked trajectory (one value per round).
+
+    Attributes:
+        position_covariance_m2: (n_rounds, n_agents, 3, 3) position bounds, m².
+        rmse_bound_m: (n_rounds, n_agents) √ trace of them, m.
+    """
+
+    position_covariance_m2: FloatArray
+    rmse_bound_m: FloatArray
+
+    def rms_m(self, start: int = 0) -> FloatArray:
+        """Per agent, the RMS over rounds ``start:`` of the bound, m."""
+        b = self.rmse_bound_m[start:]
+        return np.asarray(np.sqrt(np.mean(b ** 2, axis=0)))
+
+
+def motion_psd(azimuth: FloatArray, polar: FloatArray, dt_s: float) -> float:
+    """The white angular-acceleration density (rad²/s³) of a sampled trajectory: the mean
+    squared second difference of its angles over dt³, i.e. the density q for which a
+    nearly-constant-velocity model has the trajectory's own acceleration power.
+
+    ``azimuth``/``polar``: (n_rounds, n_agents) rad, at interval ``dt_s`` (s).
+    """
+    ang = np.concatenate([np.unwrap(np.asarray(azimuth, float), axis=0),
+                          np.asarray(polar, float)], axis=1)
+    if ang.shape[0] < 3:
+        raise SolverError("motion_psd: need at least 3 rounds")
+    acc = np.diff(ang, n=2, axis=0) / dt_s ** 2
+    return float(np.mean(acc ** 2) * dt_s)
+
+
+def posterior_crlb(body: Body, azimuth: FloatArray, polar: FloatArray, dt_s: float,
+                   angle_accel_psd: float, sigma_m: float | FloatArray | None = None,
+                   masks: BoolArray | None = None,
+                   initial_rate_std_rad_s: float = 3.0) -> PosteriorBound:
+    """Posterior CRLB (Tichavský, Muravchik & Nehorai 1998) of a tracker with the
+    nearly-constant-angular-rate model of :mod:`solver.track` along a true trajectory.
+
+    The state per round is every agent's angles ω and rates ω̇, x' = F x + w with
+    F = [[I, Δt I], [0, I]] and w white-acceleration noise of density ``angle_accel_psd``
+    (rad²/s³; Q = q [[Δt³/3, Δt²/2], [Δt²/2, Δt]] per angle); the clock offsets are
+    free per round (nuisance parameters eliminated from each round's Fisher information,
+    as the driver's per-round coarse reference makes them). The recursion is
+
+        J₀ = F₀ + prior,   J_{k+1} = (Q + F J_k⁻¹ Fᵀ)⁻¹ + diag(F_{k+1}, 0)
+
+    with F_k = JᵀWPJ the single-frame information at the true pose of round k
+    (:func:`information_bound`). This is the bound for the model; a trajectory whose
+    motion is not a white-acceleration process is bounded for the density q that
+    :func:`motion_psd` measures on it.
+
+    Args:
+        body: the body (clock groups as nuisance offsets).
+        azimuth, polar: (n_rounds, n_agents) true angles, rad.
+        dt_s: round interval, s.
+        angle_accel_psd: q, rad²/s³.
+        sigma_m: ranging σ (m): scalar, (n_agents, n_anchors), or None for the body's.
+        masks: optional (n_rounds, n_agents, n_anchors) True where a range exists.
+        initial_rate_std_rad_s: prior σ of the rates at the first round.
+
+    Raises:
+        SolverError: shapes that do not match the body, or non-positive dt / q.
+    """
+    az = np.asarray(azimuth, dtype=np.float64)
+    po = np.asarray(polar, dtype=np.float64)
+    n = body.n_agents
+    if az.ndim != 2 or az.shape[1] != n or po.shape != az.shape:
+        raise SolverError(f"azimuth/polar: shapes {az.shape}/{po.shape}, expected "
+                          f"(n_rounds, {n})")
+    if not (dt_s > 0 and angle_accel_psd > 0):
+        raise SolverError(f"dt_s {dt_s} and angle_accel_psd {angle_accel_psd} must be > 0")
+    shape = (n, body.n_anchors)
+    sigma = body.sigma_matrix if sigma_m is None else np.broadcast_to(
+        np.asarray(sigma_m, dtype=np.float64), shape)
+    base_w = 1.0 / sigma ** 2
+    if masks is not None and np.shape(masks) != (az.shape[0], *shape):
+        raise SolverError(f"masks: shape {np.shape(masks)}, expected ({az.shape[0]}, {n}, "
+                          f"{body.n_anchors})")
+    m = 2 * n
+    eye = np.eye(m)
+    f = np.block([[eye, dt_s * eye], [np.zeros((m, m)), eye]])
+    q = angle_accel_psd
+    qm = np.block([[q * dt_s ** 3 / 3 * eye, q * dt_s ** 2 / 2 * eye],
+                   [q * dt_s ** 2 / 2 * eye, q * dt_s * eye]])
+    n_rounds = az.shape[0]
+    cov = np.empty((n_rounds, n, 3, 3))
+    info = None
+    for k in range(n_rounds):
+        w = base_w if masks is None else np.where(masks[k], base_w, 0.0)
+        frame = information_bound(body, az[k], po[k], w).fisher
+        d = np.zeros((2 * m, 2 * m))
+        d[:m, :m] = frame
+        if info is None:
+            info = d + np.diag(np.r_[np.zeros(m), np.full(m, initial_rate_std_rad_s ** -2)])
+            # the first frame alone may not fix every angle: a weak prior keeps J invertible
+            info[:m, :m] += np.eye(m) * 1e-9
+        else:
+            info = np.linalg.inv(qm + f @ np.linalg.solve(info, f.T)) + d
+        c = np.linalg.inv(info)[:m, :m]
+        kj = kinematics.position_jacobian(body, az[k], po[k])
+        cov[k] = np.einsum("jap,pq,jbq->jab", kj, 0.5 * (c + c.T), kj)
+    rmse = np.sqrt(np.maximum(np.trace(cov, axis1=2, axis2=3), 0.0))
+    return PosteriorBound(cov, rmse)

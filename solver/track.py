@@ -239,7 +239,8 @@ class Tracker:
         self._disagree = np.zeros(nc, dtype=np.int64)
         self._t: float | None = None
         self._predicted = False
-        self.reinitialisations = 0
+        #: tracks started or restarted (per component) since construction
+        self.tracks_started = 0
         self._kern = None
         self._entries: dict[Any, Any] = {}
         self._state_names: dict[bytes, tuple[str, ...]] = {}
@@ -427,7 +428,7 @@ class Tracker:
         self._live[c] = True
         self._age[c] = 0
         self._disagree[c] = 0
-        self.reinitialisations += 1
+        self.tracks_started += 1
 
 
 def _unit(az: FloatArray, po: FloatArray) -> FloatArray:

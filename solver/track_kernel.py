@@ -538,7 +538,14 @@ def update(ranges, sigma, prior_nlos, nlos_mean_m, Up, Ep, Wp, Bp, BRp, Pp,
         for k in range(na_c):
             a = comp_agents[k0 + k]
             E[a, :, :] = Ep[a, :, :]
-            _move(Up[a], E[a], dpos[2 * k], dpos[2 * k + 1], U[a])
+            # the retraction normalise(ū + δ) the update used is the geodesic step of
+            # length atan|δ| in the same direction: the committed direction is exactly
+            # the one the positions were computed with
+            d0 = dpos[2 * k]
+            d1 = dpos[2 * k + 1]
+            nd = math.sqrt(d0 * d0 + d1 * d1)
+            sc = math.atan(nd) / nd if nd > 1e-12 else 1.0
+            _move(Up[a], E[a], sc * d0, sc * d1, U[a])
             W[a, 0] = Wp[a, 0] + dvel[2 * k]
             W[a, 1] = Wp[a, 1] + dvel[2 * k + 1]
             for x in range(3):

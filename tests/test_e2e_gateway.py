@@ -327,11 +327,11 @@ def test_three_hubs_behind_one_router(tmp_path: Path) -> None:
         router.close()
 
 
-@pytest.mark.parametrize("predictor", [None, "kalman"])
-def test_demo_runs_and_summarises(predictor: str | None) -> None:
+@pytest.mark.parametrize("tracker", [True, False])
+def test_demo_runs_and_summarises(tracker: bool) -> None:
     """The README's main command: simulator, daemon and watch, then a summary; exit 0.
-    With a filtering predictor the summary also rates the published smoothed estimate."""
-    extra = ["--predictor", predictor] if predictor else []
+    With the tracker on (the default) the summary also rates the single-round solve."""
+    extra = [] if tracker else ["--no-tracker", "--predictor", "kalman"]
     r = subprocess.run(gateway_argv("demo", "--duration", "3", *extra), env=subprocess_env(),
                        capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
@@ -342,8 +342,8 @@ def test_demo_runs_and_summarises(predictor: str | None) -> None:
     assert "gateway exit 0" in summary
     rmse_lines = [line for line in summary.splitlines() if "RMSE" in line]
     assert all("n/a" not in line for line in rmse_lines), summary
-    smoothed = [line for line in rmse_lines if "smoothed estimate" in line]
-    assert len(smoothed) == (len(rmse_lines) if predictor else 0), summary
+    raw = [line for line in rmse_lines if "single-round solve" in line]
+    assert len(raw) == (len(rmse_lines) if tracker else 0), summary
     # The figures themselves: each agent's RMSE within 3x the bound the summary prints
     # (the end-to-end accuracy criterion of issue 5), at least 90 % of rounds matched.
     import re

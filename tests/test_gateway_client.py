@@ -5,6 +5,7 @@ raised into a consumer; the watcher keeps going through a real session."""
 from __future__ import annotations
 
 import json
+import dataclasses
 import math
 import queue
 from typing import Any
@@ -24,10 +25,11 @@ from hypothesis import strategies as st
 from gateway.cli.watcher import Watcher
 from gateway.client import Pose, SampleError, Status, parse_pose, parse_status, subscribe
 from gateway.messages import Delivery, PoseEncoder
-from gateway.result import RoundResult, Smoothed
+from gateway.result import RoundResult
 from gateway.zenoh_io import client_config
 from solver.api import Angles, SolveResult
 from solver.body import builtin_body
+from solver.track import TrackResult
 
 
 def _result(valid: tuple[bool, bool] = (True, True), nan_wrist: bool = False) -> RoundResult:
@@ -39,10 +41,13 @@ def _result(valid: tuple[bool, bool] = (True, True), nan_wrist: bool = False) ->
                       positions_m=pos, offsets_m={"elbow": -0.31, "wrist": math.nan},
                       iterations=4, converged=True, residual_rms_m=0.0015,
                       covariance_m2=cov, valid=np.array(valid), chi2_per_dof=0.9)
-    sm = Smoothed(Angles(np.array([1.41, 1.38]), np.array([1.79, 1.61])), pos + 0.001,
-                  np.array(valid))
+    raw = dataclasses.replace(sol, positions_m=pos + 0.001)
+    track = TrackResult(solution=sol, raw=raw, raw_residual_m=np.array([0.0004, 0.0006]),
+                        coasting=np.array([False, True]), ranges_used=np.array([4, 2]),
+                        ranges_rejected=np.array([0, 1]), state=("tracking", "init"),
+                        reinitialised=0)
     return RoundResult(seq=65302, hub_time_s=19.02, received_unix_s=1.797e9, solution=sol,
-                       warm_start=True, solve_s=96.2e-6, smoothed=sm)
+                       warm_start=True, solve_s=96.2e-6, track=track)
 
 
 def _pose_text(result: RoundResult | None = None) -> str:
@@ -57,7 +62,9 @@ def test_the_gateways_own_pose_parses_back_field_for_field() -> None:
     assert [a.name for a in p.agents] == ["elbow", "wrist"] and p.agents[1].id == 2
     assert p.agents[0].position_m == pytest.approx((0.04, 0.29, -0.07))
     assert p.agents[1].position_std_m == pytest.approx(math.sqrt(12e-4))
-    assert p.agents[0].smoothed_position_m == pytest.approx((0.041, 0.291, -0.069))
+    assert p.agents[0].raw_position_m == pytest.approx((0.041, 0.291, -0.069))
+    assert p.agents[0].raw_valid is True
+    assert [(a.track, a.coasting) for a in p.agents] == [("tracking", False), ("init", True)]
     assert dict(p.offsets_m) == {"elbow": -0.31, "wrist": None}  # NaN travels as null
     assert (p.iterations, p.converged, p.status, p.warm_start) == (4, True, "ok", True)
     assert (p.skipped, p.wait_us, p.latency_us, p.solve_us) == (3, 180.4, 412.7, 96.2)

@@ -57,7 +57,8 @@ def test_default_config_is_the_paper_arm() -> None:
         ({"record": {"max_file_bytes": 10}}, "record.max_file_bytes"),
         ({"gateway": {"handoff_min_wait_s": -0.1}}, "gateway.handoff_min_wait_s"),
         ({"gateway": {"handoff_catch_up_s": -0.1}}, "gateway.handoff_catch_up_s"),
-        ({"predictor": {"publish_smoothed": "yes"}}, "predictor.publish_smoothed"),
+        ({"tracker": {"enabled": "yes"}}, "tracker.enabled"),
+        ({"predictor": {"publish_smoothed": True}}, "predictor.publish_smoothed"),
         ({"surprise": {}}, "surprise"),
     ],
 )

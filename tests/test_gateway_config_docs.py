@@ -81,8 +81,8 @@ def test_docs_without_a_section_table_are_refused() -> None:
 
 def test_to_dict_has_exactly_the_declared_keys() -> None:
     d = default_config().to_dict()
-    assert list(d) == ["source", "gateway", "body", "serial", "solver", "predictor", "zenoh",
-                       "record"]
+    assert list(d) == ["source", "gateway", "body", "serial", "solver", "predictor", "tracker",
+                       "zenoh", "record"]
     for s in _PLAIN:
         assert list(d[s.name]) == [k.name for k in s.keys], s.name
 

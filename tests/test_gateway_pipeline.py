@@ -167,49 +167,6 @@ def test_reader_sizes_the_handoff_for_the_measured_period() -> None:
     assert h.capacity == handoff_limits(cfg, period).capacity in (51, 52)
 
 
-@pytest.mark.parametrize(("name", "publish", "expected"),
-                         [("kalman", True, True), ("alpha_beta", True, True),
-                          ("kalman", False, False), ("previous", True, False)])
-def test_filter_estimate_is_published_beside_the_solve(name: str, publish: bool,
-                                                       expected: bool) -> None:
-    base = default_config()
-    cfg = replace(base, predictor=replace(base.predictor, name=name, publish_smoothed=publish),
-                  tracker=replace(base.tracker, enabled=False))
-    pipe = Pipeline(cfg)
-    want = positions(cfg.body, np.array([0.4, 0.9]), np.array([1.3, 1.0]))
-    for k in range(5):
-        out = pipe.process(_round(cfg.body, k, 0.01 * k, (1, 2)))
-    for j, a in enumerate(_pose(pipe, out)["agents"]):
-        assert ("smoothed" in a) is expected
-        if expected:
-            # noise-free, still pose: the filter has settled on the solve
-            np.testing.assert_allclose(a["smoothed"]["position"], want[j], atol=1e-6)
-            assert a["smoothed"]["polar"] == pytest.approx(a["polar"], abs=1e-6)
-    agent = _agent_messages(pipe, out)["elbow"]
-    assert ("smoothed" in agent) is expected
-
-
-def test_no_smoothed_estimate_from_a_round_the_filter_did_not_take() -> None:
-    """A lost track's result is not fed to the filter (solver.predict.ACCEPTED_STATUSES),
-    so its pose must not carry the filter's older state as this round's estimate. The
-    real solver loses the track on a round no pose fits: one range 0.5 m too long (a
-    multipath outlier), which fails the χ² test even after the global search."""
-    base = default_config()
-    cfg = replace(base, predictor=replace(base.predictor, name="kalman"),
-                  tracker=replace(base.tracker, enabled=False))
-    pipe = Pipeline(cfg)
-    rounds = [_round(cfg.body, k, 0.01 * k, (1, 2)) for k in range(4)]
-    outlier = rounds[3].ranges_m.copy()
-    outlier[0, 0] += 0.5
-    rounds[3] = replace(rounds[3], ranges_m=outlier)
-    outs = [pipe.process(rr) for rr in rounds]
-    assert [o.solution.status for o in outs] == ["ok", "ok", "ok", "lost"]
-    assert all("smoothed" in a for a in _pose(pipe, outs[2])["agents"])
-    assert outs[3].smoothed is None
-    assert not any("smoothed" in a for a in _pose(pipe, outs[3])["agents"])
-    assert all(a["valid"] for a in _pose(pipe, outs[3])["agents"])
-
-
 @pytest.mark.parametrize("hello_lost", [False, True])
 def test_a_reboot_costs_no_accuracy_even_when_its_hello_is_lost(hello_lost: bool) -> None:
     """A hub reboot is announced by a HELLO whose seq does not follow (the protocol's

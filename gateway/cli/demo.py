@@ -42,9 +42,11 @@ def configure(p: argparse.ArgumentParser) -> None:
     p.add_argument("--clock-case", help="clock case of the simulation and the solver")
     p.add_argument("--seed", type=int, default=1, help="simulation seed")
     p.add_argument("--predictor", choices=KNOWN_PREDICTORS,
-                   help="warm-start predictor of the gateway (default: the configuration's, "
-                        "previous); alpha_beta and kalman also publish and show their "
-                        "smoothed estimate")
+                   help="warm-start predictor of the gateway's single-round solve, with "
+                        "--no-tracker (default: the configuration's, previous)")
+    p.add_argument("--no-tracker", action="store_true",
+                   help="publish the single-round solve instead of the tracked pose "
+                        "([tracker] enabled = false)")
     p.add_argument("--startup-timeout", type=float, default=300.0,
                    help="seconds to wait for the first pose (the first start compiles "
                         "the solver)")
@@ -130,7 +132,8 @@ def main(args: argparse.Namespace) -> int:
         cfg.write_text(
             f'[gateway]\nid = "demo"\n[body]\nbuiltin = "{args.body}"\n'
             + (f'clock_case = "{args.clock_case}"\n' if args.clock_case else "")
-            + (f'[predictor]\nname = "{args.predictor}"\n' if args.predictor else ""),
+            + (f'[predictor]\nname = "{args.predictor}"\n' if args.predictor else "")
+            + ("[tracker]\nenabled = false\n" if args.no_tracker else ""),
             encoding="utf-8",
         )
         sim_argv = [sys.executable, "-m", "sim_device", "--link", f"pty:{link}",

@@ -96,8 +96,8 @@ class AgentTrack:
     n_err: int = 0
     n_valid: int = 0
     n: int = 0
-    smoothed_sq_sum: float = 0.0  # of the filter's estimate (``smoothed``), when published
-    n_smoothed: int = 0
+    raw_sq_sum: float = 0.0  # of the single-round solve (``raw``), with the tracker on
+    n_raw: int = 0
 
     @property
     def rmse_m(self) -> float | None:
@@ -105,9 +105,10 @@ class AgentTrack:
         return math.sqrt(self.sq_sum / self.n_err) if self.n_err else None
 
     @property
-    def smoothed_rmse_m(self) -> float | None:
-        """RMSE against truth of the published smoothed estimate, metres (None: none)."""
-        return math.sqrt(self.smoothed_sq_sum / self.n_smoothed) if self.n_smoothed else None
+    def raw_rmse_m(self) -> float | None:
+        """RMSE against truth of the single-round solve (the pose's ``raw``) over the
+        same rounds, metres (None: the gateway publishes none, tracker off)."""
+        return math.sqrt(self.raw_sq_sum / self.n_raw) if self.n_raw else None
 
 
 @dataclass
@@ -246,11 +247,11 @@ class Watcher:
                     tr.error_m = err
                     tr.sq_sum += err * err
                     tr.n_err += 1
-                    sm = a.smoothed_position_m
-                    if sm is not None:
-                        e_s = float(np.linalg.norm(np.subtract(sm, true_pos)))
-                        tr.smoothed_sq_sum += e_s * e_s
-                        tr.n_smoothed += 1
+                    raw = a.raw_position_m
+                    if raw is not None:
+                        e_r = float(np.linalg.norm(np.subtract(raw, true_pos)))
+                        tr.raw_sq_sum += e_r * e_r
+                        tr.n_raw += 1
         self._pending = keep
 
     # --- presentation ------------------------------------------------------------------
@@ -278,9 +279,9 @@ class Watcher:
                         else "   -      -      -  ")
                 etxt = "" if tr.error_m is None else f"  err {tr.error_m * 100:6.2f} cm"
                 rtxt = "" if tr.rmse_m is None else f"  rmse {tr.rmse_m * 100:6.2f} cm"
-                srm = tr.smoothed_rmse_m
+                srm = tr.raw_rmse_m
                 if srm is not None:
-                    rtxt += f"  smoothed {srm * 100:6.2f} cm"
+                    rtxt += f"  raw {srm * 100:6.2f} cm"
                 lines.append(f"    {name:<12} {'ok ' if tr.valid else 'inv'}  "
                              f"[{ptxt}] m{etxt}{rtxt}")
             if st is not None:
@@ -309,7 +310,7 @@ class Watcher:
                 "rate_hz": v.rate_hz(),
                 "converged": v.converged,
                 "rmse_m": {n: tr.rmse_m for n, tr in v.agents.items()},
-                "smoothed_rmse_m": {n: tr.smoothed_rmse_m for n, tr in v.agents.items()},
+                "raw_rmse_m": {n: tr.raw_rmse_m for n, tr in v.agents.items()},
                 "matched": {n: tr.n_err for n, tr in v.agents.items()},
                 "valid": {n: tr.n_valid for n, tr in v.agents.items()},
                 "iterations": v.iterations.percentiles(),
@@ -362,9 +363,9 @@ def format_summary(summary: dict[str, Any]) -> str:
                      + f", {s['converged']} converged")
         for name, rmse in s["rmse_m"].items():
             r = "n/a (no truth)" if rmse is None else f"{rmse * 100:.2f} cm"
-            srm = s.get("smoothed_rmse_m", {}).get(name)
-            smooth = "" if srm is None else f", smoothed estimate {srm * 100:.2f} cm"
-            lines.append(f"  {name:<12} RMSE {r}{smooth}  ({s['matched'][name]} matched, "
+            srm = s.get("raw_rmse_m", {}).get(name)
+            raw = "" if srm is None else f", single-round solve {srm * 100:.2f} cm"
+            lines.append(f"  {name:<12} RMSE {r}{raw}  ({s['matched'][name]} matched, "
                          f"{s['valid'][name]} valid)")
         it = s["iterations"]
         lat = s["latency_us"]

@@ -113,7 +113,7 @@ def pose_to_page(pose: Pose) -> dict[str, Any]:
         "status": pose.status,
         "latency_us": pose.latency_us,
         "agents": [{"name": a.name, "position": a.position_m, "valid": a.valid,
-                    "std": a.position_std_m, "smoothed": a.smoothed_position_m}
+                    "std": a.position_std_m, "raw": a.raw_position_m}
                    for a in pose.agents],
     }
 
