@@ -58,8 +58,8 @@ from solver.body import (
     load_body,
 )
 from solver.errors import BodyError
-from solver.track import TrackerSettings
 from solver.registry import DEFAULT_PREDICTOR, DEFAULT_SOLVER, PREDICTORS, SOLVERS
+from solver.track import TrackerSettings
 
 #: Solver names of the registry (``solver.registry.SOLVERS``).
 KNOWN_SOLVERS = tuple(SOLVERS)

@@ -8,8 +8,9 @@ result with ``valid`` False for the agents concerned (and ``converged`` False).
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
-from typing import Protocol
+from typing import Any, Protocol
 
 import numpy as np
 from numpy.typing import NDArray
@@ -95,3 +96,18 @@ class Solver(Protocol):
                 returns its best estimate with ``status == "deadline"``.
         """
         ...
+
+
+def fast_constructor(cls: type[Any]) -> Any:
+    """``cls.__new__`` bound to ``cls``, for building a plain frozen dataclass by filling
+    its ``__dict__`` directly: frozen dataclasses set every field through
+    ``object.__setattr__`` (≈ 0.3 µs a field), which matters for the values built every
+    round. The caller must set every field.
+
+    Raises:
+        TypeError: ``cls`` validates (``__post_init__``) or uses slots.
+    """
+    if hasattr(cls, "__post_init__") or hasattr(cls, "__slots__"):
+        raise TypeError(f"{cls.__name__} validates or uses slots: build it with __init__")
+    return functools.partial(object.__new__, cls)
+

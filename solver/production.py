@@ -26,7 +26,6 @@ the single-frame, deadline and batch paths all use them.
 from __future__ import annotations
 
 import contextlib
-import functools
 import math
 import time
 from collections.abc import Iterator
@@ -36,7 +35,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from solver.api import Angles, Measurements, SolveResult
+from solver.api import Angles, Measurements, SolveResult, fast_constructor
 from solver.body import Body
 from solver.errors import OptionError, ShapeError
 from solver.init import fibonacci_sphere, grid_spacing_rad, lost_threshold_table
@@ -621,15 +620,8 @@ def _compiled_entry(dispatcher: Any, args: tuple[Any, ...]) -> Any:
     return None if cres is None else cres.entry_point
 
 
-def _fast_constructor(cls: type[Any]) -> Any:
-    """``cls.__new__`` bound to cls, for filling ``__dict__`` of a plain frozen dataclass."""
-    if hasattr(cls, "__post_init__") or hasattr(cls, "__slots__"):
-        raise TypeError(f"{cls.__name__} validates or uses slots: build it with __init__")
-    return functools.partial(object.__new__, cls)
-
-
-_new_angles = _fast_constructor(Angles)
-_new_result = _fast_constructor(SolveResult)
+_new_angles = fast_constructor(Angles)
+_new_result = fast_constructor(SolveResult)
 
 
 def _check_int(name: str, v: object, lo: int) -> None:

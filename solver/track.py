@@ -52,7 +52,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from solver.api import Angles, Measurements, SolveResult
+from solver.api import Angles, Measurements, SolveResult, fast_constructor
 from solver.body import Body
 from solver.errors import OptionError
 
@@ -198,8 +198,8 @@ class Tracker:
                              for c in range(nc)]
         # which agents alone carry their group's offset (an extra unknown of their own)
         members = np.bincount(pb.group[pb.group >= 0], minlength=max(ng, 1))
-        self._unknowns = np.ascontiguousarray(np.where((pb.group >= 0) & (members[np.maximum(pb.group, 0)] == 1),
-                                  3, 2), dtype=np.int64)
+        alone = (pb.group >= 0) & (members[np.maximum(pb.group, 0)] == 1)
+        self._unknowns = np.ascontiguousarray(np.where(alone, 3, 2), dtype=np.int64)
         self._sigma = np.ascontiguousarray(body.sigma_matrix, dtype=np.float64)
         self._nlos_table = self.settings.nlos_prior_table()
         nb = max(ng, 1)
@@ -235,13 +235,15 @@ class Tracker:
         #: cumulative rejected ranges per (agent, anchor), for the status
         self.rejected = np.zeros((na, nr), dtype=np.int64)
         self._live = np.zeros(nc, dtype=bool)  # component has a track
+        self._all_live = self._any_live = False  # of _live, after each update
+        self._group_names = body.groups
         self._age = np.zeros(nc, dtype=np.int64)  # rounds since (re)initialised
         self._disagree = np.zeros(nc, dtype=np.int64)
         self._t: float | None = None
         self._predicted = False
         #: tracks started or restarted (per component) since construction
         self.tracks_started = 0
-        self._kern = None
+        self._kern: Any = None
         self._entries: dict[Any, Any] = {}
         self._state_names: dict[bytes, tuple[str, ...]] = {}
 
@@ -250,6 +252,7 @@ class Tracker:
         """Forget every track (hub reboot, long gap): the next round starts from its raw
         solve."""
         self._live[:] = False
+        self._all_live = self._any_live = False
         self._age[:] = 0
         self._disagree[:] = 0
         self._scale_agent[:] = 1.0
@@ -284,7 +287,7 @@ class Tracker:
     def predict(self, t_s: float) -> Angles | None:
         """The state moved on to hub time ``t_s`` (s); its angles are the raw solve's warm
         start (None while no component has a track; NaN for components without one)."""
-        if self._t is None or not self._live.any():
+        if self._t is None or not self._any_live:
             self._predicted = False
             return None
         s = self.settings
@@ -313,7 +316,7 @@ class Tracker:
         pb = self._pb
         s = self.settings
         if not self._predicted:
-            # no prediction for this round: the components without a live track only
+            # no prediction for this round: no track can go on
             self._live[:] = False
         self._predicted = False
         ranges = measurements.ranges_m
@@ -327,62 +330,58 @@ class Tracker:
             quality = self._no_quality
         elif quality.dtype != np.uint8 or not quality.flags.c_contiguous:
             quality = np.ascontiguousarray(quality, dtype=np.uint8)
-        masked, prior, finite = self._masked, self._prior, self._finite
-        self._call(k.prepare, ranges, sigma, quality, has_q, self._nlos_table, s.nlos_prior_good,
-                  masked, prior, finite)
         reinit = 0
         raw_valid = raw.valid
-        if not self._live.all():
+        if not self._all_live:
             for c in np.flatnonzero(~self._live).tolist():
                 if raw_valid[self._comp_agents[c]].all():
                     self._start(c, raw)
                     reinit += 1
-        raw_pos = _f64(raw.positions_m)
-        raw_cov = _f64(raw.covariance_m2)
-        self._call(k.update, masked, sigma, prior, s.nlos_mean_m,
-                 self._Up, self._Ep, self._Wp, self._Bp, self._BRp, self._Pp,
-                 pb.comp_ptr, pb.comp_agents, pb.comp_gptr, pb.comp_groups, pb.loc,
-                 self._glocal, pb.parent, pb.group, pb.anc_ptr, pb.anc_idx, pb.anchors,
-                 pb.lengths, pb.base,
-                 self._U, self._E, self._W, self._B, self._BR, self._P, self._pos, self._cov,
-                 self._n_used, self.rejected, self._nis_a, self._eta_a, self._nis_g,
-                 self._eta_g, self._cost)
-        if s.adapt_gain > 0.0:
-            self._call(k.adapt, self._nis_a, self._eta_a, self._scale_agent, s.adapt_gain, s.adapt_min,
-                    s.adapt_max)
-            self._call(k.adapt, self._nis_g, self._eta_g, self._scale_group, s.adapt_gain, s.adapt_min,
-                    s.adapt_max)
-        # tracks alive in this round (those dropped by check_lost still published it)
-        live_agents = self._live[self._comp_of]
-        self._call(k.check_lost, pb.comp_ptr, pb.comp_agents, self._live, self._disagree, self._n_used,
-                     finite, raw.status in _RAW_FIT_STATUSES, raw_valid, raw_pos, raw_cov,
-                     self._pos, self._cov, RAW_GATE_CHI2, s.reinit_after)
-        self._t = float(t_s)
+        offsets = self._raw_offsets
+        for i, g in enumerate(self._group_names):
+            offsets[i] = raw.offsets_m.get(g, math.nan)
         na = pb.n_agents
         az, po, std = np.empty(na), np.empty(na), np.empty(na)
         valid, coasting = np.empty(na, dtype=np.bool_), np.empty(na, dtype=np.bool_)
         rejected_now = np.empty(na, dtype=np.int64)
-        pos = self._pos.copy()
-        cov = self._cov.copy()
+        pos, cov = np.empty((na, 3)), np.empty((na, 3, 3))
         codes = np.empty(na, dtype=np.int8)
-        self._call(k.outputs, self._U, pos, cov, live_agents, s.max_position_std_m,
-                   self._n_used, finite, self._unknowns, self._comp_of, self._live, self._age,
-                   az, po, std, valid, coasting, rejected_now, codes)
         raw_res = np.empty(na)
-        offsets = self._raw_offsets
-        for i, g in enumerate(self.body.groups):
-            offsets[i] = raw.offsets_m.get(g, math.nan)
-        self._call(k.agent_residuals, masked, sigma, raw_pos, pb.group, offsets, pb.anchors, raw_res)
-        state = self._states(codes)
-        solution = SolveResult(
-            angles=Angles(azimuth=az, polar=po), positions_m=pos,
-            offsets_m=dict(zip(self.body.groups, self._B.tolist(), strict=False)),
+        used = np.empty(na, dtype=np.int64)
+        self._call(k.round_update, ranges, sigma, quality, has_q, self._nlos_table,
+                   s.nlos_prior_good, s.nlos_mean_m,
+                   self._Up, self._Ep, self._Wp, self._Bp, self._BRp, self._Pp,
+                   pb.comp_ptr, pb.comp_agents, pb.comp_gptr, pb.comp_groups, pb.loc,
+                   self._glocal, pb.parent, pb.group, pb.anc_ptr, pb.anc_idx, pb.anchors,
+                   pb.lengths, pb.base, self._comp_of, self._unknowns,
+                   self._U, self._E, self._W, self._B, self._BR, self._P, self._pos, self._cov,
+                   self._n_used, self.rejected, self._nis_a, self._eta_a, self._nis_g,
+                   self._eta_g, self._cost, self._scale_agent, self._scale_group,
+                   s.adapt_gain, s.adapt_min, s.adapt_max, self._live, self._disagree,
+                   self._age, raw.status in _RAW_FIT_STATUSES, raw_valid,
+                   _f64(raw.positions_m), _f64(raw.covariance_m2), offsets, RAW_GATE_CHI2,
+                   s.reinit_after, s.max_position_std_m, self._masked, self._prior,
+                   self._finite, pos, cov, az, po, std, valid, coasting, rejected_now, codes,
+                   raw_res)
+        used[:] = self._n_used
+        self._t = float(t_s)
+        self._all_live = bool(self._live.all())
+        self._any_live = self._all_live or bool(self._live.any())
+        # Built by filling __dict__ (see solver.api.fast_constructor): ≈ 6 µs less a round
+        angles = _new_angles()
+        angles.__dict__.update(azimuth=az, polar=po)
+        solution = _new_solution()
+        solution.__dict__.update(
+            angles=angles, positions_m=pos,
+            offsets_m=dict(zip(self._group_names, self._B.tolist(), strict=False)),
             iterations=raw.iterations, converged=raw.converged,
             residual_rms_m=raw.residual_rms_m, covariance_m2=cov, valid=valid,
             chi2_per_dof=raw.chi2_per_dof, status=raw.status)
-        return TrackResult(solution=solution, raw=raw, raw_residual_m=raw_res,
-                           coasting=coasting, ranges_used=self._n_used.copy(),
-                           ranges_rejected=rejected_now, state=state, reinitialised=reinit)
+        out = _new_track_result()
+        out.__dict__.update(solution=solution, raw=raw, raw_residual_m=raw_res,
+                            coasting=coasting, ranges_used=used, ranges_rejected=rejected_now,
+                            state=self._states(codes), reinitialised=reinit)
+        return out
 
     # -- helpers -------
     def _states(self, codes: NDArray[np.int8]) -> tuple[str, ...]:
@@ -423,12 +422,17 @@ class Tracker:
             self._Bp[g] = b if math.isfinite(b) else 0.0
             self._BRp[g] = 0.0
             self._scale_group[g] = 1.0
-            self._Pp[c, i, i] = INIT_OFFSET_STD_M ** 2 if math.isfinite(b) else UNKNOWN_OFFSET_VAR_M2
+            self._Pp[c, i, i] = (INIT_OFFSET_STD_M ** 2 if math.isfinite(b)
+                                 else UNKNOWN_OFFSET_VAR_M2)
             self._Pp[c, npos + i, npos + i] = INIT_OFFSET_RATE_STD_M_S ** 2
         self._live[c] = True
         self._age[c] = 0
         self._disagree[c] = 0
         self.tracks_started += 1
+
+
+_new_angles = fast_constructor(Angles)
+_new_solution = fast_constructor(SolveResult)
 
 
 def _unit(az: FloatArray, po: FloatArray) -> FloatArray:
@@ -442,3 +446,5 @@ def _f64(a: FloatArray) -> FloatArray:
         return a
     return np.ascontiguousarray(a, dtype=np.float64)
 
+
+_new_track_result = fast_constructor(TrackResult)

@@ -30,11 +30,16 @@ named tuple each time a function binds one (see ``solver/kernels/lm.py``).
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import numpy as np
 from numba import njit
+from numpy.typing import NDArray
 
-_OPTS = {"cache": True, "nogil": True, "fastmath": False, "error_model": "numpy"}
+#: Any numpy array the kernels take (their dtypes are in the docstrings).
+Arr = NDArray[Any]
+
+_OPTS: dict[str, Any] = {"cache": True, "nogil": True, "fastmath": False, "error_model": "numpy"}
 
 #: Track state of an agent by code, as :func:`outputs` writes it.
 STATE_NAMES = ("none", "init", "tracking")
@@ -53,7 +58,7 @@ REJECT_GAMMA = 0.5
 
 
 @njit(**_OPTS)
-def _tangent_basis(u, e):
+def _tangent_basis(u: Arr, e: Arr) -> None:
     """An orthonormal basis (e[0], e[1]) of the plane orthogonal to unit vector u."""
     # the axis least aligned with u gives a well-conditioned cross product
     ax = 0
@@ -78,7 +83,7 @@ def _tangent_basis(u, e):
 
 
 @njit(**_OPTS)
-def _rotate_along(u, t, angle, out_u, e):
+def _rotate_along(u: Arr, t: Arr, angle: float, out_u: Arr, e: Arr) -> None:
     """Move unit vector u by ``angle`` (rad) along the great circle towards tangent unit
     vector t; parallel-transport the basis ``e`` (2, 3) with it, so that rates in basis
     coordinates keep their meaning. Writes the new direction into ``out_u``."""
@@ -112,7 +117,7 @@ def _rotate_along(u, t, angle, out_u, e):
 
 
 @njit(**_OPTS)
-def _move(u, e, d0, d1, out_u):
+def _move(u: Arr, e: Arr, d0: float, d1: float, out_u: Arr) -> None:
     """Direction u moved by the tangent vector d0 e0 + d1 e1 (geodesic, |d| rad), basis
     transported; ``u``/``e`` are read, ``out_u`` written, ``e`` updated in place."""
     n = math.sqrt(d0 * d0 + d1 * d1)
@@ -127,7 +132,7 @@ def _move(u, e, d0, d1, out_u):
 
 
 @njit(**_OPTS)
-def _chol(a, n):
+def _chol(a: Arr, n: int) -> bool:
     """In-place Cholesky factor (lower) of the leading n×n block; False if not PD."""
     for j in range(n):
         s = a[j, j]
@@ -146,7 +151,7 @@ def _chol(a, n):
 
 
 @njit(**_OPTS)
-def _chol_solve(l, n, b):
+def _chol_solve(l: Arr, n: int, b: Arr) -> None:
     """Solve (L Lᵀ) x = b in place (b: vector of length ≥ n)."""
     for i in range(n):
         s = b[i]
@@ -161,7 +166,7 @@ def _chol_solve(l, n, b):
 
 
 @njit(**_OPTS)
-def _chol_inverse(l, n, out):
+def _chol_inverse(l: Arr, n: int, out: Arr) -> None:
     """(L Lᵀ)⁻¹ of the leading n×n block into ``out``."""
     col = np.empty(n)
     for j in range(n):
@@ -174,9 +179,10 @@ def _chol_inverse(l, n, out):
 
 
 @njit(**_OPTS)
-def predict(dt, U, E, W, B, BR, P, comp_ptr, comp_agents, comp_gptr, comp_groups,
-            q_angle, q_offset, phase_var, scale_agent, scale_group,
-            Up, Ep, Wp, Bp, BRp, Pp, live_agent, az, po):
+def predict(dt: float, U: Arr, E: Arr, W: Arr, B: Arr, BR: Arr, P: Arr, comp_ptr: Arr,
+        comp_agents: Arr, comp_gptr: Arr, comp_groups: Arr, q_angle: float, q_offset: float,
+        phase_var: float, scale_agent: Arr, scale_group: Arr, Up: Arr, Ep: Arr, Wp: Arr,
+        Bp: Arr, BRp: Arr, Pp: Arr, live_agent: Arr, az: Arr, po: Arr) -> None:
     """The state moved on by ``dt`` seconds into the ``*p`` arrays (the inputs stay), and
     the predicted directions as azimuth ``az`` / polar ``po`` (rad; NaN for agents
     without a live track).
@@ -232,7 +238,7 @@ def predict(dt, U, E, W, B, BR, P, comp_ptr, comp_agents, comp_gptr, comp_groups
 
 
 @njit(**_OPTS)
-def _emg_pdf(e, sd, mu):
+def _emg_pdf(e: float, sd: float, mu: float) -> float:
     """Density of sd·z + x, z standard normal, x exponential of mean mu (both > 0)."""
     lam = 1.0 / mu
     arg = (sd * sd * lam - e) / (math.sqrt(2.0) * sd)
@@ -242,7 +248,7 @@ def _emg_pdf(e, sd, mu):
 
 
 @njit(**_OPTS)
-def _los_gamma(e, v, prior_nlos, mu):
+def _los_gamma(e: float, v: float, prior_nlos: float, mu: float) -> float:
     """Posterior probability of line of sight for residual e (m), LOS variance v (m²)."""
     if prior_nlos <= 0.0:
         return 1.0
@@ -258,8 +264,8 @@ def _los_gamma(e, v, prior_nlos, mu):
 
 
 @njit(**_OPTS)
-def _forward(c, comp_ptr, comp_agents, loc, parent, base, lengths, Up, Ep, dpos,
-             u_it, pos, ju):
+def _forward(c: int, comp_ptr: Arr, comp_agents: Arr, loc: Arr, parent: Arr, base: Arr,
+        lengths: Arr, Up: Arr, Ep: Arr, dpos: Arr, u_it: Arr, pos: Arr, ju: Arr) -> None:
     """Directions, positions and direction Jacobians of component c at error state
     ``dpos`` (its first 2A entries are the agents' tangent coordinates)."""
     k0 = comp_ptr[c]
@@ -289,10 +295,10 @@ def _forward(c, comp_ptr, comp_agents, loc, parent, base, lengths, Up, Ep, dpos,
 
 
 @njit(**_OPTS)
-def _release_jumped_offsets(c, ranges, sigma, comp_ptr, comp_agents, comp_gptr, comp_groups,
-                            loc,
-                            glocal, parent, base, lengths, anchors, Up, Ep, Bp, Pp,
-                            dpos, u_it, pos, ju, M0):
+def _release_jumped_offsets(c: int, ranges: Arr, sigma: Arr, comp_ptr: Arr, comp_agents: Arr,
+        comp_gptr: Arr, comp_groups: Arr, loc: Arr, glocal: Arr, parent: Arr, base: Arr,
+        lengths: Arr, anchors: Arr, Up: Arr, Ep: Arr, Bp: Arr, Pp: Arr, dpos: Arr, u_it: Arr,
+        pos: Arr, ju: Arr, M0: Arr) -> None:
     """Free each offset of component c whose ranges, at the predicted pose, all move
     together beyond what its prior allows (median residual over ``JUMP_GATE`` σ).
 
@@ -348,11 +354,12 @@ def _release_jumped_offsets(c, ranges, sigma, comp_ptr, comp_agents, comp_gptr, 
 
 
 @njit(**_OPTS)
-def update(ranges, sigma, prior_nlos, nlos_mean_m, Up, Ep, Wp, Bp, BRp, Pp,
-           comp_ptr, comp_agents, comp_gptr, comp_groups, loc, glocal, parent, group,
-           anc_ptr, anc_idx, anchors, lengths, base,
-           U, E, W, B, BR, P, pos_out, cov_out, n_used, rejected, nis_agent, eta_agent,
-           nis_group, eta_group, comp_cost):
+def update(ranges: Arr, sigma: Arr, prior_nlos: Arr, nlos_mean_m: float, Up: Arr, Ep: Arr,
+        Wp: Arr, Bp: Arr, BRp: Arr, Pp: Arr, comp_ptr: Arr, comp_agents: Arr, comp_gptr: Arr,
+        comp_groups: Arr, loc: Arr, glocal: Arr, parent: Arr, group: Arr, anc_ptr: Arr,
+        anc_idx: Arr, anchors: Arr, lengths: Arr, base: Arr, U: Arr, E: Arr, W: Arr, B: Arr,
+        BR: Arr, P: Arr, pos_out: Arr, cov_out: Arr, n_used: Arr, rejected: Arr,
+        nis_agent: Arr, eta_agent: Arr, nis_group: Arr, eta_group: Arr, comp_cost: Arr) -> None:
     """The robust MAP update of every component from the predicted ``*p`` state and the
     round's ``ranges`` (m, NaN = missing) with ``sigma`` (m) and per-range NLOS prior
     probabilities ``prior_nlos``.
@@ -402,7 +409,7 @@ def update(ranges, sigma, prior_nlos, nlos_mean_m, Up, Ep, Wp, Bp, BRp, Pp,
             continue
         _chol_inverse(L, npos, prior_pp_inv)
         cost = 0.0
-        for step in range(MAX_STEPS):
+        for _ in range(MAX_STEPS):
             _forward(c, comp_ptr, comp_agents, loc, parent, base, lengths, Up, Ep, dpos,
                      u_it, pos, ju)
             # normal equations: (Λ + HᵀWH) δ = HᵀW (z − h(δᵢ) + H δᵢ)
@@ -580,7 +587,8 @@ def update(ranges, sigma, prior_nlos, nlos_mean_m, Up, Ep, Wp, Bp, BRp, Pp,
 
 
 @njit(**_OPTS)
-def agent_residuals(ranges, sigma, pos, group, offsets, anchors, out):
+def agent_residuals(ranges: Arr, sigma: Arr, pos: Arr, group: Arr, offsets: Arr,
+        anchors: Arr, out: Arr) -> None:
     """Per agent, the RMS of the range residuals z − ‖p − anchor‖ − b (m) of a solution
     with positions ``pos`` and group offsets ``offsets`` (NaN without ranges)."""
     for a in range(pos.shape[0]):
@@ -601,8 +609,8 @@ def agent_residuals(ranges, sigma, pos, group, offsets, anchors, out):
 
 
 @njit(**_OPTS)
-def prepare(ranges, sigma, quality, has_quality, nlos_table, prior_good, masked, prior,
-            finite):
+def prepare(ranges: Arr, sigma: Arr, quality: Arr, has_quality: bool, nlos_table: Arr,
+        prior_good: float, masked: Arr, prior: Arr, finite: Arr) -> None:
     """The ranges the update uses (``masked``: NaN where the quality byte says "not
     received"), each range's prior probability of NLOS from its quality byte, and per
     agent the number of usable ranges (``finite``)."""
@@ -622,7 +630,7 @@ def prepare(ranges, sigma, quality, has_quality, nlos_table, prior_good, masked,
 
 
 @njit(**_OPTS)
-def adapt(nis, eta, scale, gain, lo, hi):
+def adapt(nis: Arr, eta: Arr, scale: Arr, gain: float, lo: float, hi: float) -> None:
     """Process-noise scales from normalised corrections: log s += gain (min(ν/η, 4) − 1)
     where η > 0.05 (a correction the data could make), within [lo, hi]."""
     for i in range(scale.shape[0]):
@@ -632,7 +640,7 @@ def adapt(nis, eta, scale, gain, lo, hi):
 
 
 @njit(**_OPTS)
-def _mahalanobis3(d, c):
+def _mahalanobis3(d: Arr, c: Arr) -> float:
     """dᵀ c⁻¹ d for a 3-vector and a 3×3 covariance (inf when c is singular)."""
     a = np.empty((3, 3))
     for i in range(3):
@@ -648,8 +656,9 @@ def _mahalanobis3(d, c):
 
 
 @njit(**_OPTS)
-def check_lost(comp_ptr, comp_agents, live, disagree, used, finite, raw_ok, raw_valid,
-               raw_pos, raw_cov, pos, cov, gate, reinit_after):
+def check_lost(comp_ptr: Arr, comp_agents: Arr, live: Arr, disagree: Arr, used: Arr,
+        finite: Arr, raw_ok: bool, raw_valid: Arr, raw_pos: Arr, raw_cov: Arr, pos: Arr,
+        cov: Arr, gate: float, reinit_after: int) -> None:
     """Per live component: a round of disagreement is one where more of its ranges were
     rejected than accepted, or where the raw solve (when ``raw_ok`` and valid for every
     agent of it) lies beyond ``gate`` (χ², 3 dof per agent) of the track; after
@@ -684,8 +693,9 @@ def check_lost(comp_ptr, comp_agents, live, disagree, used, finite, raw_ok, raw_
 
 
 @njit(**_OPTS)
-def outputs(U, pos, cov, live_agent, max_std, n_used, finite, unknowns, comp_of, live,
-            age, az, po, std, valid, coasting, rejected_now, state):
+def outputs(U: Arr, pos: Arr, cov: Arr, live_agent: Arr, max_std: float, n_used: Arr,
+        finite: Arr, unknowns: Arr, comp_of: Arr, live: Arr, age: Arr, az: Arr, po: Arr,
+        std: Arr, valid: Arr, coasting: Arr, rejected_now: Arr, state: Arr) -> None:
     """Per agent: angles of the tracked direction, position σ (√ trace, m), validity
     (a live track with σ ≤ ``max_std``), coasting (fewer ranges accepted than unknowns)
     and the ranges rejected this round; NaN angles and σ for an agent without a track."""
@@ -712,3 +722,43 @@ def outputs(U, pos, cov, live_agent, max_std, n_used, finite, unknowns, comp_of,
         valid[a] = std[a] <= max_std
         coasting[a] = n_used[a] < unknowns[a]
         rejected_now[a] = finite[a] - n_used[a]
+
+
+@njit(**_OPTS)
+def round_update(ranges: Arr, sigma: Arr, quality: Arr, has_quality: bool, nlos_table: Arr,
+        prior_good: float, nlos_mean_m: float, Up: Arr, Ep: Arr, Wp: Arr, Bp: Arr, BRp: Arr,
+        Pp: Arr, comp_ptr: Arr, comp_agents: Arr, comp_gptr: Arr, comp_groups: Arr, loc: Arr,
+        glocal: Arr, parent: Arr, group: Arr, anc_ptr: Arr, anc_idx: Arr, anchors: Arr,
+        lengths: Arr, base: Arr, comp_of: Arr, unknowns: Arr, U: Arr, E: Arr, W: Arr, B: Arr,
+        BR: Arr, P: Arr, pos: Arr, cov: Arr, n_used: Arr, rejected: Arr, nis_a: Arr,
+        eta_a: Arr, nis_g: Arr, eta_g: Arr, cost: Arr, scale_agent: Arr, scale_group: Arr,
+        adapt_gain: float, adapt_min: float, adapt_max: float, live: Arr, disagree: Arr,
+        age: Arr, raw_ok: bool, raw_valid: Arr, raw_pos: Arr, raw_cov: Arr, raw_offsets: Arr,
+        gate: float, reinit_after: int, max_std: float, masked: Arr, prior: Arr, finite: Arr,
+        pos_out: Arr, cov_out: Arr, az: Arr, po: Arr, std: Arr, valid: Arr, coasting: Arr,
+        rejected_now: Arr, state: Arr, raw_res: Arr) -> None:
+    """One round after the tracks were started: :func:`prepare`, :func:`update`,
+    :func:`adapt` (agents and groups), :func:`check_lost`, :func:`outputs` (into copies
+    ``pos_out``/``cov_out`` of the state's positions and covariances) and
+    :func:`agent_residuals` of the raw solve, in one compiled call (each call from
+    Python costs microseconds of argument handling)."""
+    prepare(ranges, sigma, quality, has_quality, nlos_table, prior_good, masked, prior,
+            finite)
+    update(masked, sigma, prior, nlos_mean_m, Up, Ep, Wp, Bp, BRp, Pp, comp_ptr,
+           comp_agents, comp_gptr, comp_groups, loc, glocal, parent, group, anc_ptr, anc_idx,
+           anchors, lengths, base, U, E, W, B, BR, P, pos, cov, n_used, rejected, nis_a,
+           eta_a, nis_g, eta_g, cost)
+    if adapt_gain > 0.0:
+        adapt(nis_a, eta_a, scale_agent, adapt_gain, adapt_min, adapt_max)
+        adapt(nis_g, eta_g, scale_group, adapt_gain, adapt_min, adapt_max)
+    # the tracks alive in this round (one dropped by check_lost still published it)
+    live_agent = np.empty(comp_of.shape[0], dtype=np.bool_)
+    for a in range(comp_of.shape[0]):
+        live_agent[a] = live[comp_of[a]]
+    check_lost(comp_ptr, comp_agents, live, disagree, n_used, finite, raw_ok, raw_valid,
+               raw_pos, raw_cov, pos, cov, gate, reinit_after)
+    pos_out[:, :] = pos
+    cov_out[:, :, :] = cov
+    outputs(U, pos_out, cov_out, live_agent, max_std, n_used, finite, unknowns, comp_of,
+            live, age, az, po, std, valid, coasting, rejected_now, state)
+    agent_residuals(masked, sigma, raw_pos, group, raw_offsets, anchors, raw_res)

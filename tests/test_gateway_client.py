@@ -4,8 +4,8 @@ raised into a consumer; the watcher keeps going through a real session."""
 
 from __future__ import annotations
 
-import json
 import dataclasses
+import json
 import math
 import queue
 from typing import Any

@@ -5,6 +5,7 @@ capture made by the simulated hub and replayed through the gateway's pipeline.""
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import math
 
 import numpy as np
@@ -33,7 +34,7 @@ ARM = builtin_body("paper_arm")
 # --- numerics -----------------------------------------------------------------------
 
 unit3 = st.tuples(*(st.floats(-1, 1) for _ in range(3))).filter(
-    lambda v: 0.1 < math.sqrt(sum(x * x for x in v)))
+    lambda v: math.sqrt(sum(x * x for x in v)) > 0.1)
 
 
 @given(unit3, st.floats(-0.5, 0.5), st.floats(-0.5, 0.5))
@@ -93,9 +94,9 @@ def test_settings_out_of_range_are_refused_by_name(field: str, value: float) -> 
 
 
 def test_tracker_keys_are_checked_on_load() -> None:
-    with pytest.raises(ConfigError, match="tracker.adapt_min"):
+    with pytest.raises(ConfigError, match=r"tracker\.adapt_min"):
         config_from_dict({"tracker": {"adapt_min": 0.0}})
-    with pytest.raises(ConfigError, match="tracker.angle_accel_psd"):
+    with pytest.raises(ConfigError, match=r"tracker\.angle_accel_psd"):
         config_from_dict({"tracker": {"angle_accel_psd": "fast"}})
     cfg = config_from_dict({"tracker": {"enabled": False, "adapt_max": 50.0}})
     assert not cfg.tracker.enabled and cfg.tracker.settings().adapt_max == 50.0
@@ -179,7 +180,7 @@ def test_an_agent_without_ranges_coasts_and_stays_valid_while_its_sigma_allows()
     coast = [tr for _, _, tr in out[300:]]
     assert all(tr.coasting[1] and not tr.coasting[0] for tr in coast)
     std = [math.sqrt(np.trace(tr.solution.covariance_m2[1])) for tr in coast]
-    assert all(b > a for a, b in zip(std, std[1:], strict=False))  # grows every round
+    assert all(b > a for a, b in itertools.pairwise(std))  # grows every round
     valid = [bool(tr.solution.valid[1]) for tr in coast]
     assert valid[0] and not valid[-1]
     assert all(v == (sd <= 0.02) for v, sd in zip(valid, std, strict=True))
@@ -190,7 +191,7 @@ def test_no_track_until_the_raw_solve_is_valid_then_init() -> None:
     body = ARM.with_clock_case("synchronous")
     tracker = Tracker(body)
     rounds = list(_rounds(body, 3, np.random.default_rng(7)))
-    t, az, po, r = rounds[0]
+    t, _, _, r = rounds[0]
     empty = Measurements(ranges_m=np.full(r.shape, np.nan), quality=np.zeros(r.shape, np.uint8))
     solver = ProductionSolver(body)
     assert tracker.predict(t) is None
@@ -300,7 +301,7 @@ def test_a_lost_track_restarts_from_the_raw_solve() -> None:
 ], ids=["nlos-low-quality", "nlos-uninformative", "missing"])
 def test_nlos_and_missed_receptions_through_replay_meet_the_targets(radio, limit) -> None:
     out, truth = _replay("asynchronous", radio)
-    err_t, err_r, bound, rows = _errors(out, truth)
+    err_t, _, bound, rows = _errors(out, truth)
     ratio = np.sqrt((err_t ** 2).mean(0)) / np.sqrt((bound ** 2).mean(0))
     assert np.all(ratio <= limit), ratio
     invalid = np.mean([~r.solution.valid for r, _ in rows], axis=0)
