@@ -41,6 +41,11 @@ Arr = NDArray[Any]
 
 _OPTS: dict[str, Any] = {"cache": True, "nogil": True, "fastmath": False, "error_model": "numpy"}
 
+#: Rounds a new track is "init" and not valid: a start from a single round may be in a
+#: wrong basin (a cold start on the full body put a leg 1 m off with a good fit), and
+#: the following rounds, whose single-round solves start from the track, confirm it or
+#: restart it at their first disagreement.
+CONFIRM_ROUNDS = 3
 #: Track state of an agent by code, as :func:`outputs` writes it.
 STATE_NAMES = ("none", "init", "tracking")
 #: Most Gauss–Newton / reweighting steps per round and component.
@@ -163,19 +168,6 @@ def _chol_solve(l: Arr, n: int, b: Arr) -> None:
         for k in range(i + 1, n):
             s -= l[k, i] * b[k]
         b[i] = s / l[i, i]
-
-
-@njit(**_OPTS)
-def _chol_inverse(l: Arr, n: int, out: Arr) -> None:
-    """(L Lᵀ)⁻¹ of the leading n×n block into ``out``."""
-    col = np.empty(n)
-    for j in range(n):
-        for i in range(n):
-            col[i] = 0.0
-        col[j] = 1.0
-        _chol_solve(l, n, col)
-        for i in range(n):
-            out[i, j] = col[i]
 
 
 @njit(**_OPTS)
@@ -380,11 +372,11 @@ def update(ranges: Arr, sigma: Arr, prior_nlos: Arr, nlos_mean_m: float, Up: Arr
     rhs = np.empty(nmax)
     dpos = np.zeros(nmax)
     dnew = np.empty(nmax)
-    prior_pp_inv = np.empty((nmax, nmax))
     u_it = np.empty((na, 3))
     pos = np.empty((na, 3))
     ju = np.empty((na, 3, 2))
-    h = np.zeros(nmax)
+    hidx = np.empty(nmax, dtype=np.int64)  # a range row's non-zero columns ...
+    hval = np.empty(nmax)  # ... and values
     gam = np.ones((na, nr))
     for a in range(na):
         n_used[a] = 0
@@ -401,13 +393,12 @@ def update(ranges: Arr, sigma: Arr, prior_nlos: Arr, nlos_mean_m: float, Up: Arr
                                 comp_groups, loc,
                                 glocal, parent, base, lengths, anchors, Up, Ep, Bp, Pp,
                                 dpos, u_it, pos, ju, M)
-        for i in range(npos):
-            for j in range(npos):
-                L[i, j] = Pp[c, i, j]
+        prior_pp = Pp[c, :npos, :npos].copy()
+        L[:npos, :npos] = prior_pp
         if not _chol(L, npos):
             # a broken prior (should not happen): keep the prediction
             continue
-        _chol_inverse(L, npos, prior_pp_inv)
+        prior_pp_inv = np.linalg.inv(prior_pp)
         cost = 0.0
         for _ in range(MAX_STEPS):
             _forward(c, comp_ptr, comp_agents, loc, parent, base, lengths, Up, Ep, dpos,
@@ -433,44 +424,50 @@ def update(ranges: Arr, sigma: Arr, prior_nlos: Arr, nlos_mean_m: float, Up: Arr
                     nx = dx / d
                     ny = dy / d
                     nz = dz / d
-                    for i in range(npos):
-                        h[i] = 0.0
+                    # the row's non-zeros: the angles of the agent's chain, its offset
+                    nz_n = 0
                     pred = d
                     if g >= 0:
                         pred += Bp[group[a]] + dpos[2 * na_c + g]
-                        h[2 * na_c + g] = 1.0
+                        hidx[0] = 2 * na_c + g
+                        hval[0] = 1.0
+                        nz_n = 1
                     for t in range(anc_ptr[a], anc_ptr[a + 1]):
                         m = anc_idx[t]
                         km = loc[m]
                         for i in range(2):
-                            h[2 * km + i] = lengths[m] * (nx * ju[m, 0, i] + ny * ju[m, 1, i]
-                                                          + nz * ju[m, 2, i])
+                            hidx[nz_n] = 2 * km + i
+                            hval[nz_n] = lengths[m] * (nx * ju[m, 0, i] + ny * ju[m, 1, i]
+                                                       + nz * ju[m, 2, i])
+                            nz_n += 1
                     e = z - pred
                     # the residual's spread: noise plus the state's current uncertainty
                     hv = 0.0
-                    for i in range(npos):
-                        if h[i] != 0.0:
-                            for j2 in range(npos):
-                                hv += h[i] * M[i, j2] * h[j2]
+                    hd = 0.0
+                    for i in range(nz_n):
+                        ii = hidx[i]
+                        hd += hval[i] * dpos[ii]
+                        for j2 in range(nz_n):
+                            hv += hval[i] * M[ii, hidx[j2]] * hval[j2]
                     gm = _los_gamma(e, s * s + hv, prior_nlos[a, j], nlos_mean_m)
                     gam[a, j] = gm
                     w = gm / (s * s)
                     cost += w * e * e
-                    hd = 0.0
-                    for i in range(npos):
-                        hd += h[i] * dpos[i]
                     r = e + hd
-                    for i in range(npos):
-                        if h[i] != 0.0:
-                            rhs[i] += w * h[i] * r
-                            for j2 in range(npos):
-                                Lp[i, j2] += w * h[i] * h[j2]
+                    for i in range(nz_n):
+                        ii = hidx[i]
+                        wh = w * hval[i]
+                        rhs[ii] += wh * r
+                        for j2 in range(nz_n):
+                            Lp[ii, hidx[j2]] += wh * hval[j2]
+            # a copy (_chol factors Lp in place; a full-size slice would be a view)
+            info = Lp[:npos, :npos].copy()
             if not _chol(Lp, npos):
                 break
             for i in range(npos):
                 dnew[i] = rhs[i]
             _chol_solve(Lp, npos, dnew)
-            _chol_inverse(Lp, npos, M)
+            M[:npos, :npos] = np.linalg.inv(info)
             moved = 0.0
             for i in range(npos):
                 moved = max(moved, abs(dnew[i] - dpos[i]))
@@ -484,37 +481,22 @@ def update(ranges: Arr, sigma: Arr, prior_nlos: Arr, nlos_mean_m: float, Up: Arr
         Ppost[:npos, :npos] = M[:npos, :npos]
         # the rates by regression on the positions: δv = P_vp P_pp⁻¹ δp, and
         # P⁺ = P − G (P_pp − P⁺_pp) Gᵀ with G = [I; P_vp P_pp⁻¹]
-        G = np.zeros((2 * npos, npos))
-        for i in range(npos):
-            G[i, i] = 1.0
-            for j in range(npos):
-                s = 0.0
-                for t in range(npos):
-                    s += Pp[c, npos + i, t] * prior_pp_inv[t, j]
-                G[npos + i, j] = s
-        D = np.empty((npos, npos))
-        for i in range(npos):
-            for j in range(npos):
-                D[i, j] = Pp[c, i, j] - Ppost[i, j]
-        GD = G @ D
+        gv = np.ascontiguousarray(Pp[c, npos:2 * npos, :npos]) @ prior_pp_inv
+        dd = prior_pp - np.ascontiguousarray(Ppost[:npos, :npos])
+        gd = gv @ dd
+        P[c, :npos, :npos] = prior_pp - dd
+        pv = np.ascontiguousarray(Pp[c, :npos, npos:2 * npos]) - dd @ gv.T
+        P[c, :npos, npos:2 * npos] = pv
+        P[c, npos:2 * npos, :npos] = pv.T
+        P[c, npos:2 * npos, npos:2 * npos] = (
+            np.ascontiguousarray(Pp[c, npos:2 * npos, npos:2 * npos]) - gd @ gv.T)
         nfull = 2 * npos
-        for i in range(nfull):
-            for j in range(nfull):
-                s = 0.0
-                for t in range(npos):
-                    s += GD[i, t] * G[j, t]
-                P[c, i, j] = Pp[c, i, j] - s
         for i in range(nfull):  # symmetric against round-off
             for j in range(i):
                 x = 0.5 * (P[c, i, j] + P[c, j, i])
                 P[c, i, j] = x
                 P[c, j, i] = x
-        dvel = np.zeros(npos)
-        for i in range(npos):
-            s = 0.0
-            for j in range(npos):
-                s += G[npos + i, j] * dpos[j]
-            dvel[i] = s
+        dvel = gv @ np.ascontiguousarray(dpos[:npos])
         # normalised corrections against their expectation (adaptive process noise)
         # (the marginal prior of each agent's two angles: the inverse of its 2×2 block)
         for k in range(na_c):
@@ -656,13 +638,14 @@ def _mahalanobis3(d: Arr, c: Arr) -> float:
 
 
 @njit(**_OPTS)
-def check_lost(comp_ptr: Arr, comp_agents: Arr, live: Arr, disagree: Arr, used: Arr,
+def check_lost(comp_ptr: Arr, comp_agents: Arr, live: Arr, disagree: Arr, age: Arr, used: Arr,
         finite: Arr, raw_ok: bool, raw_valid: Arr, raw_pos: Arr, raw_cov: Arr, pos: Arr,
         cov: Arr, gate: float, reinit_after: int) -> None:
     """Per live component: a round of disagreement is one where more of its ranges were
     rejected than accepted, or where the raw solve (when ``raw_ok`` and valid for every
     agent of it) lies beyond ``gate`` (χ², 3 dof per agent) of the track; after
-    ``reinit_after`` in a row the component's track is dropped (``live`` False)."""
+    ``reinit_after`` in a row the component's track is dropped (``live`` False); a track
+    younger than :data:`CONFIRM_ROUNDS` rounds (``age``) at its first."""
     d = np.empty(3)
     c3 = np.empty((3, 3))
     for c in range(comp_ptr.shape[0] - 1):
@@ -688,7 +671,8 @@ def check_lost(comp_ptr: Arr, comp_agents: Arr, live: Arr, disagree: Arr, used: 
                     bad = True
                     break
         disagree[c] = disagree[c] + 1 if bad else 0
-        if disagree[c] >= reinit_after:
+        # a track still being confirmed goes at its first disagreement
+        if disagree[c] >= (1 if age[c] < CONFIRM_ROUNDS else reinit_after):
             live[c] = False
 
 
@@ -697,14 +681,15 @@ def outputs(U: Arr, pos: Arr, cov: Arr, live_agent: Arr, max_std: float, n_used:
         finite: Arr, unknowns: Arr, comp_of: Arr, live: Arr, age: Arr, az: Arr, po: Arr,
         std: Arr, valid: Arr, coasting: Arr, rejected_now: Arr, state: Arr) -> None:
     """Per agent: angles of the tracked direction, position σ (√ trace, m), validity
-    (a live track with σ ≤ ``max_std``), coasting (fewer ranges accepted than unknowns)
+    (a live track confirmed for :data:`CONFIRM_ROUNDS` rounds, with σ ≤ ``max_std``),
+    coasting (fewer ranges accepted than unknowns)
     and the ranges rejected this round; NaN angles and σ for an agent without a track."""
     for c in range(live.shape[0]):
         if live[c]:
             age[c] += 1
     for a in range(U.shape[0]):
         c = comp_of[a]
-        state[a] = 0 if not live_agent[a] else (1 if age[c] <= 1 else 2)
+        state[a] = 0 if not live_agent[a] else (1 if age[c] <= CONFIRM_ROUNDS else 2)
         if not live_agent[a]:
             pos[a, :] = math.nan
             cov[a, :, :] = math.nan
@@ -719,7 +704,7 @@ def outputs(U: Arr, pos: Arr, cov: Arr, live_agent: Arr, max_std: float, n_used:
         po[a] = math.acos(min(1.0, max(-1.0, U[a, 2])))
         tr = cov[a, 0, 0] + cov[a, 1, 1] + cov[a, 2, 2]
         std[a] = math.sqrt(tr) if tr > 0.0 else 0.0
-        valid[a] = std[a] <= max_std
+        valid[a] = std[a] <= max_std and age[c] > CONFIRM_ROUNDS
         coasting[a] = n_used[a] < unknowns[a]
         rejected_now[a] = finite[a] - n_used[a]
 
@@ -755,7 +740,7 @@ def round_update(ranges: Arr, sigma: Arr, quality: Arr, has_quality: bool, nlos_
     live_agent = np.empty(comp_of.shape[0], dtype=np.bool_)
     for a in range(comp_of.shape[0]):
         live_agent[a] = live[comp_of[a]]
-    check_lost(comp_ptr, comp_agents, live, disagree, n_used, finite, raw_ok, raw_valid,
+    check_lost(comp_ptr, comp_agents, live, disagree, age, n_used, finite, raw_ok, raw_valid,
                raw_pos, raw_cov, pos, cov, gate, reinit_after)
     pos_out[:, :] = pos
     cov_out[:, :, :] = cov

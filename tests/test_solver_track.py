@@ -190,7 +190,7 @@ def test_an_agent_without_ranges_coasts_and_stays_valid_while_its_sigma_allows()
 def test_no_track_until_the_raw_solve_is_valid_then_init() -> None:
     body = ARM.with_clock_case("synchronous")
     tracker = Tracker(body)
-    rounds = list(_rounds(body, 3, np.random.default_rng(7)))
+    rounds = list(_rounds(body, 6, np.random.default_rng(7)))
     t, _, _, r = rounds[0]
     empty = Measurements(ranges_m=np.full(r.shape, np.nan), quality=np.zeros(r.shape, np.uint8))
     solver = ProductionSolver(body)
@@ -199,7 +199,10 @@ def test_no_track_until_the_raw_solve_is_valid_then_init() -> None:
     assert tr.state == ("none", "none") and not tr.solution.valid.any()
     assert np.isnan(tr.solution.positions_m).all()
     out = _track(body, rounds[1:], tracker, solver)
-    assert out[0][2].state == ("init", "init") and out[1][2].state == ("tracking", "tracking")
+    states = [tr.state for _, _, tr in out]
+    assert states[:3] == [("init", "init")] * 3
+    assert not any(tr.solution.valid.any() for _, _, tr in out[:3])
+    assert states[3] == ("tracking", "tracking") and out[3][2].solution.valid.all()
 
 
 # --- the posterior bound --------------------------------------------------------------
@@ -330,3 +333,22 @@ def test_a_hub_reboot_restarts_the_tracks() -> None:
     assert after.predictor_reset == "reboot"
     assert after.track.state == ("init", "init")
     assert pipe.tracker_status()["tracks_started"] == 2
+
+
+@pytest.mark.parametrize("seed", [0, 2])
+def test_a_full_body_cold_start_is_right_or_says_it_is_not(seed: int) -> None:
+    """The robust-tracking issue's case: the first single-round solve of a full-body
+    capture put a leg a metre off with a good fit. New tracks are "init" and not valid
+    until the next rounds confirm them; a disagreement restarts them at once."""
+    body = builtin_body("full_body")
+    hub = SimulatedHub(SimConfig(body="full_body", motion="random", seed=seed))
+    data, truths = hub.stream(40)
+    truth = {t.seq: t for t in truths}
+    cfg = dataclasses.replace(default_config(), body=body)
+    out: list[RoundResult] = []
+    replay(cfg, [data], lambda r, d: out.append(r), pipeline=Pipeline(cfg))
+    for r in out:
+        err = np.linalg.norm(r.solution.positions_m - truth[r.seq].positions_m, axis=1)
+        assert not np.any(r.solution.valid & (err > 0.10)), (r.seq, err, r.track.state)
+    assert out[0].track.state[0] == "init" and not out[0].solution.valid.any()
+    assert out[-1].solution.valid.all()
