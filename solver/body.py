@@ -14,6 +14,9 @@ Conventions (SI units throughout):
 * Clock groups: each agent names one. The reserved name :data:`ANCHOR_CLOCK`
   means "synchronised with the anchors" (no offset). All other groups carry one
   unknown range offset b_k shared by their members.
+* An optional :class:`Torso` volume describes the body that the anchors sit on. The
+  solver ignores it; the simulator uses it to decide which links the torso blocks
+  (body shadowing, ``sim_device.shadowing``).
 """
 
 from __future__ import annotations
@@ -80,6 +83,57 @@ class Agent:
 
 
 @dataclass(frozen=True)
+class TorsoCut:
+    """A plane that trims the torso volume: the side ``normal`` points to is cut away.
+
+    ``point_m``: a point of the plane, m; ``normal``: its outward normal (any length;
+    only the direction counts).
+    """
+
+    point_m: Vec3
+    normal: Vec3
+
+
+@dataclass(frozen=True)
+class Torso:
+    """The torso as a volume: an elliptic cylinder along the body's y axis.
+
+    The cross-section is the ellipse centred at ``center_xz_m`` (x, z in the body
+    frame, m) with semi-axes ``half_width_m`` along x and ``half_depth_m`` along z; the
+    cylinder runs from ``top_y_m`` down to ``bottom_y_m`` (y points down the torso, so
+    ``top_y_m < bottom_y_m``). Optional ``cuts`` trim it with planes (e.g. the upper
+    chest, which slopes back towards the neck). A point is inside when it is inside the
+    ellipse, between the two faces and behind every cut: the volume is convex.
+
+    Anchors sit on the torso's surface, so a link's last centimetres before its anchor
+    graze or dip into the volume even when nothing blocks it: the simulator ignores the
+    last ``anchor_margin_m`` (m) of every link at the anchor's end. An anchor may be
+    at most that deep inside the volume.
+
+    Only the simulator uses the torso (which links it blocks); the solver ignores it.
+    """
+
+    center_xz_m: tuple[float, float]
+    half_width_m: float
+    half_depth_m: float
+    top_y_m: float
+    bottom_y_m: float
+    anchor_margin_m: float = 0.03
+    cuts: tuple[TorsoCut, ...] = ()
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain-data form (the TOML ``[torso]`` table)."""
+        out: dict[str, Any] = {
+            "center_xz_m": list(self.center_xz_m), "half_width_m": self.half_width_m,
+            "half_depth_m": self.half_depth_m, "top_y_m": self.top_y_m,
+            "bottom_y_m": self.bottom_y_m, "anchor_margin_m": self.anchor_margin_m}
+        if self.cuts:
+            out["cuts"] = [{"point_m": list(c.point_m), "normal": list(c.normal)}
+                           for c in self.cuts]
+        return out
+
+
+@dataclass(frozen=True)
 class Body:
     """A complete body definition; validated on construction.
 
@@ -93,6 +147,7 @@ class Body:
     agents: tuple[Agent, ...]
     range_sigma_m: float = PAPER_SIGMA_M
     description: str = field(default="", compare=False)
+    torso: Torso | None = None
 
     def __post_init__(self) -> None:
         _validate(self)
@@ -224,7 +279,7 @@ class Body:
 
     def to_dict(self) -> dict[str, Any]:
         """Plain-data form (the TOML schema), e.g. for publishing the effective config."""
-        return {
+        out: dict[str, Any] = {
             "name": self.name,
             "description": self.description,
             "range_sigma_m": self.range_sigma_m,
@@ -242,6 +297,9 @@ class Body:
                 for a in self.agents
             ],
         }
+        if self.torso is not None:
+            out["torso"] = self.torso.to_dict()
+        return out
 
 
 def _validate(body: Body) -> None:
@@ -286,6 +344,28 @@ def _validate(body: Body) -> None:
         ):
             raise BodyError(f"{key}.range_sigma_m: {ag.range_sigma_m} must be positive (m)")
         placed.add(ag.name)
+    if body.torso is not None:
+        _validate_torso(body.torso)
+
+
+def _validate_torso(t: Torso) -> None:
+    if len(t.center_xz_m) != 2 or not all(math.isfinite(float(v)) for v in t.center_xz_m):
+        raise BodyError(f"torso.center_xz_m: {list(t.center_xz_m)!r} must be two finite "
+                        "numbers (x, z in m)")
+    for key in ("half_width_m", "half_depth_m"):
+        v = getattr(t, key)
+        if not (math.isfinite(v) and v > 0):
+            raise BodyError(f"torso.{key}: {v} must be a positive length (m)")
+    if not t.top_y_m < t.bottom_y_m:
+        raise BodyError(f"torso.bottom_y_m: {t.bottom_y_m} must be below top_y_m "
+                        f"{t.top_y_m} (y points down the torso, so bottom_y_m > top_y_m)")
+    if not (math.isfinite(t.anchor_margin_m) and 0.0 <= t.anchor_margin_m <= 0.2):
+        raise BodyError(f"torso.anchor_margin_m: {t.anchor_margin_m} must be in 0..0.2 m")
+    for i, c in enumerate(t.cuts):
+        _check_vec(c.point_m, f"torso.cuts[{i}].point_m")
+        _check_vec(c.normal, f"torso.cuts[{i}].normal")
+        if not any(float(v) != 0.0 for v in c.normal):
+            raise BodyError(f"torso.cuts[{i}].normal: must not be the zero vector")
 
 
 def _check_vec(v: Sequence[float], key: str) -> None:
@@ -303,7 +383,10 @@ def _check_name(name: str, seen: set[str], key: str) -> None:
 
 # --- loading -----------------------------------------------------------------------------
 
-_TOP_KEYS = {"name", "description", "range_sigma_m", "anchors", "joints", "agents"}
+_TOP_KEYS = {"name", "description", "range_sigma_m", "anchors", "joints", "agents", "torso"}
+_TORSO_KEYS = {"center_xz_m", "half_width_m", "half_depth_m", "top_y_m", "bottom_y_m",
+               "anchor_margin_m", "cuts"}
+_CUT_KEYS = {"point_m", "normal"}
 _ANCHOR_KEYS = {"name", "position_m", "rx_delay_ticks"}
 _JOINT_KEYS = {"name", "position_m"}
 _AGENT_KEYS = {"name", "radio_id", "length_m", "parent", "clock_group", "tx_delay_ticks",
@@ -361,6 +444,7 @@ def body_from_dict(data: Mapping[str, Any], where: str = "body") -> Body:
             range_sigma_m=_num(data.get("range_sigma_m", PAPER_SIGMA_M),
                                f"{where}.range_sigma_m"),
             description=str(data.get("description", "")),
+            torso=_torso(data["torso"], f"{where}.torso") if "torso" in data else None,
         )
     except BodyError as exc:
         msg = str(exc)
@@ -442,6 +526,28 @@ def _num(v: Any, key: str) -> float:
     if not math.isfinite(v):  # TOML has nan and inf; no body quantity can be either
         raise BodyError(f"{key}: {v!r} must be a finite number")
     return float(v)
+
+
+def _torso(t: Any, key: str) -> Torso:
+    _check_keys(t, _TORSO_KEYS, key)
+    c = _req(t, "center_xz_m", key)
+    if not isinstance(c, list) or len(c) != 2:
+        raise BodyError(f"{key}.center_xz_m: {c!r} must be a list of two numbers (x, z in m)")
+    return Torso(
+        center_xz_m=(_num(c[0], f"{key}.center_xz_m"), _num(c[1], f"{key}.center_xz_m")),
+        half_width_m=_num(_req(t, "half_width_m", key), f"{key}.half_width_m"),
+        half_depth_m=_num(_req(t, "half_depth_m", key), f"{key}.half_depth_m"),
+        top_y_m=_num(_req(t, "top_y_m", key), f"{key}.top_y_m"),
+        bottom_y_m=_num(_req(t, "bottom_y_m", key), f"{key}.bottom_y_m"),
+        anchor_margin_m=_num(t.get("anchor_margin_m", 0.03), f"{key}.anchor_margin_m"),
+        cuts=tuple(
+            TorsoCut(point_m=_vec(_req(c, "point_m", f"{key}.cuts[{i}]"),
+                                  f"{key}.cuts[{i}].point_m"),
+                     normal=_vec(_req(c, "normal", f"{key}.cuts[{i}]"),
+                                 f"{key}.cuts[{i}].normal"))
+            for i, c in enumerate(_tables(t, "cuts", key, _CUT_KEYS))
+        ),
+    )
 
 
 def _vec(v: Any, key: str) -> Vec3:
