@@ -38,6 +38,7 @@ from sim_device.links import open_link
 from sim_device.motion import MOTIONS
 from sim_device.radio import RadioConfig
 from sim_device.runner import run
+from sim_device.shadowing import ShadowingConfig
 from solver.body import BUILTIN_BODIES, CLOCK_CASES
 
 _EPILOG = """\
@@ -52,6 +53,8 @@ examples:
       a faulty hub for socket://127.0.0.1:PORT (the port is printed).
   uwb-sim --link pty:/tmp/hub0 --unplug-at 3 --unplug-for 2 --duration 10
       the pty and /tmp/hub0 vanish at 3 s and return at 5 s.
+  uwb-sim --link pty:/tmp/hub0 --shadowing on --motion random
+      the torso blocks the links that cross it: biased, low-quality or missed.
 
 See docs/sim.md for the truth-file format, the noise model and the faults."""
 
@@ -141,6 +144,24 @@ def build_parser() -> argparse.ArgumentParser:
                    help="counters start within seconds of the 40-bit wrap (default) or "
                    "anywhere")
 
+    sh = ShadowingConfig()
+    g = p.add_argument_group("body shadowing (the body's [torso] blocks the links that cross "
+                             "it; docs/sim.md)")
+    g.add_argument("--shadowing", choices=("on", "off"), default="off",
+                   help="decide line of sight geometrically every round (default off)")
+    g.add_argument("--shadow-bias-m", type=float, default=sh.bias_mean_m, metavar="M",
+                   help="mean extra range of a shadowed reception, log-normal, m "
+                   f"(default {sh.bias_mean_m:g})")
+    g.add_argument("--shadow-bias-sigma", type=float, default=sh.bias_sigma_ln,
+                   metavar="S", help="standard deviation of the bias's logarithm "
+                   f"(default {sh.bias_sigma_ln:g}: 90 %% within 0.4..2x the mean)")
+    g.add_argument("--shadow-quality", type=int, nargs=2, default=sh.quality,
+                   metavar=("LO", "HI"), help="quality byte of shadowed receptions, uniform "
+                   f"(default {sh.quality[0]} {sh.quality[1]}; line of sight: 200 255)")
+    g.add_argument("--shadow-miss-prob", type=float, default=sh.miss_prob, metavar="P",
+                   help="probability that a shadowed reception is missed (quality 0) "
+                   f"(default {sh.miss_prob:g})")
+
     g = p.add_argument_group("faults (rates are probabilities per frame)")
     for name in ALL_FAULTS:
         g.add_argument(f"--{name.replace('_', '-')}", type=float, default=0.0, metavar="RATE",
@@ -189,6 +210,13 @@ def config_from_args(args: argparse.Namespace) -> SimConfig:
             miss_prob=args.miss_prob,
             jitter_s=args.jitter_s,
             dead_anchors=tuple(args.dead_anchor),
+        ),
+        shadowing=ShadowingConfig(
+            enabled=args.shadowing == "on",
+            bias_mean_m=args.shadow_bias_m,
+            bias_sigma_ln=args.shadow_bias_sigma,
+            quality=(args.shadow_quality[0], args.shadow_quality[1]),
+            miss_prob=args.shadow_miss_prob,
         ),
         faults=FaultConfig(
             rates=rates,

@@ -26,6 +26,7 @@ plus reboot/unplug/replug events. Events are also collected in ``hub.events``.
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import math
 from collections.abc import Callable, Iterator, Mapping
@@ -54,6 +55,7 @@ from sim_device.errors import ConfigError, SimError
 from sim_device.faults import FaultConfig, FaultInjector
 from sim_device.motion import FileMotion, Motion, make_motion
 from sim_device.radio import Radio, RadioConfig
+from sim_device.shadowing import Shadowing, ShadowingConfig
 from solver.body import ANCHOR_CLOCK, BUILTIN_BODIES, CLOCK_CASES, Body, resolve_body
 from solver.errors import BodyError
 from solver.kinematics import positions
@@ -88,6 +90,7 @@ class SimConfig:
     blink_spacing_s: float | None = None
     clocks: ClockSettings = field(default_factory=ClockSettings)
     radio: RadioConfig = field(default_factory=RadioConfig)
+    shadowing: ShadowingConfig = field(default_factory=ShadowingConfig)
     faults: FaultConfig = field(default_factory=FaultConfig)
     start_seq: int = 65_000
     hub_serial: int = 0x51D0_0001
@@ -127,6 +130,8 @@ class RoundTruth:
 
     Per agent (body order): ``azimuth``/``polar`` (rad), ``positions_m`` (n, 3) and
     ``distances_m`` (n, n_anchors) at that agent's own blink instant ``blink_t_s``;
+    ``nlos``, ``missed``, ``shadowed`` (n, n_anchors): received with an NLOS bias,
+    not received, blocked by the torso; ``nlos_bias_m``: that bias, m (0 elsewhere);
     ``range_offset_m``: the clock term of its pseudo-ranges, c·T·wrap40(H − A) at
     the blink (H the anchors' clock, A the agent's; 0 for synchronised agents), so
     rho_ij = distances_m[j, i] + range_offset_m[j] + noise. ``clocks``: per clock
@@ -157,6 +162,8 @@ class RoundTruth:
     quality: NDArray[np.uint8]
     nlos: NDArray[np.bool_]
     missed: NDArray[np.bool_]
+    shadowed: NDArray[np.bool_]
+    nlos_bias_m: FloatArray
     sigma_m: FloatArray
     faults: tuple[str, ...] = ()
     delivered: bool = True
@@ -175,6 +182,7 @@ class RoundTruth:
         pos = np.round(self.positions_m, 8).tolist()
         dist = np.round(self.distances_m, 8).tolist()
         quality = self.quality.tolist()
+        bias = np.round(self.nlos_bias_m, 8).tolist()
         return {
             "round": self.round,
             "boot": self.boot,
@@ -200,6 +208,8 @@ class RoundTruth:
                     "quality": quality[j],
                     "nlos": np.nonzero(self.nlos[j])[0].tolist(),
                     "missed": np.nonzero(self.missed[j])[0].tolist(),
+                    "shadowed": np.nonzero(self.shadowed[j])[0].tolist(),
+                    "nlos_bias_m": bias[j],
                 }
                 for j, (name, rid, grp) in enumerate(
                     zip(self.agent_names, self.radio_ids, self.agent_groups, strict=True)
@@ -247,7 +257,9 @@ class SimulatedHub:
         self.config = config
         self.body = _resolve_body(config.body, config.clock_case)
         body = self.body
-        seeds = np.random.SeedSequence(config.seed).spawn(4)
+        # One generator per concern, so switching one on leaves the others' draws alone
+        # (spawn(n)'s first children do not depend on n: older runs replay unchanged).
+        seeds = np.random.SeedSequence(config.seed).spawn(6)
         self._clock_rng = np.random.default_rng(seeds[0])
         motion_seed = int(seeds[3].generate_state(1)[0])
         if config.motion_file is not None:
@@ -281,6 +293,8 @@ class SimulatedHub:
         self.radio = Radio(config.radio, np.array([a.rx_delay_ticks for a in body.anchors]),
                            np.random.default_rng(seeds[1]))
         self.faults = FaultInjector(config.faults, np.random.default_rng(seeds[2]))
+        self.shadowing = (Shadowing(config.shadowing, body, np.random.default_rng(seeds[5]))
+                          if config.shadowing.enabled else None)
         for i in config.radio.dead_anchors:
             if i >= body.n_anchors:
                 raise ConfigError(
@@ -325,6 +339,9 @@ class SimulatedHub:
             "groups": {name: {"rate_ppm": gc.rate_ppm} for name, gc in self.group_clocks.items()},
             "sigma_m": self._eff_sigma.tolist(),
             "blink_spacing_s": self.spacing_ticks * TICK_S,
+            "shadowing": (dataclasses.asdict(self.config.shadowing)
+                          if self.shadowing is not None else None),
+            "torso": body.torso.to_dict() if body.torso is not None else None,
         }
 
     def emissions(self) -> Iterator[Emission]:
@@ -519,7 +536,8 @@ class SimulatedHub:
         for j in range(n):
             pos[j] = positions(body, az_all[j], po_all[j])[j]
         dist = np.linalg.norm(pos[:, None, :] - body.anchor_positions[None, :, :], axis=-1)
-        rec = self.radio.receive(dist, self._tx_delay, self._gauss_sigma)
+        shadow = self.shadowing.draw(pos) if self.shadowing is not None else None
+        rec = self.radio.receive(dist, self._tx_delay, self._gauss_sigma, shadow)
         steps = np.rint(deltas[:, None] + rec.rx_excess_ticks).astype(np.int64).tolist()
         missed = rec.missed
         miss_rows = missed.tolist()
@@ -559,6 +577,8 @@ class SimulatedHub:
             "quality": rec.quality,
             "nlos": rec.nlos,
             "missed": missed,
+            "shadowed": rec.shadowed,
+            "nlos_bias_m": rec.nlos_bias_m,
             "sigma_m": self._eff_sigma,
         }
         self.rounds_made += 1

@@ -22,6 +22,9 @@ agent's ranges in one round.
 
 Multipath/NLOS: with probability ``nlos_prob`` per reception a positive bias
 uniform in ``nlos_bias_m`` is added and the quality byte is low (``nlos_quality``).
+Body shadowing (:mod:`sim_device.shadowing`), when on, is drawn separately and
+passed in: its biases add to those, its quality replaces a higher one, its misses
+join the others.
 Missed receptions (probability ``miss_prob``): quality 0 and rx_time 0. Anchors in
 ``dead_anchors`` (indices) hear nothing and are reported unhealthy in HUB_STATUS.
 Line-of-sight receptions have quality in ``los_quality``.
@@ -38,6 +41,7 @@ from numpy.typing import NDArray
 from drivers.protocol import M_PER_TICK
 from sim_device.clocks import TICKS_PER_S
 from sim_device.errors import ConfigError
+from sim_device.shadowing import ShadowDraw
 
 FloatArray = NDArray[np.float64]
 
@@ -122,14 +126,17 @@ class Reception:
 
     ``rx_excess_ticks``: arrival minus transmit instant in the hub clock (ticks,
     continuous, incl. delays, bias and noise), shape (n_agents, n_anchors); ``quality``:
-    uint8;
-    ``nlos`` / ``missed``: boolean masks.
+    uint8; ``nlos``: received with an NLOS bias (i.i.d. or shadowed); ``missed``: not
+    received; ``shadowed``: the torso blocks the link (received or not);
+    ``nlos_bias_m``: the NLOS bias in the received range, m (0 where none or missed).
     """
 
     rx_excess_ticks: FloatArray
     quality: NDArray[np.uint8]
     nlos: NDArray[np.bool_]
     missed: NDArray[np.bool_]
+    shadowed: NDArray[np.bool_]
+    nlos_bias_m: FloatArray
 
 
 class Radio:
@@ -142,13 +149,15 @@ class Radio:
         self.rng = rng
 
     def receive(self, distances_m: FloatArray, tx_delay_ticks: FloatArray,
-                gaussian_sigma_m: FloatArray) -> Reception:
+                gaussian_sigma_m: FloatArray, shadow: ShadowDraw | None = None) -> Reception:
         """Receptions of one round's blinks.
 
         Args:
             distances_m: true distances, shape (n_agents, n_anchors), m.
             tx_delay_ticks: transmit antenna delay per agent, (n_agents,), ticks.
             gaussian_sigma_m: σ of the Gaussian part per agent, (n_agents,), m.
+            shadow: this round's body shadowing, drawn by
+                :class:`~sim_device.shadowing.Shadowing`, or None (off).
 
         Returns:
             A :class:`Reception` whose arrays are shaped (n_agents, n_anchors).
@@ -174,11 +183,24 @@ class Radio:
             missed = missed.copy()
             missed[:, list(cfg.dead_anchors)] = True
         q = np.asarray(rng.integers(cfg.los_quality[0], cfg.los_quality[1] + 1, size=shape))
+        bias_m: FloatArray = np.zeros(shape)
         if nlos.any():
             bias = rng.uniform(cfg.nlos_bias_m[0], cfg.nlos_bias_m[1], size=shape)
-            excess = excess + np.where(nlos, bias / M_PER_TICK, 0.0)
+            bias_m = np.where(nlos, bias, 0.0)
             low = rng.integers(cfg.nlos_quality[0], cfg.nlos_quality[1] + 1, size=shape)
             q = np.where(nlos, low, q)
+        shadowed: NDArray[np.bool_] = np.zeros(shape, dtype=bool)
+        if shadow is not None:
+            shadowed = shadow.shadowed
+            bias_m = bias_m + shadow.bias_m
+            # A shadowed link sends the shadow's quality, or the i.i.d. NLOS one if lower.
+            q = np.where(shadowed, np.where(nlos, np.minimum(q, shadow.quality),
+                                            shadow.quality), q)
+            missed = missed | shadow.missed
+            nlos = nlos | shadowed
+        if bias_m.any():
+            excess = excess + bias_m / M_PER_TICK
         quality = np.where(missed, 0, q).astype(np.uint8)
         return Reception(rx_excess_ticks=excess, quality=quality, nlos=nlos & ~missed,
-                         missed=missed)
+                         missed=missed, shadowed=shadowed,
+                         nlos_bias_m=np.where(missed, 0.0, bias_m))

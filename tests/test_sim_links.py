@@ -248,7 +248,8 @@ def test_cli_capture_equals_the_python_api_and_writes_truth(tmp_path: Path) -> N
                       "polar", "agents", "clocks", "faults", "delivered", "lost"}
     assert set(r["agents"][0]) == {"name", "radio_id", "group", "azimuth", "polar",
                                    "position_m", "blink_t_s", "tx_time", "range_offset_m",
-                                   "sigma_m", "distances_m", "quality", "nlos", "missed"}
+                                   "sigma_m", "distances_m", "quality", "nlos", "missed",
+                                   "shadowed", "nlos_bias_m"}
     assert set(r["clocks"]) == {"elbow", "wrist"}
     assert [a["group"] for a in r["agents"]] == ["elbow", "wrist"]
     assert set(r["clocks"]["elbow"]) == {"offset_s", "rate_ppm"}
