@@ -30,7 +30,7 @@ from pathlib import Path
 from types import FrameType
 from typing import IO
 
-from sim_device.clocks import ClockSettings
+from sim_device.clocks import TYPICAL_OSCILLATOR, ClockSettings, OscillatorSettings
 from sim_device.errors import SimError
 from sim_device.faults import ALL_FAULTS, FAULT_HELP, FaultConfig
 from sim_device.hub import SimConfig, SimulatedHub
@@ -143,6 +143,17 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--clock-start", choices=("near_wrap", "random"), default="near_wrap",
                    help="counters start within seconds of the 40-bit wrap (default) or "
                    "anywhere")
+    g.add_argument("--oscillator", choices=("ideal", "typical"), default="ideal",
+                   help="agent clock groups' oscillator noise: ideal (default) or typical "
+                   f"of a UWB radio's crystal (white phase {TYPICAL_OSCILLATOR.white_phase_s:g} "
+                   f"s, random-walk frequency with Allan deviation "
+                   f"{TYPICAL_OSCILLATOR.freq_rw_adev_1s:g} at 1 s)")
+    g.add_argument("--phase-noise-s", type=float, metavar="S",
+                   help="white phase noise of the group oscillators, std per reading, s "
+                   "(default: the --oscillator preset's)")
+    g.add_argument("--freq-rw-adev", type=float, metavar="ADEV",
+                   help="random-walk frequency noise of the group oscillators, as its Allan "
+                   "deviation at 1 s (grows as sqrt(tau); default: the --oscillator preset's)")
 
     sh = ShadowingConfig()
     g = p.add_argument_group("body shadowing (the body's [torso] blocks the links that cross "
@@ -184,6 +195,18 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def _oscillator(args: argparse.Namespace) -> OscillatorSettings:
+    """The preset of ``--oscillator``, with ``--phase-noise-s`` / ``--freq-rw-adev``
+    replacing its values where given."""
+    preset = TYPICAL_OSCILLATOR if args.oscillator == "typical" else OscillatorSettings()
+    return OscillatorSettings(
+        white_phase_s=(preset.white_phase_s if args.phase_noise_s is None
+                       else args.phase_noise_s),
+        freq_rw_adev_1s=(preset.freq_rw_adev_1s if args.freq_rw_adev is None
+                         else args.freq_rw_adev),
+    )
+
+
 def config_from_args(args: argparse.Namespace) -> SimConfig:
     """The :class:`SimConfig` the options describe.
 
@@ -201,7 +224,8 @@ def config_from_args(args: argparse.Namespace) -> SimConfig:
         seed=args.seed,
         blink_spacing_s=args.blink_spacing,
         start_seq=args.start_seq,
-        clocks=ClockSettings(drift_ppm=args.drift_ppm, start=args.clock_start),
+        clocks=ClockSettings(drift_ppm=args.drift_ppm, start=args.clock_start,
+                             oscillator=_oscillator(args)),
         radio=RadioConfig(
             sigma_m=args.sigma_m,
             compensate_quantisation=not args.no_quantisation_compensation,

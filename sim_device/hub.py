@@ -50,7 +50,14 @@ from drivers.protocol import (
     UnknownFrame,
     encode_frame,
 )
-from sim_device.clocks import TICKS_PER_S, ClockSettings, GroupClock, HubClock, wrap_signed
+from sim_device.clocks import (
+    TICKS_PER_S,
+    ClockSettings,
+    GroupClock,
+    HubClock,
+    OscillatorNoise,
+    wrap_signed,
+)
 from sim_device.errors import ConfigError, SimError
 from sim_device.faults import FaultConfig, FaultInjector
 from sim_device.motion import FileMotion, Motion, make_motion
@@ -136,8 +143,9 @@ class RoundTruth:
     the blink (H the anchors' clock, A the agent's; 0 for synchronised agents), so
     rho_ij = distances_m[j, i] + range_offset_m[j] + noise. ``clocks``: per clock
     group, the offset A − H (s, wrapped to ±8.6 s) at the frame's hub_time and the
-    rate error (ppm). ``sigma_m``: standard deviation of the total range error of
-    each agent's ranges incl. rounding. ``faults``: the faults applied to this
+    rate error (ppm; with oscillator noise both include its random walk then).
+    ``sigma_m``: standard deviation of the total range error of each agent's ranges
+    incl. rounding. ``faults``: the faults applied to this
     frame's bytes; ``delivered``: the frame reached the link intact (possibly late or
     twice); ``lost``: why not ("fault", "unplugged") or None.
     """
@@ -290,6 +298,12 @@ class SimulatedHub:
             None if a.clock_group == ANCHOR_CLOCK else self.group_clocks[a.clock_group]
             for a in body.agents
         ]
+        # One noise process per group, all from one generator queried in a fixed order;
+        # none at all when the oscillators are ideal (older runs replay unchanged).
+        osc = config.clocks.oscillator
+        osc_rng = np.random.default_rng(seeds[4])
+        self._oscillators: dict[str, OscillatorNoise] = (
+            {g: OscillatorNoise(osc, osc_rng) for g in body.groups} if osc.enabled else {})
         self.radio = Radio(config.radio, np.array([a.rx_delay_ticks for a in body.anchors]),
                            np.random.default_rng(seeds[1]))
         self.faults = FaultInjector(config.faults, np.random.default_rng(seeds[2]))
@@ -339,6 +353,7 @@ class SimulatedHub:
             "groups": {name: {"rate_ppm": gc.rate_ppm} for name, gc in self.group_clocks.items()},
             "sigma_m": self._eff_sigma.tolist(),
             "blink_spacing_s": self.spacing_ticks * TICK_S,
+            "oscillator": dataclasses.asdict(self.config.clocks.oscillator),
             "shadowing": (dataclasses.asdict(self.config.shadowing)
                           if self.shadowing is not None else None),
             "torso": body.torso.to_dict() if body.torso is not None else None,
@@ -528,7 +543,9 @@ class SimulatedHub:
             if clock is None:
                 tx_times.append(hub.reading(s_nom[j]))
             else:
-                tx, deltas[j] = clock.blink(s_nom[j])
+                noise = self._oscillators.get(clock.name)
+                phase = 0.0 if noise is None else noise.phase_s(s_nom[j] * TICK_S) * TICKS_PER_S
+                tx, deltas[j] = clock.blink(s_nom[j], phase)
                 tx_times.append(tx)
         blink_t = (np.array(s_nom, dtype=np.float64) + deltas) * TICK_S
         az_all, po_all = self.motion.evaluate(blink_t)  # row k = pose at agent k's blink
@@ -553,10 +570,17 @@ class SimulatedHub:
                 offsets[j] = M_PER_TICK * wrap_signed(base - tx_times[j] + deltas[j])
             blocks.append(AgentBlock(agent.radio_id, FLAG_TX_VALID, tx_times[j], rx,
                                      tuple(q_lists[j])))
-        clocks = {
-            name: {"offset_s": gc.offset_from(hub, s_frame) * TICK_S, "rate_ppm": gc.rate_ppm}
-            for name, gc in self.group_clocks.items()
-        }
+        clocks = {}
+        for name, gc in self.group_clocks.items():
+            noise = self._oscillators.get(name)
+            if noise is None:
+                clocks[name] = {"offset_s": gc.offset_from(hub, s_frame) * TICK_S,
+                                "rate_ppm": gc.rate_ppm}
+            else:
+                # the smooth part only: white phase noise belongs to readings (blinks)
+                x_ticks = noise.smooth_phase_s(s_frame * TICK_S) * TICKS_PER_S
+                clocks[name] = {"offset_s": gc.offset_from(hub, s_frame, x_ticks) * TICK_S,
+                                "rate_ppm": gc.rate_ppm + noise.y * 1e6}
         parts = {
             "round": r,
             "boot": self._boot_index,
