@@ -18,8 +18,10 @@ Built-ins (:data:`MOTIONS`): ``still``, ``walk`` (arm and leg swing as in walkin
 ``reach`` (both arms reach forward in turn), ``fig4`` (the forearm/wrist traces a
 smooth closed loop in front of the body, like the paper's Fig. 4 trajectory),
 ``random`` (seeded smooth random motion, a sum of low-frequency sinusoids per
-rotation). :class:`FileMotion` replays joint angles recorded in a CSV or JSON-lines
-file (also the simulator's own truth files), interpolated in time.
+rotation), and two fast ones for trackers under stress: ``punch`` (a jab and a cross,
+the wrist at up to 6.4–6.8 m/s) and ``swing`` (a fast underarm swing of each arm, the
+wrist at up to 6.2–6.6 m/s). :class:`FileMotion` replays joint angles recorded in a
+CSV or JSON-lines file (also the simulator's own truth files), interpolated in time.
 """
 
 from __future__ import annotations
@@ -44,7 +46,9 @@ FloatArray = NDArray[np.float64]
 #: The built-in motions' polar angles stay in [POLE_MARGIN, π − POLE_MARGIN], rad.
 POLE_MARGIN = 0.2
 #: Names of the built-in motions.
-MOTIONS = ("still", "walk", "reach", "fig4", "random")
+MOTIONS = ("still", "walk", "reach", "fig4", "random", "punch", "swing")
+#: The fast ones among them (wrist speeds of 5 m/s and more).
+FAST_MOTIONS = ("punch", "swing")
 
 
 class Motion(ABC):
@@ -334,6 +338,98 @@ class RandomMotion(_RotationMotion):
         return vals[:, 0], vals[:, 1], vals[:, 2]
 
 
+def _min_jerk(u: FloatArray) -> FloatArray:
+    """The minimum-jerk blend 0 → 1 over u in [0, 1] (zero speed and acceleration at
+    both ends; peak speed 1.875 at u = 0.5)."""
+    u = np.clip(u, 0.0, 1.0)
+    return np.asarray(u**3 * (10.0 + u * (-15.0 + 6.0 * u)))
+
+
+def _keyframes(t_s: FloatArray, period_s: float, knots: Sequence[tuple[float, float]]
+               ) -> FloatArray:
+    """A periodic profile through ``knots`` (time in the period, s; value), blended
+    between consecutive knots by :func:`_min_jerk`. The first knot is at 0 and the
+    profile returns to its value at ``period_s``."""
+    kt = np.array([k[0] for k in knots] + [period_s])
+    kv = np.array([k[1] for k in knots] + [knots[0][1]])
+    ph = np.mod(t_s, period_s)
+    i = np.clip(np.searchsorted(kt, ph, side="right") - 1, 0, len(knots) - 1)
+    u = (ph - kt[i]) / (kt[i + 1] - kt[i])
+    return np.asarray(kv[i] + (kv[i + 1] - kv[i]) * _min_jerk(u))
+
+
+class PunchMotion(_RotationMotion):
+    """Boxing: a left jab, then a right cross half a period later, from a guard.
+
+    Guard: upper arm 14° forward, elbow bent ≈ 120°, fist in front of the chest. A
+    punch extends the arm to 69° forward with the elbow nearly straight (3°) in
+    ``extend_s`` (0.11 s), holds 0.1 s and returns in 0.3 s (minimum-jerk blends); the
+    wrist then peaks at 6.8 m/s on the paper's arm, 6.4 m/s (the hand 7.7 m/s) on the
+    full body (measured boxing punches: 6–10 m/s). Both segments are turned 34° towards
+    the midline, so a punch aims across the body (a punch straight ahead would point
+    the arm along z, a pole of the angles) and the fist stays in front of the torso.
+    Legs, feet and head hold their rest pose. Joint ranges: shoulder flexion 14..69°,
+    elbow flexion 3..122° (a real elbow flexes to ≈ 145°).
+    """
+
+    GUARD_UPPER, REACH_UPPER = 0.25, 1.20          # swing α of the upper arm, rad
+    GUARD_ELBOW, REACH_ELBOW = 2.05, 0.05          # forearm angle to the upper arm, rad
+    INWARD = 0.60                                  # twist towards the midline, rad
+
+    def __init__(self, body: Body, period_s: float = 1.2, extend_s: float = 0.11) -> None:
+        super().__init__(body)
+        self.period_s = period_s
+        self.knots = ((0.0, 0.0), (extend_s, 1.0), (extend_s + 0.1, 1.0),
+                      (extend_s + 0.4, 0.0))
+
+    def rotations(self, t_s: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
+        """See :meth:`_RotationMotion.rotations`."""
+        alpha = self._zeros(t_s)
+        gamma = self._zeros(t_s)
+        rest_flex = _ELBOW_FLEX  # the forearm's rest direction is already flexed so far
+        for j, role in enumerate(self.roles):
+            if role.kind != "arm":
+                continue
+            shift = 0.0 if role.side > 0 else 0.5 * self.period_s
+            s = _keyframes(t_s - shift, self.period_s, self.knots)
+            upper = self.GUARD_UPPER + (self.REACH_UPPER - self.GUARD_UPPER) * s
+            elbow = self.GUARD_ELBOW + (self.REACH_ELBOW - self.GUARD_ELBOW) * s
+            alpha[:, j] = upper if role.level == 0 else upper + elbow - rest_flex
+            gamma[:, j] = -role.side * self.INWARD
+        return alpha, gamma, self._zeros(t_s)
+
+
+class SwingMotion(_RotationMotion):
+    """A fast underarm swing (bowling, a forehand): each arm in turn, half a period apart.
+
+    Per ``period_s`` (2.4 s): a backswing to 40° behind in 0.8 s, the forward swing to
+    57° in front in ``forward_s`` (0.25 s), a short hold, a slow return to rest. The
+    arm swings as one piece (the elbow keeps its rest flexion, 13–15°); the forward
+    swing turns the shoulder at up to 12.8 rad/s and the wrist peaks at 6.6 m/s on
+    the paper's arm, 6.2 m/s (the hand 7.2 m/s) on the full body. Legs, feet and head
+    hold their rest pose. Joint range: shoulder −40..57° (flexion).
+    """
+
+    BACK, FRONT = -0.70, 1.00  # swing α, rad
+
+    def __init__(self, body: Body, period_s: float = 2.4, forward_s: float = 0.25) -> None:
+        super().__init__(body)
+        self.period_s = period_s
+        self.knots = ((0.0, 0.0), (0.8, self.BACK), (0.8 + forward_s, self.FRONT),
+                      (1.0 + forward_s, self.FRONT), (2.2, 0.0))
+
+    def rotations(self, t_s: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
+        """See :meth:`_RotationMotion.rotations`."""
+        alpha = self._zeros(t_s)
+        for j, role in enumerate(self.roles):
+            if role.kind != "arm":
+                continue
+            shift = 0.0 if role.side > 0 else 0.5 * self.period_s
+            alpha[:, j] = _keyframes(t_s - shift, self.period_s, self.knots)
+        z = self._zeros(t_s)
+        return alpha, z, z.copy()
+
+
 # --- recorded motions ---------------------------------------------------------------------
 
 class FileMotion(Motion):
@@ -505,4 +601,8 @@ def make_motion(name: str, body: Body, seed: int = 0) -> Motion:
         return Fig4Motion(body)
     if key == "random":
         return RandomMotion(body, seed=seed)
+    if key == "punch":
+        return PunchMotion(body)
+    if key == "swing":
+        return SwingMotion(body)
     raise MotionError(f"no built-in motion {name!r}; choose one of {', '.join(MOTIONS)}")

@@ -11,9 +11,19 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from sim_device.cli import build_parser, config_from_args
 from sim_device.errors import MotionError
-from sim_device.motion import MOTIONS, POLE_MARGIN, FileMotion, make_motion, roles
-from solver.body import builtin_body, load_body
+from sim_device.hub import SimConfig, SimulatedHub
+from sim_device.motion import (
+    FAST_MOTIONS,
+    MOTIONS,
+    POLE_MARGIN,
+    FileMotion,
+    make_motion,
+    roles,
+)
+from sim_device.shadowing import chord_inside_m
+from solver.body import Body, builtin_body, load_body
 from solver.kinematics import positions
 
 CUSTOM_BODY = """
@@ -72,8 +82,11 @@ def test_builtin_motions_are_smooth_and_stay_off_the_poles(
     assert np.isfinite(az).all() and np.isfinite(po).all()
     assert po.min() >= POLE_MARGIN - 1e-12 and po.max() <= math.pi - POLE_MARGIN + 1e-12
     # Smooth: no angle moves more than 0.05 rad in 10 ms (≈ 5 rad/s), no azimuth jumps.
-    assert np.abs(np.diff(az, axis=0)).max() < 0.05
-    assert np.abs(np.diff(po, axis=0)).max() < 0.05
+    # The fast motions turn limbs at up to ≈ 13 rad/s, and a forearm passing 0.35 rad
+    # from the pole turns its azimuth faster still: 0.4 rad per 10 ms is still no jump.
+    step = 0.4 if motion in FAST_MOTIONS else 0.05
+    assert np.abs(np.diff(az, axis=0)).max() < step
+    assert np.abs(np.diff(po, axis=0)).max() < step
     # Limbs stay attached: every agent at its limb's length from its parent joint.
     p = positions(body, az[123], po[123])  # type: ignore[arg-type]
     parents = body.parent_index  # type: ignore[attr-defined]
@@ -136,6 +149,73 @@ def test_roles_from_names_and_tree(bodies: dict[str, object]) -> None:
     two = {a.name: role for a, role in zip(bodies["two_arms"].agents,  # type: ignore[attr-defined]
                                              roles(bodies["two_arms"]), strict=True)}  # type: ignore[arg-type]
     assert two["a1"].side == 1.0 and two["a2"].side == 1.0 and two["b1"].side == -1.0
+
+
+@pytest.mark.parametrize("motion", FAST_MOTIONS)
+@pytest.mark.parametrize("body_name", ["paper_arm", "full_body"])
+def test_fast_motions_move_the_wrist_at_5_m_per_s(body_name: str, motion: str) -> None:
+    # measured as a tracker would see it: from the truth trajectory, round to round
+    hub = SimulatedHub(SimConfig(body=body_name, motion=motion, rate_hz=100.0, seed=3))
+    _, truths = hub.stream(300)  # 3 s: two punches of each arm, one swing of each
+    pos = np.array([t.positions_m for t in truths])          # (rounds, agents, 3)
+    blink = np.array([t.blink_t_s for t in truths])
+    speed = np.linalg.norm(np.diff(pos, axis=0), axis=-1) / np.diff(blink, axis=0)
+    names = hub.body.agent_names
+    wrists = [j for j, n in enumerate(names) if "wrist" in n]
+    assert wrists
+    for j in wrists:
+        assert 5.0 <= speed[:, j].max() <= 10.0, (names[j], speed[:, j].max())
+    # only the arms move
+    still = [j for j, r in enumerate(roles(hub.body)) if r.kind != "arm"]
+    assert all(speed[:, j].max() < 1e-9 for j in still)
+
+
+def _segment_angles(body: Body, p: np.ndarray) -> np.ndarray:
+    """Per agent whose parent is an agent: the angle between its limb and the parent's
+    (the joint's flexion), rad; shape (n_times, n_agents), NaN elsewhere."""
+    parents = body.parent_index
+    out = np.full(p.shape[:2], np.nan)
+    for j in range(body.n_agents):
+        k = int(parents[j])
+        if k < 0:
+            continue
+        kk = int(parents[k])
+        start = np.broadcast_to(body.base_points[k], p[:, k].shape) if kk < 0 else p[:, kk]
+        u, v = p[:, k] - start, p[:, j] - p[:, k]
+        cos = np.sum(u * v, -1) / np.linalg.norm(u, axis=-1) / np.linalg.norm(v, axis=-1)
+        out[:, j] = np.arccos(np.clip(cos, -1.0, 1.0))
+    return out
+
+
+@pytest.mark.parametrize("motion", FAST_MOTIONS)
+@pytest.mark.parametrize("body_name", ["paper_arm", "full_body"])
+def test_fast_motions_stay_within_joint_limits_and_outside_the_torso(
+    bodies: dict[str, object], body_name: str, motion: str
+) -> None:
+    body = bodies[body_name]
+    assert isinstance(body, Body) and body.torso is not None
+    m = make_motion(motion, body)
+    t = np.arange(0.0, 4.8, 0.002)  # two periods of either
+    az, po = m.evaluate(t)
+    p = np.array([positions(body, az[k], po[k]) for k in range(t.size)])
+    # elbows (and the wrist joint of the full body's hands) flex within 0..150°
+    flex = _segment_angles(body, p)
+    assert np.nanmax(flex) <= math.radians(150.0) and np.nanmin(flex) >= 0.0
+    # the shoulder never lifts an upper arm more than 90° from hanging (+y)
+    for j, r in enumerate(roles(body)):
+        if r.kind == "arm" and r.level == 0:
+            u = p[:, j] - body.base_points[j]
+            lift = np.arccos(np.clip(u[:, 1] / np.linalg.norm(u, axis=-1), -1.0, 1.0))
+            assert lift.max() <= math.radians(90.0), (body.agent_names[j], lift.max())
+    # no limb goes through the torso: every agent stays outside its volume
+    nudge = p + np.array([1e-4, 0.0, 0.0])
+    assert (chord_inside_m(p, nudge, body.torso) == 0.0).all()
+
+
+def test_cli_takes_the_fast_motions() -> None:
+    for motion in FAST_MOTIONS:
+        args = build_parser().parse_args(["--link", "file:x", "--motion", motion])
+        assert config_from_args(args).motion == motion
 
 
 def test_unknown_motion_names_the_choices(bodies: dict[str, object]) -> None:
