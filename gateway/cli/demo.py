@@ -1,7 +1,8 @@
 """``uwb-gateway demo``: simulated hub on a pty → the daemon → the live watch view.
 
-Starts ``uwb-sim`` on a pseudo-terminal (with its ground-truth file) and ``uwb-gateway
-run`` on that pty, both as subprocesses, on a free loopback Zenoh port; shows the live
+Starts ``uwb-sim`` on a pseudo-terminal (with its ground-truth file; body shadowing on
+unless ``--shadowing off``, so the torso blocks links as it would on a wearer) and
+``uwb-gateway run`` on that pty, both as subprocesses, on a free loopback Zenoh port; shows the live
 poses with their error against the simulator's truth for ``--duration`` seconds, then
 stops both (SIGTERM) and prints a summary: RMSE per agent next to its Cramér–Rao bound,
 iterations, latency and drops. With ``--view`` it also serves the browser view
@@ -41,6 +42,10 @@ def configure(p: argparse.ArgumentParser) -> None:
     p.add_argument("--motion", default="walk", help="simulated motion (default walk)")
     p.add_argument("--clock-case", help="clock case of the simulation and the solver")
     p.add_argument("--seed", type=int, default=1, help="simulation seed")
+    p.add_argument("--shadowing", choices=("on", "off"), default="on",
+                   help="the simulator's body shadowing: the torso blocks the links that "
+                        "cross it (biased, lower quality, sometimes missed; default on, "
+                        "docs/sim.md)")
     p.add_argument("--predictor", choices=KNOWN_PREDICTORS,
                    help="warm-start predictor of the gateway (default: the configuration's, "
                         "previous); alpha_beta and kalman also publish and show their "
@@ -135,11 +140,12 @@ def main(args: argparse.Namespace) -> int:
         )
         sim_argv = [sys.executable, "-m", "sim_device", "--link", f"pty:{link}",
                     "--truth", str(truth), "--rate", str(args.rate), "--body", args.body,
-                    "--motion", args.motion, "--seed", str(args.seed)]
+                    "--motion", args.motion, "--seed", str(args.seed),
+                    "--shadowing", args.shadowing]
         if args.clock_case:
             sim_argv += ["--clock-case", args.clock_case]
-        print(f"demo: simulated hub ({args.body}, {args.motion}, {args.rate:g} Hz) on a pty, "
-              f"gateway on it, Zenoh on {ep}")
+        print(f"demo: simulated hub ({args.body}, {args.motion}, {args.rate:g} Hz, body "
+              f"shadowing {args.shadowing}) on a pty, gateway on it, Zenoh on {ep}")
         sim: ChildProcess | None = None
         gw: ChildProcess | None = None
         watcher: Watcher | None = None
