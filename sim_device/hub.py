@@ -26,6 +26,7 @@ plus reboot/unplug/replug events. Events are also collected in ``hub.events``.
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import math
 from collections.abc import Callable, Iterator, Mapping
@@ -49,11 +50,19 @@ from drivers.protocol import (
     UnknownFrame,
     encode_frame,
 )
-from sim_device.clocks import TICKS_PER_S, ClockSettings, GroupClock, HubClock, wrap_signed
+from sim_device.clocks import (
+    TICKS_PER_S,
+    ClockSettings,
+    GroupClock,
+    HubClock,
+    OscillatorNoise,
+    wrap_signed,
+)
 from sim_device.errors import ConfigError, SimError
 from sim_device.faults import FaultConfig, FaultInjector
 from sim_device.motion import FileMotion, Motion, make_motion
 from sim_device.radio import Radio, RadioConfig
+from sim_device.shadowing import Shadowing, ShadowingConfig
 from solver.body import ANCHOR_CLOCK, BUILTIN_BODIES, CLOCK_CASES, Body, resolve_body
 from solver.errors import BodyError
 from solver.kinematics import positions
@@ -88,6 +97,7 @@ class SimConfig:
     blink_spacing_s: float | None = None
     clocks: ClockSettings = field(default_factory=ClockSettings)
     radio: RadioConfig = field(default_factory=RadioConfig)
+    shadowing: ShadowingConfig = field(default_factory=ShadowingConfig)
     faults: FaultConfig = field(default_factory=FaultConfig)
     start_seq: int = 65_000
     hub_serial: int = 0x51D0_0001
@@ -127,12 +137,15 @@ class RoundTruth:
 
     Per agent (body order): ``azimuth``/``polar`` (rad), ``positions_m`` (n, 3) and
     ``distances_m`` (n, n_anchors) at that agent's own blink instant ``blink_t_s``;
+    ``nlos``, ``missed``, ``shadowed`` (n, n_anchors): received with an NLOS bias,
+    not received, blocked by the torso; ``nlos_bias_m``: that bias, m (0 elsewhere);
     ``range_offset_m``: the clock term of its pseudo-ranges, c·T·wrap40(H − A) at
     the blink (H the anchors' clock, A the agent's; 0 for synchronised agents), so
     rho_ij = distances_m[j, i] + range_offset_m[j] + noise. ``clocks``: per clock
     group, the offset A − H (s, wrapped to ±8.6 s) at the frame's hub_time and the
-    rate error (ppm). ``sigma_m``: standard deviation of the total range error of
-    each agent's ranges incl. rounding. ``faults``: the faults applied to this
+    rate error (ppm; with oscillator noise both include its random walk then).
+    ``sigma_m``: standard deviation of the total range error of each agent's ranges
+    incl. rounding. ``faults``: the faults applied to this
     frame's bytes; ``delivered``: the frame reached the link intact (possibly late or
     twice); ``lost``: why not ("fault", "unplugged") or None.
     """
@@ -157,6 +170,8 @@ class RoundTruth:
     quality: NDArray[np.uint8]
     nlos: NDArray[np.bool_]
     missed: NDArray[np.bool_]
+    shadowed: NDArray[np.bool_]
+    nlos_bias_m: FloatArray
     sigma_m: FloatArray
     faults: tuple[str, ...] = ()
     delivered: bool = True
@@ -175,6 +190,7 @@ class RoundTruth:
         pos = np.round(self.positions_m, 8).tolist()
         dist = np.round(self.distances_m, 8).tolist()
         quality = self.quality.tolist()
+        bias = np.round(self.nlos_bias_m, 8).tolist()
         return {
             "round": self.round,
             "boot": self.boot,
@@ -200,6 +216,8 @@ class RoundTruth:
                     "quality": quality[j],
                     "nlos": np.nonzero(self.nlos[j])[0].tolist(),
                     "missed": np.nonzero(self.missed[j])[0].tolist(),
+                    "shadowed": np.nonzero(self.shadowed[j])[0].tolist(),
+                    "nlos_bias_m": bias[j],
                 }
                 for j, (name, rid, grp) in enumerate(
                     zip(self.agent_names, self.radio_ids, self.agent_groups, strict=True)
@@ -247,7 +265,9 @@ class SimulatedHub:
         self.config = config
         self.body = _resolve_body(config.body, config.clock_case)
         body = self.body
-        seeds = np.random.SeedSequence(config.seed).spawn(4)
+        # One generator per concern, so switching one on leaves the others' draws alone
+        # (spawn(n)'s first children do not depend on n: older runs replay unchanged).
+        seeds = np.random.SeedSequence(config.seed).spawn(6)
         self._clock_rng = np.random.default_rng(seeds[0])
         motion_seed = int(seeds[3].generate_state(1)[0])
         if config.motion_file is not None:
@@ -278,9 +298,17 @@ class SimulatedHub:
             None if a.clock_group == ANCHOR_CLOCK else self.group_clocks[a.clock_group]
             for a in body.agents
         ]
+        # One noise process per group, all from one generator queried in a fixed order;
+        # none at all when the oscillators are ideal (older runs replay unchanged).
+        osc = config.clocks.oscillator
+        osc_rng = np.random.default_rng(seeds[4])
+        self._oscillators: dict[str, OscillatorNoise] = (
+            {g: OscillatorNoise(osc, osc_rng) for g in body.groups} if osc.enabled else {})
         self.radio = Radio(config.radio, np.array([a.rx_delay_ticks for a in body.anchors]),
                            np.random.default_rng(seeds[1]))
         self.faults = FaultInjector(config.faults, np.random.default_rng(seeds[2]))
+        self.shadowing = (Shadowing(config.shadowing, body, np.random.default_rng(seeds[5]))
+                          if config.shadowing.enabled else None)
         for i in config.radio.dead_anchors:
             if i >= body.n_anchors:
                 raise ConfigError(
@@ -325,6 +353,10 @@ class SimulatedHub:
             "groups": {name: {"rate_ppm": gc.rate_ppm} for name, gc in self.group_clocks.items()},
             "sigma_m": self._eff_sigma.tolist(),
             "blink_spacing_s": self.spacing_ticks * TICK_S,
+            "oscillator": dataclasses.asdict(self.config.clocks.oscillator),
+            "shadowing": (dataclasses.asdict(self.config.shadowing)
+                          if self.shadowing is not None else None),
+            "torso": body.torso.to_dict() if body.torso is not None else None,
         }
 
     def emissions(self) -> Iterator[Emission]:
@@ -511,7 +543,9 @@ class SimulatedHub:
             if clock is None:
                 tx_times.append(hub.reading(s_nom[j]))
             else:
-                tx, deltas[j] = clock.blink(s_nom[j])
+                noise = self._oscillators.get(clock.name)
+                phase = 0.0 if noise is None else noise.phase_s(s_nom[j] * TICK_S) * TICKS_PER_S
+                tx, deltas[j] = clock.blink(s_nom[j], phase)
                 tx_times.append(tx)
         blink_t = (np.array(s_nom, dtype=np.float64) + deltas) * TICK_S
         az_all, po_all = self.motion.evaluate(blink_t)  # row k = pose at agent k's blink
@@ -519,7 +553,8 @@ class SimulatedHub:
         for j in range(n):
             pos[j] = positions(body, az_all[j], po_all[j])[j]
         dist = np.linalg.norm(pos[:, None, :] - body.anchor_positions[None, :, :], axis=-1)
-        rec = self.radio.receive(dist, self._tx_delay, self._gauss_sigma)
+        shadow = self.shadowing.draw(pos) if self.shadowing is not None else None
+        rec = self.radio.receive(dist, self._tx_delay, self._gauss_sigma, shadow)
         steps = np.rint(deltas[:, None] + rec.rx_excess_ticks).astype(np.int64).tolist()
         missed = rec.missed
         miss_rows = missed.tolist()
@@ -535,10 +570,17 @@ class SimulatedHub:
                 offsets[j] = M_PER_TICK * wrap_signed(base - tx_times[j] + deltas[j])
             blocks.append(AgentBlock(agent.radio_id, FLAG_TX_VALID, tx_times[j], rx,
                                      tuple(q_lists[j])))
-        clocks = {
-            name: {"offset_s": gc.offset_from(hub, s_frame) * TICK_S, "rate_ppm": gc.rate_ppm}
-            for name, gc in self.group_clocks.items()
-        }
+        clocks = {}
+        for name, gc in self.group_clocks.items():
+            noise = self._oscillators.get(name)
+            if noise is None:
+                clocks[name] = {"offset_s": gc.offset_from(hub, s_frame) * TICK_S,
+                                "rate_ppm": gc.rate_ppm}
+            else:
+                # the smooth part only: white phase noise belongs to readings (blinks)
+                x_ticks = noise.smooth_phase_s(s_frame * TICK_S) * TICKS_PER_S
+                clocks[name] = {"offset_s": gc.offset_from(hub, s_frame, x_ticks) * TICK_S,
+                                "rate_ppm": gc.rate_ppm + noise.y * 1e6}
         parts = {
             "round": r,
             "boot": self._boot_index,
@@ -559,6 +601,8 @@ class SimulatedHub:
             "quality": rec.quality,
             "nlos": rec.nlos,
             "missed": missed,
+            "shadowed": rec.shadowed,
+            "nlos_bias_m": rec.nlos_bias_m,
             "sigma_m": self._eff_sigma,
         }
         self.rounds_made += 1
