@@ -62,6 +62,8 @@ BoolArray = NDArray[np.bool_]
 
 #: χ² gate (per agent, 3 dof, p = 0.999) for the raw solve against the track.
 RAW_GATE_CHI2 = 16.3
+#: Largest χ²/dof of a single-round solve that may overrule a track.
+RAW_FIT_CHI2 = 4.0
 #: Raw solve statuses whose fit may overrule a track (the solver fitted the round).
 _RAW_FIT_STATUSES = frozenset({"ok", "max_iterations", "deadline", "reinitialised"})
 #: Initial standard deviations of a new track: from the raw solve's covariance, but at
@@ -231,6 +233,7 @@ class Tracker:
         self._masked = np.empty((na, nr))
         self._prior = np.empty((na, nr))
         self._finite = np.zeros(na, dtype=np.int64)
+        self._surprise = np.zeros(na, dtype=np.int64)
         self._no_quality = np.zeros((na, nr), dtype=np.uint8)
         #: cumulative rejected ranges per (agent, anchor), for the status
         self.rejected = np.zeros((na, nr), dtype=np.int64)
@@ -358,10 +361,10 @@ class Tracker:
                    self._n_used, self.rejected, self._nis_a, self._eta_a, self._nis_g,
                    self._eta_g, self._cost, self._scale_agent, self._scale_group,
                    s.adapt_gain, s.adapt_min, s.adapt_max, self._live, self._disagree,
-                   self._age, raw.status in _RAW_FIT_STATUSES, raw_valid,
+                   self._age, _fits(raw), raw_valid,
                    _f64(raw.positions_m), _f64(raw.covariance_m2), offsets, RAW_GATE_CHI2,
                    s.reinit_after, s.max_position_std_m, self._masked, self._prior,
-                   self._finite, pos, cov, az, po, std, valid, coasting, rejected_now, codes,
+                   self._finite, self._surprise, pos, cov, az, po, std, valid, coasting, rejected_now, codes,
                    raw_res)
         used[:] = self._n_used
         self._t = float(t_s)
@@ -438,6 +441,14 @@ _new_solution = fast_constructor(SolveResult)
 def _unit(az: FloatArray, po: FloatArray) -> FloatArray:
     st, ct, sp, cp = np.sin(az), np.cos(az), np.sin(po), np.cos(po)
     return np.stack([ct * sp, st * sp, cp], axis=-1)
+
+
+def _fits(raw: SolveResult) -> bool:
+    """The single-round solve fitted its ranges: a status that means it did, and a χ²
+    per degree of freedom within :data:`RAW_FIT_CHI2` (a solve through many NLOS ranges
+    is not one to restart a track from)."""
+    chi2 = raw.chi2_per_dof
+    return raw.status in _RAW_FIT_STATUSES and (chi2 != chi2 or chi2 <= RAW_FIT_CHI2)
 
 
 def _f64(a: FloatArray) -> FloatArray:

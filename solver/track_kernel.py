@@ -58,6 +58,8 @@ JUMP_GATE = 5.0
 MEDIAN_VAR = 1.571
 #: Variance given to a freed offset (m²): no constraint on any range.
 FREE_OFFSET_VAR_M2 = 1.0
+#: A rejected range whose prior probability of NLOS was below this surprised the track.
+SUSPECT_PRIOR = 0.2
 #: Responsibility below which a range counts as rejected (status counters).
 REJECT_GAMMA = 0.5
 
@@ -351,7 +353,8 @@ def update(ranges: Arr, sigma: Arr, prior_nlos: Arr, nlos_mean_m: float, Up: Arr
         comp_groups: Arr, loc: Arr, glocal: Arr, parent: Arr, group: Arr, anc_ptr: Arr,
         anc_idx: Arr, anchors: Arr, lengths: Arr, base: Arr, U: Arr, E: Arr, W: Arr, B: Arr,
         BR: Arr, P: Arr, pos_out: Arr, cov_out: Arr, n_used: Arr, rejected: Arr,
-        nis_agent: Arr, eta_agent: Arr, nis_group: Arr, eta_group: Arr, comp_cost: Arr) -> None:
+        nis_agent: Arr, eta_agent: Arr, nis_group: Arr, eta_group: Arr, comp_cost: Arr,
+        surprise: Arr) -> None:
     """The robust MAP update of every component from the predicted ``*p`` state and the
     round's ``ranges`` (m, NaN = missing) with ``sigma`` (m) and per-range NLOS prior
     probabilities ``prior_nlos``.
@@ -539,11 +542,14 @@ def update(ranges: Arr, sigma: Arr, prior_nlos: Arr, nlos_mean_m: float, Up: Arr
             W[a, 1] = Wp[a, 1] + dvel[2 * k + 1]
             for x in range(3):
                 pos_out[a, x] = pos[a, x]
+            surprise[a] = 0
             for j in range(nr):
                 if gam[a, j] >= REJECT_GAMMA:
                     n_used[a] += 1
                 elif math.isfinite(ranges[a, j]) and sigma[a, j] > 0.0:
                     rejected[a, j] += 1
+                    if prior_nlos[a, j] < SUSPECT_PRIOR:
+                        surprise[a] += 1
         for l in range(ng_c):
             g = comp_groups[comp_gptr[c] + l]
             B[g] = Bp[g] + dpos[2 * na_c + l]
@@ -639,10 +645,12 @@ def _mahalanobis3(d: Arr, c: Arr) -> float:
 
 @njit(**_OPTS)
 def check_lost(comp_ptr: Arr, comp_agents: Arr, live: Arr, disagree: Arr, age: Arr, used: Arr,
-        finite: Arr, raw_ok: bool, raw_valid: Arr, raw_pos: Arr, raw_cov: Arr, pos: Arr,
+        surprise: Arr, raw_ok: bool, raw_valid: Arr, raw_pos: Arr, raw_cov: Arr, pos: Arr,
         cov: Arr, gate: float, reinit_after: int) -> None:
     """Per live component: a round of disagreement is one where more of its ranges were
-    rejected than accepted, or where the raw solve (when ``raw_ok`` and valid for every
+    rejected although their quality byte looked like line of sight (``surprise``: prior
+    below :data:`SUSPECT_PRIOR`) than were accepted — when the quality byte announces the
+    rejections, a mostly shadowed round is expected, not a lost track — or where the raw solve (when ``raw_ok`` and valid for every
     agent of it) lies beyond ``gate`` (χ², 3 dof per agent) of the track; after
     ``reinit_after`` in a row the component's track is dropped (``live`` False); a track
     younger than :data:`CONFIRM_ROUNDS` rounds (``age``) at its first."""
@@ -652,14 +660,14 @@ def check_lost(comp_ptr: Arr, comp_agents: Arr, live: Arr, disagree: Arr, age: A
         if not live[c]:
             continue
         n_used = 0
-        n_rej = 0
+        n_surprise = 0
         all_raw = raw_ok
         for t in range(comp_ptr[c], comp_ptr[c + 1]):
             a = comp_agents[t]
             n_used += used[a]
-            n_rej += finite[a] - used[a]
+            n_surprise += surprise[a]
             all_raw = all_raw and raw_valid[a]
-        bad = n_rej > n_used
+        bad = n_surprise > n_used
         if not bad and all_raw:
             for t in range(comp_ptr[c], comp_ptr[c + 1]):
                 a = comp_agents[t]
@@ -719,7 +727,7 @@ def round_update(ranges: Arr, sigma: Arr, quality: Arr, has_quality: bool, nlos_
         eta_a: Arr, nis_g: Arr, eta_g: Arr, cost: Arr, scale_agent: Arr, scale_group: Arr,
         adapt_gain: float, adapt_min: float, adapt_max: float, live: Arr, disagree: Arr,
         age: Arr, raw_ok: bool, raw_valid: Arr, raw_pos: Arr, raw_cov: Arr, raw_offsets: Arr,
-        gate: float, reinit_after: int, max_std: float, masked: Arr, prior: Arr, finite: Arr,
+        gate: float, reinit_after: int, max_std: float, masked: Arr, prior: Arr, finite: Arr, surprise: Arr,
         pos_out: Arr, cov_out: Arr, az: Arr, po: Arr, std: Arr, valid: Arr, coasting: Arr,
         rejected_now: Arr, state: Arr, raw_res: Arr) -> None:
     """One round after the tracks were started: :func:`prepare`, :func:`update`,
@@ -732,7 +740,7 @@ def round_update(ranges: Arr, sigma: Arr, quality: Arr, has_quality: bool, nlos_
     update(masked, sigma, prior, nlos_mean_m, Up, Ep, Wp, Bp, BRp, Pp, comp_ptr,
            comp_agents, comp_gptr, comp_groups, loc, glocal, parent, group, anc_ptr, anc_idx,
            anchors, lengths, base, U, E, W, B, BR, P, pos, cov, n_used, rejected, nis_a,
-           eta_a, nis_g, eta_g, cost)
+           eta_a, nis_g, eta_g, cost, surprise)
     if adapt_gain > 0.0:
         adapt(nis_a, eta_a, scale_agent, adapt_gain, adapt_min, adapt_max)
         adapt(nis_g, eta_g, scale_group, adapt_gain, adapt_min, adapt_max)
@@ -740,7 +748,7 @@ def round_update(ranges: Arr, sigma: Arr, quality: Arr, has_quality: bool, nlos_
     live_agent = np.empty(comp_of.shape[0], dtype=np.bool_)
     for a in range(comp_of.shape[0]):
         live_agent[a] = live[comp_of[a]]
-    check_lost(comp_ptr, comp_agents, live, disagree, age, n_used, finite, raw_ok, raw_valid,
+    check_lost(comp_ptr, comp_agents, live, disagree, age, n_used, surprise, raw_ok, raw_valid,
                raw_pos, raw_cov, pos, cov, gate, reinit_after)
     pos_out[:, :] = pos
     cov_out[:, :, :] = cov
