@@ -20,14 +20,17 @@ of the same run. Printed per scenario and agent:
   tracker rejected as NLOS, of the NLOS receptions the truth has);
 * ``cpu×``: the tracked pipeline's CPU per round over the baseline's.
 
-Targets (robust-tracking issue): clean ≤ 1.05 and no error over 6× its bound; 5 % NLOS
+Targets (robust-tracking issue): clean, brisk swings (``uwb-sim --motion swing``) and a
+clock frequency random walk of 2e-9/√s ≤ 1.05 and no error over 6× its bound; 5 % NLOS
 with low quality ≤ 1.3; 5 % NLOS with line-of-sight quality ≤ 2.0; 5 % missed ≤ 1.2 with
-≤ 2 % invalid; CPU ≤ 1.5×. Results in ``bench/out/robust.json`` and the plot
+≤ 2 % invalid; CPU ≤ 1.5×. The simulator's body shadowing (the demo's default) has no
+target; it is reported. Results in ``bench/out/robust.json`` and the plot
 ``docs/img/robust-nlos.png`` (error over time, async 5 % NLOS, raw against tracked, NLOS
 receptions marked).
 
 Usage: ``python bench/bench_robust.py [--rounds 3000] [--cases synchronous,group,asynchronous]
-[--scenarios clean,nlos,nlos_uninformative,missing] [--seed 1] [--no-plot]``
+[--scenarios clean,nlos,nlos_uninformative,missing,brisk,clock_rw,shadowing] [--seed 1]
+[--no-plot]``
 """
 
 from __future__ import annotations
@@ -35,10 +38,9 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import math
 import sys
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -50,8 +52,10 @@ from gateway.config import GatewayConfig, default_config  # noqa: E402
 from gateway.pipeline import Pipeline  # noqa: E402
 from gateway.replay import replay  # noqa: E402
 from gateway.result import RoundResult  # noqa: E402
+from sim_device.clocks import ClockSettings, OscillatorSettings  # noqa: E402
 from sim_device.hub import SimConfig, SimulatedHub  # noqa: E402
 from sim_device.radio import RadioConfig  # noqa: E402
+from sim_device.shadowing import ShadowingConfig  # noqa: E402
 from solver.api import Angles  # noqa: E402
 from solver.body import builtin_body  # noqa: E402
 from solver.crlb import crlb, motion_psd, posterior_crlb  # noqa: E402
@@ -66,9 +70,11 @@ class Scenario:
 
     name: str
     radio: RadioConfig
-    target: float
+    target: float | None
     motion: str = "random"
     invalid_target: float | None = None
+    clocks: ClockSettings = field(default_factory=ClockSettings)
+    shadowing: ShadowingConfig = field(default_factory=ShadowingConfig)
 
 
 SCENARIOS = {
@@ -79,6 +85,15 @@ SCENARIOS = {
         "nlos_uninformative", RadioConfig(nlos_prob=0.05, nlos_bias_m=(0.03, 0.15),
                                           nlos_quality=(200, 255)), 2.0),
     "missing": Scenario("missing", RadioConfig(miss_prob=0.05), 1.2, invalid_target=0.02),
+    # brisk swings (the issue's 2.5-3.5 Hz; uwb-sim's swing: wrist peaks at 6-7 m/s)
+    "brisk": Scenario("brisk", RadioConfig(), 1.05, motion="swing"),
+    # clock frequency random walk: 2e-9 per sqrt(s) (Allan deviation at 1 s)
+    "clock_rw": Scenario("clock_rw", RadioConfig(), 1.05, clocks=ClockSettings(
+        oscillator=OscillatorSettings(white_phase_s=2e-12, freq_rw_adev_1s=2e-9))),
+    # the simulator's body shadowing (uwb-sim --shadowing on, the demo's default):
+    # no target in the issue; reported
+    "shadowing": Scenario("shadowing", RadioConfig(), None,
+                          shadowing=ShadowingConfig(enabled=True)),
 }
 
 
@@ -147,7 +162,7 @@ def _replay(cfg: GatewayConfig, data: bytes) -> tuple[list[RoundResult], float]:
 def run_one(case: str, sc: Scenario, rounds: int, seed: int) -> Run:
     """Simulate, replay (tracked and baseline), and compare with the truth."""
     sim = SimConfig(body="paper_arm", motion=sc.motion, clock_case=case, seed=seed,
-                    radio=sc.radio)
+                    radio=sc.radio, clocks=sc.clocks, shadowing=sc.shadowing)
     hub = SimulatedHub(sim)
     data, truths = hub.stream(rounds)
     body = builtin_body("paper_arm").with_clock_case(case)
@@ -186,9 +201,11 @@ def report(runs: list[Run]) -> list[dict[str, object]]:
     for row in rows:
         for k, name in enumerate(row["agents"]):  # type: ignore[arg-type]
             ratio = row["trk_over_crlb"][k]  # type: ignore[index]
-            ok = "ok" if ratio <= row["target"] else "MISS"  # type: ignore[operator]
+            target = row["target"]
+            ok = "-" if target is None else ("ok" if ratio <= target else "MISS")  # type: ignore[operator]
+            ttxt = "   -  " if target is None else f"{target:6.2f}"
             print(f"{row['case']:13s} {row['scenario']:19s} {name:6s} {ratio:8.3f} "
-                  f"{row['target']:6.2f} {row['raw_over_crlb'][k]:8.3f} "  # type: ignore[index]
+                  f"{ttxt} {row['raw_over_crlb'][k]:8.3f} "  # type: ignore[index]
                   f"{row['trk_over_pcrlb'][k]:9.3f} {row['p99_trk_cm'][k]:7.2f} "  # type: ignore[index]
                   f"{row['worst_over_bound'][k]:7.2f} "  # type: ignore[index]
                   f"{100 * row['invalid_share'][k]:6.2f}% "  # type: ignore[index]
@@ -260,10 +277,11 @@ def main() -> int:
             out = ROOT / "docs" / "img" / "robust-nlos.png"
             plot(pick[0], out)
             print(f"plot: {out}")
-    failed = sum(1 for row in rows for v in row["trk_over_crlb"]  # type: ignore[attr-defined]
+    failed = sum(1 for row in rows if row["target"] is not None
+                 for v in row["trk_over_crlb"]  # type: ignore[attr-defined]
                  if v > row["target"])  # type: ignore[operator]
     print(f"{failed} agent-scenario figures above their target")
-    return 0 if math.isfinite(failed) else 1
+    return 0
 
 
 if __name__ == "__main__":
