@@ -87,7 +87,7 @@ class TrackerSettings:
     angle_accel_psd: float = 25.0
     offset_accel_psd: float = 2.0
     offset_phase_std_m: float = 0.01
-    adapt_gain: float = 0.05
+    adapt_gain: float = 0.3
     adapt_min: float = 0.05
     adapt_max: float = 400.0
     nlos_mean_m: float = 0.08
@@ -364,8 +364,8 @@ class Tracker:
                    self._age, _fits(raw), raw_valid,
                    _f64(raw.positions_m), _f64(raw.covariance_m2), offsets, RAW_GATE_CHI2,
                    s.reinit_after, s.max_position_std_m, self._masked, self._prior,
-                   self._finite, self._surprise, pos, cov, az, po, std, valid, coasting, rejected_now, codes,
-                   raw_res)
+                   self._finite, self._surprise, pos, cov, az, po, std, valid, coasting,
+                   rejected_now, codes, raw_res)
         used[:] = self._n_used
         self._t = float(t_s)
         self._all_live = bool(self._live.all())

@@ -50,14 +50,19 @@ CONFIRM_ROUNDS = 3
 STATE_NAMES = ("none", "init", "tracking")
 #: Most Gauss–Newton / reweighting steps per round and component.
 MAX_STEPS = 4
-#: Converged when no coordinate moves by more than this (rad or m) in a step.
-STEP_TOL = 1e-7
+#: Converged when no coordinate moves by more than this (rad or m) in a step: 1e-6 rad
+#: moves a 0.3 m limb by 0.3 µm, a thousandth of the ranging noise.
+STEP_TOL = 1e-6
 #: An offset whose ranges' median residual exceeds this many σ of its prior is freed.
 JUMP_GATE = 5.0
 #: Variance of a median of n Gaussian values, in units of σ²/n (asymptotically π/2).
 MEDIAN_VAR = 1.571
 #: Variance given to a freed offset (m²): no constraint on any range.
 FREE_OFFSET_VAR_M2 = 1.0
+#: Components up to this many position coordinates invert by triangular solves, larger
+#: ones through LAPACK (measured: the paper arm's 6 and a limb's 7-9 are faster without
+#: the library call's overhead; the full body's one-group 33 is 7x faster with it).
+SMALL_N = 12
 #: A rejected range whose prior probability of NLOS was below this surprised the track.
 SUSPECT_PRIOR = 0.2
 #: Responsibility below which a range counts as rejected (status counters).
@@ -170,6 +175,20 @@ def _chol_solve(l: Arr, n: int, b: Arr) -> None:
         for k in range(i + 1, n):
             s -= l[k, i] * b[k]
         b[i] = s / l[i, i]
+
+
+@njit(**_OPTS)
+def _inverse_from_factor(l: Arr, n: int, out: Arr) -> None:
+    """(L Lᵀ)⁻¹ into ``out[:n, :n]`` from the Cholesky factor in ``l`` (lower triangle):
+    n triangular solves, cheaper than a LAPACK call for the small components."""
+    col = np.empty(n)
+    for j in range(n):
+        for i in range(n):
+            col[i] = 0.0
+        col[j] = 1.0
+        _chol_solve(l, n, col)
+        for i in range(n):
+            out[i, j] = col[i]
 
 
 @njit(**_OPTS)
@@ -401,7 +420,11 @@ def update(ranges: Arr, sigma: Arr, prior_nlos: Arr, nlos_mean_m: float, Up: Arr
         if not _chol(L, npos):
             # a broken prior (should not happen): keep the prediction
             continue
-        prior_pp_inv = np.linalg.inv(prior_pp)
+        if npos <= SMALL_N:
+            prior_pp_inv = np.empty((npos, npos))
+            _inverse_from_factor(L, npos, prior_pp_inv)
+        else:
+            prior_pp_inv = np.linalg.inv(prior_pp)
         cost = 0.0
         for _ in range(MAX_STEPS):
             _forward(c, comp_ptr, comp_agents, loc, parent, base, lengths, Up, Ep, dpos,
@@ -470,7 +493,10 @@ def update(ranges: Arr, sigma: Arr, prior_nlos: Arr, nlos_mean_m: float, Up: Arr
             for i in range(npos):
                 dnew[i] = rhs[i]
             _chol_solve(Lp, npos, dnew)
-            M[:npos, :npos] = np.linalg.inv(info)
+            if npos <= SMALL_N:
+                _inverse_from_factor(Lp, npos, M)
+            else:
+                M[:npos, :npos] = np.linalg.inv(info)
             moved = 0.0
             for i in range(npos):
                 moved = max(moved, abs(dnew[i] - dpos[i]))
@@ -650,10 +676,11 @@ def check_lost(comp_ptr: Arr, comp_agents: Arr, live: Arr, disagree: Arr, age: A
     """Per live component: a round of disagreement is one where more of its ranges were
     rejected although their quality byte looked like line of sight (``surprise``: prior
     below :data:`SUSPECT_PRIOR`) than were accepted — when the quality byte announces the
-    rejections, a mostly shadowed round is expected, not a lost track — or where the raw solve (when ``raw_ok`` and valid for every
-    agent of it) lies beyond ``gate`` (χ², 3 dof per agent) of the track; after
-    ``reinit_after`` in a row the component's track is dropped (``live`` False); a track
-    younger than :data:`CONFIRM_ROUNDS` rounds (``age``) at its first."""
+    rejections, a mostly shadowed round is expected, not a lost track — or where the raw
+    solve (when ``raw_ok`` and valid for every agent of it) lies beyond ``gate`` (χ², 3
+    dof per agent) of the track; after ``reinit_after`` in a row the component's track
+    is dropped (``live`` False); a track younger than :data:`CONFIRM_ROUNDS` rounds
+    (``age``) at its first."""
     d = np.empty(3)
     c3 = np.empty((3, 3))
     for c in range(comp_ptr.shape[0] - 1):
@@ -727,7 +754,8 @@ def round_update(ranges: Arr, sigma: Arr, quality: Arr, has_quality: bool, nlos_
         eta_a: Arr, nis_g: Arr, eta_g: Arr, cost: Arr, scale_agent: Arr, scale_group: Arr,
         adapt_gain: float, adapt_min: float, adapt_max: float, live: Arr, disagree: Arr,
         age: Arr, raw_ok: bool, raw_valid: Arr, raw_pos: Arr, raw_cov: Arr, raw_offsets: Arr,
-        gate: float, reinit_after: int, max_std: float, masked: Arr, prior: Arr, finite: Arr, surprise: Arr,
+        gate: float, reinit_after: int, max_std: float, masked: Arr, prior: Arr, finite: Arr,
+        surprise: Arr,
         pos_out: Arr, cov_out: Arr, az: Arr, po: Arr, std: Arr, valid: Arr, coasting: Arr,
         rejected_now: Arr, state: Arr, raw_res: Arr) -> None:
     """One round after the tracks were started: :func:`prepare`, :func:`update`,
