@@ -16,8 +16,10 @@ of the same run. Printed per scenario and agent:
   (``solver.crlb.posterior_crlb``) with the density that the true motion has
   (``solver.crlb.motion_psd``);
 * ``p99`` (cm), ``worst/bound`` (the largest error over its own pose's single-frame
-  bound), ``invalid`` (share of rounds published not valid), ``rejected`` (ranges the
-  tracker rejected as NLOS, of the NLOS receptions the truth has);
+  bound), ``invalid`` (share of rounds published not valid), ``valid cm`` (the RMSE of
+  the published position over the rounds published valid: what a consumer that honours
+  ``valid`` sees), ``rejected`` (ranges the tracker rejected as NLOS, of the NLOS
+  receptions the truth has);
 * ``cpu×``: the tracked pipeline's CPU per round over the baseline's.
 
 Targets (robust-tracking issue): clean, brisk swings (``uwb-sim --motion swing``) and a
@@ -119,11 +121,15 @@ class Run:
         crlb_rms = np.sqrt(np.mean(self.bound ** 2, axis=0))
         rmse_t = np.sqrt(np.nanmean(self.err_trk ** 2, axis=0))
         rmse_r = np.sqrt(np.nanmean(self.err_raw ** 2, axis=0))
+        ok = ~self.invalid
+        rmse_v = np.sqrt(np.array([np.nanmean(self.err_trk[ok[:, k], k] ** 2) if ok[:, k].any()
+                                   else np.nan for k in range(ok.shape[1])]))
         return {
             "case": self.case, "scenario": self.scenario.name, "agents": list(self.agents),
             "target": self.scenario.target,
             "rmse_trk_cm": (100 * rmse_t).round(3).tolist(),
             "rmse_raw_cm": (100 * rmse_r).round(3).tolist(),
+            "rmse_trk_valid_cm": (100 * rmse_v).round(3).tolist(),
             "trk_over_crlb": (rmse_t / crlb_rms).round(3).tolist(),
             "raw_over_crlb": (rmse_r / crlb_rms).round(3).tolist(),
             "trk_over_pcrlb": (rmse_t / self.pcrlb_rms).round(3).tolist(),
@@ -197,7 +203,7 @@ def report(runs: list[Run]) -> list[dict[str, object]]:
     rows = [r.row() for r in runs]
     print(f"{'case':13s} {'scenario':19s} {'agent':6s} {'trk/CRLB':>8s} {'target':>6s} "
           f"{'raw/CRLB':>8s} {'trk/PCRLB':>9s} {'p99 cm':>7s} {'worst/b':>7s} "
-          f"{'invalid':>7s} {'rejected/NLOS':>13s} {'cpu×':>5s}")
+          f"{'invalid':>7s} {'valid cm':>8s} {'rejected/NLOS':>13s} {'cpu×':>5s}")
     for row in rows:
         for k, name in enumerate(row["agents"]):  # type: ignore[arg-type]
             ratio = row["trk_over_crlb"][k]  # type: ignore[index]
@@ -209,6 +215,7 @@ def report(runs: list[Run]) -> list[dict[str, object]]:
                   f"{row['trk_over_pcrlb'][k]:9.3f} {row['p99_trk_cm'][k]:7.2f} "  # type: ignore[index]
                   f"{row['worst_over_bound'][k]:7.2f} "  # type: ignore[index]
                   f"{100 * row['invalid_share'][k]:6.2f}% "  # type: ignore[index]
+                  f"{row['rmse_trk_valid_cm'][k]:8.2f} "  # type: ignore[index]
                   f"{row['rejected']:>6}/{row['nlos_receptions']:<6} "
                   f"{row['cpu_ratio']:5.2f} {ok}")
     return rows

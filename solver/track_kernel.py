@@ -63,6 +63,10 @@ FREE_OFFSET_VAR_M2 = 1.0
 #: ones through LAPACK (measured: the paper arm's 6 and a limb's 7-9 are faster without
 #: the library call's overhead; the full body's one-group 33 is 7x faster with it).
 SMALL_N = 12
+#: A round's posterior covariance is scaled by its variance factor (weighted squared
+#: residual per accepted range) when that exceeds the first, up to the second.
+VARIANCE_FACTOR_MIN = 3.0
+VARIANCE_FACTOR_MAX = 100.0
 #: A rejected range whose prior probability of NLOS was below this surprised the track.
 SUSPECT_PRIOR = 0.2
 #: Responsibility below which a range counts as rejected (status counters).
@@ -507,7 +511,25 @@ def update(ranges: Arr, sigma: Arr, prior_nlos: Arr, nlos_mean_m: float, Up: Arr
         # final geometry at the solution
         _forward(c, comp_ptr, comp_agents, loc, parent, base, lengths, Up, Ep, dpos,
                  u_it, pos, ju)
-        Ppost[:npos, :npos] = M[:npos, :npos]
+        # Variance factor: the accepted ranges' weighted squared residuals per accepted
+        # range are ≈ 1 (a little less) when the model holds; with a handful of ranges
+        # that ratio scatters by ±0.5, so only a ratio beyond VARIANCE_FACTOR_MIN counts.
+        # Under heavy shadowing the ranges taken for line of sight scatter by
+        # centimetres; the covariance is then scaled up by that factor, so the estimate
+        # says how little it knows (and the next rounds lean on their ranges rather than
+        # on a prior that did not hold).
+        g_sum = 0.0
+        for k in range(na_c):
+            a = comp_agents[k0 + k]
+            for j in range(nr):
+                if math.isfinite(ranges[a, j]) and sigma[a, j] > 0.0:
+                    g_sum += gam[a, j]
+        factor = 1.0
+        if g_sum > 0.0 and cost > VARIANCE_FACTOR_MIN * g_sum:
+            factor = min(cost / g_sum, VARIANCE_FACTOR_MAX)
+        for i in range(npos):
+            for j in range(npos):
+                Ppost[i, j] = factor * M[i, j]
         # the rates by regression on the positions: δv = P_vp P_pp⁻¹ δp, and
         # P⁺ = P − G (P_pp − P⁺_pp) Gᵀ with G = [I; P_vp P_pp⁻¹]
         gv = np.ascontiguousarray(Pp[c, npos:2 * npos, :npos]) @ prior_pp_inv
