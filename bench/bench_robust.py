@@ -20,7 +20,8 @@ of the same run. Printed per scenario and agent:
   the published position over the rounds published valid: what a consumer that honours
   ``valid`` sees), ``rejected`` (ranges the tracker rejected as NLOS, of the NLOS
   receptions the truth has);
-* ``cpu×``: the tracked pipeline's CPU per round over the baseline's.
+* ``cpu×``: the tracked pipeline's CPU per round over the baseline's (``Pipeline.process``,
+  median per round, each replayed twice in alternation, the lower median kept).
 
 Targets (robust-tracking issue): clean, brisk swings (``uwb-sim --motion swing``) and a
 clock frequency random walk of 2e-9/√s ≤ 1.05 and no error over 6× its bound; 5 % NLOS
@@ -40,6 +41,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import math
 import sys
 import time
 from dataclasses import dataclass, field
@@ -147,22 +149,24 @@ def _progress(text: str) -> None:
 
 
 def _replay(cfg: GatewayConfig, data: bytes) -> tuple[list[RoundResult], float]:
-    """Every round's result and the pipeline's CPU per round (µs, thread time)."""
+    """Every round's result and the pipeline's median CPU per round (µs, thread time;
+    the median, because a preempted or page-faulting round says nothing about the
+    estimator)."""
     pipe = Pipeline(cfg)
     pipe.warm_up()
     out: list[RoundResult] = []
-    cpu = [0.0]
+    cpu: list[int] = []
     orig = pipe.process
 
     def timed(rr, **kw):  # type: ignore[no-untyped-def]
-        c0 = time.thread_time()
+        c0 = time.thread_time_ns()
         r = orig(rr, **kw)
-        cpu[0] += time.thread_time() - c0
+        cpu.append(time.thread_time_ns() - c0)
         return r
 
     pipe.process = timed  # type: ignore[method-assign]
     replay(cfg, [data], lambda r, d: out.append(r), pipeline=pipe)
-    return out, 1e6 * cpu[0] / max(len(out), 1)
+    return out, float(np.median(cpu)) / 1e3 if cpu else math.nan
 
 
 def run_one(case: str, sc: Scenario, rounds: int, seed: int) -> Run:
@@ -175,8 +179,11 @@ def run_one(case: str, sc: Scenario, rounds: int, seed: int) -> Run:
     base = default_config()
     cfg = dataclasses.replace(base, body=body)
     off = dataclasses.replace(cfg, tracker=dataclasses.replace(cfg.tracker, enabled=False))
+    # alternated, each twice, the lower median kept: the machine's speed drifts
     results, cpu_trk = _replay(cfg, data)
     _, cpu_base = _replay(off, data)
+    cpu_trk = min(cpu_trk, _replay(cfg, data)[1])
+    cpu_base = min(cpu_base, _replay(off, data)[1])
     truth = {t.seq: t for t in truths}
     keep = [r for r in results if r.seq in truth][SETTLE_ROUNDS:]
     tr = [truth[r.seq] for r in keep]
