@@ -535,12 +535,13 @@ def update(ranges: Arr, sigma: Arr, prior_nlos: Arr, nlos_mean_m: float, Up: Arr
         gv = np.ascontiguousarray(Pp[c, npos:2 * npos, :npos]) @ prior_pp_inv
         dd = prior_pp - np.ascontiguousarray(Ppost[:npos, :npos])
         gd = gv @ dd
+        gvt = np.ascontiguousarray(gv.T)  # '@' wants contiguous operands
         P[c, :npos, :npos] = prior_pp - dd
-        pv = np.ascontiguousarray(Pp[c, :npos, npos:2 * npos]) - dd @ gv.T
+        pv = np.ascontiguousarray(Pp[c, :npos, npos:2 * npos]) - dd @ gvt
         P[c, :npos, npos:2 * npos] = pv
         P[c, npos:2 * npos, :npos] = pv.T
         P[c, npos:2 * npos, npos:2 * npos] = (
-            np.ascontiguousarray(Pp[c, npos:2 * npos, npos:2 * npos]) - gd @ gv.T)
+            np.ascontiguousarray(Pp[c, npos:2 * npos, npos:2 * npos]) - gd @ gvt)
         nfull = 2 * npos
         for i in range(nfull):  # symmetric against round-off
             for j in range(i):
