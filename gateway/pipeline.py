@@ -113,14 +113,12 @@ class Pipeline:
                 scratch.predict(0.01 * (k + 1))
         except Exception:  # only a warm-up: a predictor that cannot be cloned is fine
             pass
-        # The tracker's kernels, on a scratch tracker (a start, predictions, updates).
+        # The tracker's kernels, with the types the live rounds pass.
         if self.tracker is not None:
-            scratch_t = Tracker(self.body, self.tracker.settings)
-            for k in range(3):
-                scratch_t.predict(0.01 * k)
-                r = self.solver.solve(meas, Angles(az, po),
-                                      max_iterations=self.cfg.solver.max_iterations)
-                scratch_t.update(0.01 * k, meas, r)
+            r = self.solver.solve(meas, Angles(az, po),
+                                  max_iterations=self.cfg.solver.max_iterations,
+                                  deadline=time.perf_counter() + 10.0)
+            self.tracker.warm_up(meas, r)
         return time.perf_counter() - t0
 
     def measurements(self, rr: RoundRanges) -> Measurements:

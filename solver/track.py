@@ -263,6 +263,20 @@ class Tracker:
         self._t = None
         self._predicted = False
 
+    def warm_up(self, measurements: Measurements, raw: SolveResult) -> None:
+        """Compile (or load) every kernel a round calls, with the types of this round's
+        arrays, on a scratch tracker: a start, then predictions and updates with every
+        track forced alive (a scratch track may well be dropped on synthetic data, and a
+        kernel first compiled in the live loop would stall it for tens of seconds).
+        This tracker's state is not touched."""
+        scratch = Tracker(self.body, self.settings)
+        scratch.update(0.0, measurements, raw)  # starts the tracks from the raw solve
+        for k in range(1, 3):
+            scratch._live[:] = True
+            scratch._any_live = scratch._all_live = True
+            scratch.predict(0.01 * k)
+            scratch.update(0.01 * k, measurements, raw)
+
     def _call(self, kernel: Any, *args: Any) -> Any:
         """``kernel(*args)`` through its compiled entry point after the first call:
         numba's dispatcher would type each of the ~40 arguments on every call (≈ 20 µs

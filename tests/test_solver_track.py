@@ -352,3 +352,23 @@ def test_a_full_body_cold_start_is_right_or_says_it_is_not(seed: int) -> None:
         assert not np.any(r.solution.valid & (err > 0.10)), (r.seq, err, r.track.state)
     assert out[0].track.state[0] == "init" and not out[0].solution.valid.any()
     assert out[-1].solution.valid.all()
+
+
+def test_after_warm_up_the_live_rounds_compile_nothing() -> None:
+    """A kernel first compiled in the live loop stalls it for tens of seconds (all rounds
+    skipped): Pipeline.warm_up must have compiled every specialisation a round uses."""
+    import solver.kernels.frame as frame_kernels
+
+    def overloads() -> dict[str, int]:
+        return {f"{m.__name__}.{n}": len(getattr(m, n).overloads)
+                for m in (tk, frame_kernels) for n in dir(m)
+                if hasattr(getattr(m, n), "overloads")}
+
+    cfg = default_config()
+    pipe = Pipeline(cfg)
+    pipe.warm_up()
+    before = overloads()
+    data, _ = SimulatedHub(SimConfig(seed=3)).stream(30)
+    replay(cfg, [data], lambda r, d: None, pipeline=pipe, use_deadline=True)
+    after = overloads()
+    assert {k: v for k, v in after.items() if v != before.get(k)} == {}
