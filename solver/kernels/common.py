@@ -4,8 +4,18 @@ per-component statistics and the frame summary. No numba import: the Python side
 builds these records without compiling anything.
 
 The records are :class:`typing.NamedTuple` classes: numba passes them as typed tuples
-(a field read is a constant-index load, free at run time), and they keep the kernels'
-argument lists short and named instead of 30–40 positional arguments.
+(a field read is a constant-index load), and they keep the kernels' argument lists short
+and named instead of 30–40 positional arguments.
+
+Reference counts: numba counts a reference to every array of a tuple each time a
+function binds it (argument or local variable), and its pruning pass drops that pair
+only when the tuple dies in the block it was bound in, before any call or loop. So a
+kernel that takes a record reads the fields it needs into locals at its top and then
+never touches the record again; a record kept alive across a loop or a call costs an
+atomic increment and decrement per array member and call (≈ 15 ns each: ≈ 0.5 µs for
+the :class:`Workspace`), a field read once at the top only what the array itself costs.
+The loops build the small records the helpers share (:class:`Component`,
+:class:`Residuals`) once, at their top.
 """
 
 from __future__ import annotations
@@ -39,6 +49,34 @@ class KernelBody(NamedTuple):
     anc_idx: np.ndarray
 
 
+class Component(NamedTuple):
+    """One component's view of the packed body, as the model kernels read it: its agents
+    and clock groups as slices (views) of ``comp_agents``/``comp_groups``, the body-wide
+    arrays as they are (built by :func:`solver.kernels.geometry.component_of`)."""
+
+    agents: np.ndarray  # (na_c,) int64, its agents, parents first
+    groups: np.ndarray  # (ng_c,) int64, its clock groups
+    group: np.ndarray  # (n_agents,) int64 clock group of every agent, -1 for the anchors'
+    anchors: np.ndarray  # (n_anchors, 3) m
+    parent: np.ndarray  # (n_agents,) int64, -1 for a root
+    lengths: np.ndarray  # (n_agents,) m
+    base: np.ndarray  # (n_agents, 3) m, base point of each root limb
+    loc: np.ndarray  # (n_agents,) int64 local index: agent a's parameters are 2·loc, 2·loc+1
+    anc_ptr: np.ndarray  # a's chain is anc_idx[anc_ptr[a]:anc_ptr[a+1]], root first
+    anc_idx: np.ndarray
+
+
+class Residuals(NamedTuple):
+    """The residuals of one state, the weights they are taken with and the per-clock-group
+    sums that eliminate the offsets: :class:`Workspace`'s current or trial state (which
+    share the weights array), or the trial arrays with the base weights."""
+
+    r: np.ndarray  # (na, nr) d̂ − d, m (0 where w = 0)
+    w: np.ndarray  # (na, nr) weights, m⁻²
+    Sw: np.ndarray  # (ng,) Σ w per clock group
+    Swr: np.ndarray  # (ng,) Σ w r per clock group
+
+
 class Settings(NamedTuple):
     """The solver options the kernels read (fixed per :class:`ProductionSolver`)."""
 
@@ -69,14 +107,12 @@ class FrameData(NamedTuple):
 class Workspace(NamedTuple):
     """Scratch arrays of one solve (allocated once per call, or once per batch chunk).
 
-    ``*t`` fields are the trial state of an LM step, the others the current state.
+    ``Ut``, ``At`` and ``trial`` are the trial state of an LM step; ``A`` and ``cur``
+    (with the caller's directions U) the current state.
     """
 
     A: np.ndarray  # (na, 3) agent positions, m
-    r: np.ndarray  # (na, nr) residuals d̂ − d, m
-    w: np.ndarray  # (na, nr) effective weights (Huber-reweighted), m⁻²
-    Sw: np.ndarray  # (ng,) Σ w per clock group
-    Swr: np.ndarray  # (ng,) Σ w r per clock group
+    cur: Residuals  # (na, nr) residuals d̂ − d, effective (Huber-reweighted) weights, sums
     E: np.ndarray  # (na, 2, 3) tangent bases
     H: np.ndarray  # (m, m) projected normal matrix Jᵀ W P J
     g: np.ndarray  # (m,) projected gradient Jᵀ W P r
@@ -85,9 +121,7 @@ class Workspace(NamedTuple):
     dlt: np.ndarray  # (m,) step
     Ut: np.ndarray
     At: np.ndarray
-    rt: np.ndarray
-    Swt: np.ndarray
-    Swrt: np.ndarray
+    trial: Residuals  # the trial state's, with the same weights array as cur
     jr: np.ndarray  # (2·depth,) one Jacobian row's non-zeros
     jc: np.ndarray  # (2·depth,) int64, their columns
     Ubest: np.ndarray  # (na, 3) best refined candidate of the initialiser

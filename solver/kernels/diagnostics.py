@@ -5,7 +5,14 @@ from __future__ import annotations
 import numpy as np
 
 from solver.kernels.common import KernelBody, Settings
-from solver.kernels.geometry import accel_comp, build_comp, cost_comp, forward_comp, resid_comp
+from solver.kernels.geometry import (
+    accel_comp,
+    build_comp,
+    component_of,
+    cost_comp,
+    forward_comp,
+    resid_comp,
+)
 from solver.kernels.jit import kernel
 from solver.kernels.lm import lm_comp
 from solver.kernels.workspace import workspace_for
@@ -19,13 +26,15 @@ def normal_equations(pb: KernelBody, ranges: np.ndarray, w: np.ndarray, U: np.nd
     LM loop builds them; the last for the step ``dlt`` (component columns, see
     :func:`~solver.kernels.geometry.accel_comp`)."""
     ws = workspace_for(pb)
-    ws.w[:, :] = w
-    forward_comp(c, pb, U, ws.A)
-    resid_comp(c, pb, ws.A, ranges, ws.w, ws.r, ws.Sw, ws.Swr)
-    cost = cost_comp(c, pb, ws.r, ws.w, ws.Sw, ws.Swr)
-    m = build_comp(c, pb, U, ws)
+    ws.cur.w[:, :] = w
+    comp = component_of(pb, c)
+    cur = ws.cur
+    forward_comp(comp, U, ws.A)
+    resid_comp(comp, ws.A, ranges, cur)
+    cost = cost_comp(comp, cur)
+    m = build_comp(comp, U, ws.A, cur, ws.E, ws.H, ws.g, ws.S, ws.jr, ws.jc)
     rhs = np.zeros(m)
-    accel_comp(c, pb, U, ws, dlt, m, rhs)
+    accel_comp(comp, U, ws.A, cur, ws.E, ws.S, dlt, m, ws.kv, ws.kc, ws.Swc, rhs)
     return ws.H[:m, :m].copy(), ws.g[:m].copy(), cost, ws.E.copy(), rhs
 
 

@@ -25,15 +25,18 @@ from solver.kernels.common import (
     SM_NVALID,
     SM_STATUS,
     SM_SUMW,
+    Component,
     KernelBody,
     Outputs,
+    Residuals,
     Settings,
     Workspace,
 )
 from solver.kernels.geometry import (
     build_comp,
     cholesky_factor,
-    copy_weights,
+    component_of,
+    copy_rows,
     cost_comp,
     forward_comp,
     huber_fixed_point,
@@ -41,7 +44,7 @@ from solver.kernels.geometry import (
     resid_comp,
     unit_to_angles,
 )
-from solver.kernels.jit import inline_kernel, kernel
+from solver.kernels.jit import kernel
 from solver.kernels.status import (
     ST_NO_DATA,
     ST_OK,
@@ -50,30 +53,29 @@ from solver.kernels.status import (
 )
 
 
-@inline_kernel
-def evaluate_final(c: int, pb: KernelBody, cfg: Settings, U: np.ndarray, ranges: np.ndarray,
-                   ws: Workspace) -> tuple[float, float]:
-    """Current state of component c at U (ws.A, r, w, Sw, Swr; Huber weights at their
-    fixed point if robust). Returns (cost rᵀWPr, minimised objective)."""
-    forward_comp(c, pb, U, ws.A)
-    if cfg.robust == ROBUST_HUBER:
-        obj = huber_fixed_point(c, pb, ws.A, ranges, ws.w_base, ws.w, ws.r, ws.Sw, ws.Swr,
-                                cfg.huber_k)
-        return cost_comp(c, pb, ws.r, ws.w, ws.Sw, ws.Swr), obj
-    copy_weights(c, pb, ws.w_base, ws.w)
-    resid_comp(c, pb, ws.A, ranges, ws.w, ws.r, ws.Sw, ws.Swr)
-    cost = cost_comp(c, pb, ws.r, ws.w, ws.Sw, ws.Swr)
+@kernel
+def evaluate_final(comp: Component, U: np.ndarray, ranges: np.ndarray, w_base: np.ndarray,
+                   A: np.ndarray, cur: Residuals, robust: int,
+                   huber_k: float) -> tuple[float, float]:
+    """The component's state at U in (A, ``cur``): weights from the base weights, at their
+    Huber fixed point if robust. Returns (cost rᵀWPr, minimised objective)."""
+    forward_comp(comp, U, A)
+    if robust == ROBUST_HUBER:
+        obj = huber_fixed_point(comp, A, ranges, cur, w_base, huber_k)
+        return cost_comp(comp, cur), obj
+    copy_rows(comp.agents, w_base, cur.w)
+    resid_comp(comp, A, ranges, cur)
+    cost = cost_comp(comp, cur)
     return cost, cost
 
 
-@inline_kernel
-def used_ranges(c: int, pb: KernelBody, w: np.ndarray) -> tuple[int, float]:
-    """(number of used ranges, Σ w over them in m⁻²) of component c."""
-    nr = pb.anchors.shape[0]
+@kernel
+def used_ranges(agents: np.ndarray, w: np.ndarray) -> tuple[int, float]:
+    """(number of used ranges, Σ w over them in m⁻²) of the given agents."""
+    nr = w.shape[1]
     n_used = 0
     sumw = 0.0
-    for q in range(pb.comp_ptr[c], pb.comp_ptr[c + 1]):
-        a = pb.comp_agents[q]
+    for a in agents:
         for i in range(nr):
             if w[a, i] > 0.0:
                 n_used += 1
@@ -81,22 +83,22 @@ def used_ranges(c: int, pb: KernelBody, w: np.ndarray) -> tuple[int, float]:
     return n_used, sumw
 
 
-@inline_kernel
-def write_offsets(c: int, pb: KernelBody, ws: Workspace, out_off: np.ndarray) -> int:
-    """Eliminated clock offsets (m) of component c's groups; NaN for a group without a
-    range (its offset is undefined). Returns the number with data."""
+@kernel
+def write_offsets(groups: np.ndarray, Sw: np.ndarray, Swr: np.ndarray,
+                  out_off: np.ndarray) -> int:
+    """Eliminated clock offsets Σwr/Σw (m) of the given groups; NaN for a group without
+    a range (its offset is undefined). Returns the number with data."""
     n_off = 0
-    for t in range(pb.comp_gptr[c], pb.comp_gptr[c + 1]):
-        k = pb.comp_groups[t]
-        if ws.Sw[k] > 0.0:
-            out_off[k] = ws.Swr[k] / ws.Sw[k]
+    for k in groups:
+        if Sw[k] > 0.0:
+            out_off[k] = Swr[k] / Sw[k]
             n_off += 1
         else:
             out_off[k] = np.nan
     return n_off
 
 
-@inline_kernel
+@kernel
 def full_rank_cholesky(H: np.ndarray, Hd: np.ndarray, m: int, dmax: float,
                        rank_rtol: float) -> bool:
     """Cholesky factor of H in Hd, unpivoted; False (Hd partly written) as soon as a
@@ -109,7 +111,7 @@ def full_rank_cholesky(H: np.ndarray, Hd: np.ndarray, m: int, dmax: float,
     return cholesky_factor(Hd, m, rank_rtol * dmax, False)
 
 
-@inline_kernel
+@kernel
 def inverse_from_cholesky(L: np.ndarray, m: int, Linv: np.ndarray, C: np.ndarray) -> None:
     """C = H⁻¹ = L⁻ᵀ L⁻¹ from the factor L (lower triangle), via the columns of L⁻¹."""
     for p in range(m):
@@ -130,7 +132,7 @@ def inverse_from_cholesky(L: np.ndarray, m: int, Linv: np.ndarray, C: np.ndarray
             C[j, i] = s0
 
 
-@inline_kernel
+@kernel
 def pseudo_inverse(H: np.ndarray, m: int, dmax: float, rank_rtol: float, C: np.ndarray,
                    null_diag: np.ndarray) -> int:
     """C += pseudo-inverse of H (eigenvalues ≤ rank_rtol·λ_max dropped) and null_diag +=
@@ -166,75 +168,80 @@ def pseudo_inverse(H: np.ndarray, m: int, dmax: float, rank_rtol: float, C: np.n
     return rank
 
 
-@inline_kernel
-def angle_covariance(ws: Workspace, m: int, rank_rtol: float, want_cov: bool) -> int:
-    """Observability of the current ws.H: ws.C = H⁻¹ (full rank, fast Cholesky path) or
-    its pseudo-inverse, ws.null_diag the null-space projector's diagonal (0 at full
-    rank). Returns the numerical rank."""
-    dmax = max_diag(ws.H, m)
-    full = full_rank_cholesky(ws.H, ws.Hd, m, dmax, rank_rtol)
+@kernel
+def angle_covariance(H: np.ndarray, m: int, rank_rtol: float, want_cov: bool,
+                     Hd: np.ndarray, Linv: np.ndarray, C: np.ndarray,
+                     null_diag: np.ndarray) -> int:
+    """Observability of H (m×m): C = H⁻¹ (full rank, fast Cholesky path, only with
+    ``want_cov``) or its pseudo-inverse, null_diag the null-space projector's diagonal
+    (0 at full rank); Hd and Linv are scratch. Returns the numerical rank."""
+    dmax = max_diag(H, m)
+    full = full_rank_cholesky(H, Hd, m, dmax, rank_rtol)
     for p in range(m):
-        ws.null_diag[p] = 0.0
+        null_diag[p] = 0.0
         for s in range(m):
-            ws.C[p, s] = 0.0
+            C[p, s] = 0.0
     if full:
         if want_cov:
-            inverse_from_cholesky(ws.Hd, m, ws.Linv, ws.C)
+            inverse_from_cholesky(Hd, m, Linv, C)
         return m
-    return pseudo_inverse(ws.H, m, dmax, rank_rtol, ws.C, ws.null_diag)
+    return pseudo_inverse(H, m, dmax, rank_rtol, C, null_diag)
 
 
-@inline_kernel
-def position_covariance(a: int, pb: KernelBody, E: np.ndarray, C: np.ndarray,
+@kernel
+def position_covariance(a: int, lengths: np.ndarray, loc: np.ndarray, anc_ptr: np.ndarray,
+                        anc_idx: np.ndarray, E: np.ndarray, C: np.ndarray,
                         out_cov: np.ndarray) -> None:
     """out_cov[a] = K_a C K_aᵀ (m²), K_a[:, 2 loc(b) + k] = l_b E[b, k] over a's chain."""
     for x in range(3):
         for y in range(3):
             s0 = 0.0
-            for t in range(pb.anc_ptr[a], pb.anc_ptr[a + 1]):
-                b = pb.anc_idx[t]
-                cb = 2 * pb.loc[b]
+            for t in range(anc_ptr[a], anc_ptr[a + 1]):
+                b = anc_idx[t]
+                cb = 2 * loc[b]
                 for k in range(2):
-                    kx = pb.lengths[b] * E[b, k, x]
-                    for t2 in range(pb.anc_ptr[a], pb.anc_ptr[a + 1]):
-                        b2 = pb.anc_idx[t2]
-                        cb2 = 2 * pb.loc[b2]
+                    kx = lengths[b] * E[b, k, x]
+                    for t2 in range(anc_ptr[a], anc_ptr[a + 1]):
+                        b2 = anc_idx[t2]
+                        cb2 = 2 * loc[b2]
                         for k2 in range(2):
-                            s0 += kx * C[cb + k, cb2 + k2] * pb.lengths[b2] * E[b2, k2, y]
+                            s0 += kx * C[cb + k, cb2 + k2] * lengths[b2] * E[b2, k2, y]
             out_cov[a, x, y] = s0
 
 
-@inline_kernel
-def publish_agents(c: int, pb: KernelBody, U: np.ndarray, ws: Workspace, want_cov: bool,
+@kernel
+def publish_agents(comp: Component, U: np.ndarray, A: np.ndarray, E: np.ndarray,
+                   C: np.ndarray, null_diag: np.ndarray, want_cov: bool,
                    out: Outputs) -> bool:
-    """Angles, positions, validity and (``want_cov``) position covariance of component
-    c's agents. An agent is invalid when its position is not finite or the null space
-    touches its own or an ancestor's parameters; it then gets +inf variances. Returns
-    whether any agent is invalid."""
+    """Angles, positions A, validity and (``want_cov``) position covariance of the
+    component's agents. An agent is invalid when its position is not finite or the null
+    space touches its own or an ancestor's parameters; it then gets +inf variances.
+    Returns whether any agent is invalid."""
+    agents, _groups, _group, _anchors, _parent, lengths, _base, loc, anc_ptr, anc_idx = comp
+    out_az, out_po, out_pos, out_cov, out_valid = out.az, out.po, out.pos, out.cov, out.valid
     any_invalid = False
-    for q in range(pb.comp_ptr[c], pb.comp_ptr[c + 1]):
-        a = pb.comp_agents[q]
-        ok = (math.isfinite(ws.A[a, 0]) and math.isfinite(ws.A[a, 1])
-              and math.isfinite(ws.A[a, 2]))
-        for t in range(pb.anc_ptr[a], pb.anc_ptr[a + 1]):
-            lb = 2 * pb.loc[pb.anc_idx[t]]
-            if ws.null_diag[lb] > 1e-6 or ws.null_diag[lb + 1] > 1e-6:
+    for a in agents:
+        ok = (math.isfinite(A[a, 0]) and math.isfinite(A[a, 1])
+              and math.isfinite(A[a, 2]))
+        for t in range(anc_ptr[a], anc_ptr[a + 1]):
+            lb = 2 * loc[anc_idx[t]]
+            if null_diag[lb] > 1e-6 or null_diag[lb + 1] > 1e-6:
                 ok = False
-        out.valid[a] = ok
+        out_valid[a] = ok
         if not ok:
             any_invalid = True
         az, po = unit_to_angles(U, a)
-        out.az[a] = az
-        out.po[a] = po
+        out_az[a] = az
+        out_po[a] = po
         for x in range(3):
-            out.pos[a, x] = ws.A[a, x]
+            out_pos[a, x] = A[a, x]
         if want_cov:
             if ok:
-                position_covariance(a, pb, ws.E, ws.C, out.cov)
+                position_covariance(a, lengths, loc, anc_ptr, anc_idx, E, C, out_cov)
             else:
                 for x in range(3):
                     for y in range(3):
-                        out.cov[a, x, y] = np.inf if x == y else 0.0
+                        out_cov[a, x, y] = np.inf if x == y else 0.0
     return any_invalid
 
 
@@ -251,13 +258,18 @@ def finalize_comp(c: int, pb: KernelBody, cfg: Settings, U: np.ndarray, ranges: 
     Position covariance of agent a: K_a C_ω K_aᵀ, K_a = ∂A_a/∂δ (m²). Invalid agents get
     +inf variances. No σ scaling: the σ are taken as known.
     """
-    cost, obj = evaluate_final(c, pb, cfg, U, ranges, ws)
-    m = build_comp(c, pb, U, ws)
-    n_used, sumw = used_ranges(c, pb, ws.w)
-    n_off = write_offsets(c, pb, ws, out.off)
-    rank = angle_covariance(ws, m, cfg.rank_rtol, cfg.want_cov)
-    any_invalid = publish_agents(c, pb, U, ws, cfg.want_cov, out)
+    want_cov, rank_rtol, robust, huber_k = cfg.want_cov, cfg.rank_rtol, cfg.robust, cfg.huber_k
+    A, cur, w_base = ws.A, ws.cur, ws.w_base
+    E, H, g, S, jr, jc = ws.E, ws.H, ws.g, ws.S, ws.jr, ws.jc
+    Hd, Linv, C, null_diag = ws.Hd, ws.Linv, ws.C, ws.null_diag
     cstats = out.cstats
+    comp = component_of(pb, c)
+    cost, obj = evaluate_final(comp, U, ranges, w_base, A, cur, robust, huber_k)
+    m = build_comp(comp, U, A, cur, E, H, g, S, jr, jc)
+    n_used, sumw = used_ranges(comp.agents, cur.w)
+    n_off = write_offsets(comp.groups, cur.Sw, cur.Swr, out.off)
+    rank = angle_covariance(H, m, rank_rtol, want_cov, Hd, Linv, C, null_diag)
+    any_invalid = publish_agents(comp, U, A, E, C, null_diag, want_cov, out)
     cstats[c, CS_COST] = cost
     cstats[c, CS_OBJECTIVE] = obj
     cstats[c, CS_DOF] = n_used - rank - n_off
@@ -270,7 +282,7 @@ def finalize_comp(c: int, pb: KernelBody, cfg: Settings, U: np.ndarray, ranges: 
         cstats[c, CS_STATUS] = ST_UNOBSERVABLE
 
 
-@inline_kernel
+@kernel
 def summarise(cstats: np.ndarray, valid: np.ndarray, summary: np.ndarray) -> None:
     """The frame summary (columns SM_*) from the component statistics: iterations (max),
     converged (all, and every agent valid), Σ cost, Σ dof, Σ w, the status of highest

@@ -21,7 +21,7 @@ from solver.kernels.common import (
     Workspace,
 )
 from solver.kernels.finalize import finalize_comp, summarise
-from solver.kernels.geometry import angles_to_unit, compute_weights
+from solver.kernels.geometry import angles_to_unit, component_of, compute_weights
 from solver.kernels.global_init import (
     init_comp,
     init_escalate,
@@ -29,7 +29,7 @@ from solver.kernels.global_init import (
     restore_comp,
     save_comp,
 )
-from solver.kernels.jit import inline_kernel, kernel
+from solver.kernels.jit import kernel
 from solver.kernels.lm import lm_comp, objective_comp
 from solver.kernels.status import ST_LOST, ST_MAX_ITER, ST_OK, ST_REINIT
 from solver.kernels.workspace import workspace_for
@@ -43,12 +43,13 @@ __all__ = ["angles_to_unit", "begin_frame", "finalize_all", "init_all", "iterate
 def begin_frame(frame: FrameData, ws: Workspace, cstats: np.ndarray) -> None:
     """Measurement weights into ws.w_base (see :func:`compute_weights`); every component
     active with fresh LM damping; statistics zeroed."""
-    compute_weights(frame.ranges, frame.sigma, frame.quality, frame.use_quality,
-                    frame.quality_power, ws.w_base)
-    for c in range(ws.lam_state.shape[0]):
-        ws.lam_state[c, 0] = 0.0
-        ws.lam_state[c, 1] = 0.0
-        ws.active[c] = True
+    ranges, sigma, quality, use_quality, quality_power = frame
+    w_base, lam_state, active = ws.w_base, ws.lam_state, ws.active
+    compute_weights(ranges, sigma, quality, use_quality, quality_power, w_base)
+    for c in range(lam_state.shape[0]):
+        lam_state[c, 0] = 0.0
+        lam_state[c, 1] = 0.0
+        active[c] = True
     cstats[:, :] = 0.0
 
 
@@ -82,20 +83,18 @@ def iterate_all(pb: KernelBody, cfg: Settings, ranges: np.ndarray, ws: Workspace
     return all_done
 
 
-@inline_kernel
-def reinit_comp(c: int, pb: KernelBody, cfg: Settings, ranges: np.ndarray, ws: Workspace,
-                max_iter: int, U: np.ndarray, cstats: np.ndarray) -> None:
-    """Lost-track test of component c; if it fails, a global search plus up to
-    ``max_iter`` LM iterations, and the better solution is kept.
+@kernel
+def research_comp(c: int, pb: KernelBody, cfg: Settings, ranges: np.ndarray, ws: Workspace,
+                  max_iter: int, obj: float, U: np.ndarray, cstats: np.ndarray) -> None:
+    """Component c failed the lost-track test at objective ``obj``: a global search plus
+    up to ``max_iter`` LM iterations, and the better solution is kept.
 
     Status becomes "reinitialised" when the global search replaced the warm solution and
     "lost" when the kept solution still fails the residual test.
     """
-    obj = objective_comp(c, pb, cfg, U, ranges, ws)
-    if not lost_test(c, pb, cfg, ws.w_base, obj):
-        return
-    keep = np.empty((pb.comp_ptr[c + 1] - pb.comp_ptr[c], 3))
-    save_comp(c, pb, U, keep)
+    agents = component_of(pb, c).agents
+    keep = np.empty((agents.shape[0], 3))
+    save_comp(agents, U, keep)
     # no escalation here: most failed tests are the test's own 1-in-1000 false alarms,
     # for which a second, larger search would only find the warm solution again
     _b, it0 = init_comp(c, pb, cfg, U, ranges, ws, cfg.beam, cfg.n_seeds)
@@ -107,7 +106,7 @@ def reinit_comp(c: int, pb: KernelBody, cfg: Settings, ranges: np.ndarray, ws: W
         cstats[c, CS_CONVERGED] = 1.0 if conv2 else 0.0
         cstats[c, CS_STATUS] = ST_REINIT if conv2 else ST_MAX_ITER
     else:
-        restore_comp(c, pb, keep, U)
+        restore_comp(agents, keep, U)
     if lost_test(c, pb, cfg, ws.w_base, obj):
         cstats[c, CS_STATUS] = ST_LOST
 
@@ -115,9 +114,12 @@ def reinit_comp(c: int, pb: KernelBody, cfg: Settings, ranges: np.ndarray, ws: W
 @kernel
 def reinit_all(pb: KernelBody, cfg: Settings, ranges: np.ndarray, ws: Workspace,
                max_iter: int, U: np.ndarray, cstats: np.ndarray) -> None:
-    """:func:`reinit_comp` for every component (warm starts only)."""
+    """Lost-track test of every component (warm starts only); a failing one is searched
+    again (:func:`research_comp`)."""
     for c in range(pb.comp_ptr.shape[0] - 1):
-        reinit_comp(c, pb, cfg, ranges, ws, max_iter, U, cstats)
+        obj = objective_comp(c, pb, cfg, U, ranges, ws)
+        if lost_test(c, pb, cfg, ws.w_base, obj):
+            research_comp(c, pb, cfg, ranges, ws, max_iter, obj, U, cstats)
 
 
 @kernel

@@ -8,6 +8,9 @@ Conventions (shared by every kernel module)
   map of the sphere, so there is no pole singularity.
 * The body is split into *components* (:class:`~solver.kernels.common.KernelBody`):
   agents connected by the kinematic chain or a shared clock group, solved on their own.
+  The model kernels take one component's view (:class:`~solver.kernels.common.Component`)
+  and read its fields into locals at their top, like every kernel that takes a record
+  (why: :mod:`solver.kernels.common`).
   Inside a component agents are ordered parents first and parameters are
   ``[δ_a0, δ_a1, …]`` in that order (``loc[a]`` is the local agent index).
 * Measurement weights ``w = 1/σ²`` (m⁻²), 0 for missing or unusable measurements.
@@ -24,8 +27,8 @@ import math
 
 import numpy as np
 
-from solver.kernels.common import KernelBody, Workspace
-from solver.kernels.jit import inline_kernel, kernel
+from solver.kernels.common import Component, KernelBody, Residuals
+from solver.kernels.jit import kernel
 
 
 @kernel
@@ -136,57 +139,72 @@ def compute_weights(ranges: np.ndarray, sigma: np.ndarray, quality: np.ndarray,
 
 
 @kernel
-def forward_comp(c: int, pb: KernelBody, U: np.ndarray, A: np.ndarray) -> None:
-    """Positions A (m) of component c's agents (parents first, so one pass)."""
-    for q in range(pb.comp_ptr[c], pb.comp_ptr[c + 1]):
-        a = pb.comp_agents[q]
-        p = pb.parent[a]
-        la = pb.lengths[a]
+def component_of(pb: KernelBody, c: int) -> Component:
+    """Component c's view of the packed body (:class:`~solver.kernels.common.Component`;
+    slices, no copies)."""
+    comp_ptr = pb.comp_ptr
+    comp_gptr = pb.comp_gptr
+    return Component(pb.comp_agents[comp_ptr[c]:comp_ptr[c + 1]],
+                     pb.comp_groups[comp_gptr[c]:comp_gptr[c + 1]], pb.group, pb.anchors,
+                     pb.parent, pb.lengths, pb.base, pb.loc, pb.anc_ptr, pb.anc_idx)
+
+
+@kernel
+def forward_comp(comp: Component, U: np.ndarray, A: np.ndarray) -> None:
+    """Positions A (m) of the component's agents (parents first, so one pass)."""
+    agents = comp.agents
+    parent = comp.parent
+    lengths = comp.lengths
+    base = comp.base
+    for a in agents:
+        p = parent[a]
+        la = lengths[a]
         if p < 0:
-            A[a, 0] = pb.base[a, 0] + la * U[a, 0]
-            A[a, 1] = pb.base[a, 1] + la * U[a, 1]
-            A[a, 2] = pb.base[a, 2] + la * U[a, 2]
+            A[a, 0] = base[a, 0] + la * U[a, 0]
+            A[a, 1] = base[a, 1] + la * U[a, 1]
+            A[a, 2] = base[a, 2] + la * U[a, 2]
         else:
             A[a, 0] = A[p, 0] + la * U[a, 0]
             A[a, 1] = A[p, 1] + la * U[a, 1]
             A[a, 2] = A[p, 2] + la * U[a, 2]
 
 
-@inline_kernel
-def copy_weights(c: int, pb: KernelBody, src: np.ndarray, dst: np.ndarray) -> None:
-    """dst = src on component c's rows (the base weights before Huber reweighting)."""
-    nr = pb.anchors.shape[0]
-    for q in range(pb.comp_ptr[c], pb.comp_ptr[c + 1]):
-        a = pb.comp_agents[q]
-        for i in range(nr):
+@kernel
+def copy_rows(agents: np.ndarray, src: np.ndarray, dst: np.ndarray) -> None:
+    """dst[a] = src[a] for the given agents (e.g. the base weights before Huber
+    reweighting, or a component's directions)."""
+    for a in agents:
+        for i in range(src.shape[1]):
             dst[a, i] = src[a, i]
 
 
-@inline_kernel
-def clear_group_sums(c: int, pb: KernelBody, Sw: np.ndarray, Swr: np.ndarray) -> None:
-    """Zero the per-group sums of component c's clock groups."""
-    for q in range(pb.comp_ptr[c], pb.comp_ptr[c + 1]):
-        g = pb.group[pb.comp_agents[q]]
-        if g >= 0:
-            Sw[g] = 0.0
-            Swr[g] = 0.0
+@kernel
+def clear_group_sums(groups: np.ndarray, Sw: np.ndarray, Swr: np.ndarray) -> None:
+    """Zero the per-group sums of the given clock groups."""
+    for k in groups:
+        Sw[k] = 0.0
+        Swr[k] = 0.0
 
 
 @kernel
-def resid_comp(c: int, pb: KernelBody, A: np.ndarray, ranges: np.ndarray, w: np.ndarray,
-               r: np.ndarray, Sw: np.ndarray, Swr: np.ndarray) -> None:
-    """Residuals r = d̂ − d (m, 0 where w = 0) and per-group Σw, Σw·r of component c."""
-    nr = pb.anchors.shape[0]
-    clear_group_sums(c, pb, Sw, Swr)
-    for q in range(pb.comp_ptr[c], pb.comp_ptr[c + 1]):
-        a = pb.comp_agents[q]
-        g = pb.group[a]
+def resid_comp(comp: Component, A: np.ndarray, ranges: np.ndarray, res: Residuals) -> None:
+    """Residuals res.r = d̂ − d (m, 0 where res.w = 0) of the component's agents at the
+    positions A, and the per-group sums res.Sw = Σw, res.Swr = Σw·r."""
+    agents = comp.agents
+    groups = comp.groups
+    group = comp.group
+    anchors = comp.anchors
+    r, w, Sw, Swr = res
+    nr = anchors.shape[0]
+    clear_group_sums(groups, Sw, Swr)
+    for a in agents:
+        g = group[a]
         for i in range(nr):
             wi = w[a, i]
             if wi > 0.0:
-                dx = A[a, 0] - pb.anchors[i, 0]
-                dy = A[a, 1] - pb.anchors[i, 1]
-                dz = A[a, 2] - pb.anchors[i, 2]
+                dx = A[a, 0] - anchors[i, 0]
+                dy = A[a, 1] - anchors[i, 1]
+                dz = A[a, 2] - anchors[i, 2]
                 ri = ranges[a, i] - math.sqrt(dx * dx + dy * dy + dz * dz)
                 r[a, i] = ri
                 if g >= 0:
@@ -207,14 +225,15 @@ def group_mean(g: int, Sw: np.ndarray, Swr: np.ndarray) -> float:
 
 
 @kernel
-def cost_comp(c: int, pb: KernelBody, r: np.ndarray, w: np.ndarray, Sw: np.ndarray,
-              Swr: np.ndarray) -> float:
-    """Projected weighted cost rᵀ W P r of component c (dimensionless)."""
+def cost_comp(comp: Component, res: Residuals) -> float:
+    """Projected weighted cost rᵀ W P r of the component (dimensionless)."""
+    agents = comp.agents
+    group = comp.group
+    r, w, Sw, Swr = res
     nr = r.shape[1]
     s = 0.0
-    for q in range(pb.comp_ptr[c], pb.comp_ptr[c + 1]):
-        a = pb.comp_agents[q]
-        rb = group_mean(pb.group[a], Sw, Swr)
+    for a in agents:
+        rb = group_mean(group[a], Sw, Swr)
         for i in range(nr):
             wi = w[a, i]
             if wi > 0.0:
@@ -224,14 +243,16 @@ def cost_comp(c: int, pb: KernelBody, r: np.ndarray, w: np.ndarray, Sw: np.ndarr
 
 
 @kernel
-def huber_objective(c: int, pb: KernelBody, r: np.ndarray, w_base: np.ndarray,
-                    Sw: np.ndarray, Swr: np.ndarray, k: float) -> float:
-    """Σ ρ_k(z) with z the standardised projected residual; ρ = z² inside ±k, 2k|z|−k² out."""
+def huber_objective(comp: Component, res: Residuals, w_base: np.ndarray, k: float) -> float:
+    """Σ ρ_k(z) with z the standardised projected residual (base weights w_base); ρ = z²
+    inside ±k, 2k|z|−k² out."""
+    agents = comp.agents
+    group = comp.group
+    r, _w, Sw, Swr = res
     nr = r.shape[1]
     s = 0.0
-    for q in range(pb.comp_ptr[c], pb.comp_ptr[c + 1]):
-        a = pb.comp_agents[q]
-        rb = group_mean(pb.group[a], Sw, Swr)
+    for a in agents:
+        rb = group_mean(group[a], Sw, Swr)
         for i in range(nr):
             wb = w_base[a, i]
             if wb > 0.0:
@@ -241,13 +262,16 @@ def huber_objective(c: int, pb: KernelBody, r: np.ndarray, w_base: np.ndarray,
 
 
 @kernel
-def huber_reweight(c: int, pb: KernelBody, r: np.ndarray, w_base: np.ndarray,
-                   w_eff: np.ndarray, Sw: np.ndarray, Swr: np.ndarray, k: float) -> None:
-    """IRLS: w_eff = w_base·min(1, k/|z|) from the current projected residuals; refresh sums."""
+def huber_reweight(comp: Component, res: Residuals, w_base: np.ndarray, k: float) -> None:
+    """IRLS: res.w = w_base·min(1, k/|z|) from the current projected residuals; the
+    group sums are refreshed."""
+    agents = comp.agents
+    groups = comp.groups
+    group = comp.group
+    r, w_eff, Sw, Swr = res
     nr = r.shape[1]
-    for q in range(pb.comp_ptr[c], pb.comp_ptr[c + 1]):
-        a = pb.comp_agents[q]
-        rb = group_mean(pb.group[a], Sw, Swr)
+    for a in agents:
+        rb = group_mean(group[a], Sw, Swr)
         for i in range(nr):
             wb = w_base[a, i]
             if wb > 0.0:
@@ -255,10 +279,9 @@ def huber_reweight(c: int, pb: KernelBody, r: np.ndarray, w_base: np.ndarray,
                 w_eff[a, i] = wb if z <= k else wb * k / z
             else:
                 w_eff[a, i] = 0.0
-    clear_group_sums(c, pb, Sw, Swr)
-    for q in range(pb.comp_ptr[c], pb.comp_ptr[c + 1]):
-        a = pb.comp_agents[q]
-        g = pb.group[a]
+    clear_group_sums(groups, Sw, Swr)
+    for a in agents:
+        g = group[a]
         if g >= 0:
             for i in range(nr):
                 wi = w_eff[a, i]
@@ -267,74 +290,70 @@ def huber_reweight(c: int, pb: KernelBody, r: np.ndarray, w_base: np.ndarray,
                     Swr[g] += wi * r[a, i]
 
 
-@inline_kernel
-def huber_fixed_point(c: int, pb: KernelBody, A: np.ndarray, ranges: np.ndarray,
-                      w_base: np.ndarray, w: np.ndarray, r: np.ndarray, Sw: np.ndarray,
-                      Swr: np.ndarray, k: float) -> float:
-    """The Huber objective at positions A: offsets are the w-weighted means of the IRLS
-    fixed point, which three reweighting sweeps from the base weights settle."""
-    copy_weights(c, pb, w_base, w)
-    resid_comp(c, pb, A, ranges, w, r, Sw, Swr)
+@kernel
+def huber_fixed_point(comp: Component, A: np.ndarray, ranges: np.ndarray, res: Residuals,
+                      w_base: np.ndarray, k: float) -> float:
+    """The Huber objective at positions A, evaluated in ``res`` (weights included): offsets
+    are the weighted means of the IRLS fixed point, which three reweighting sweeps from
+    the base weights settle."""
+    copy_rows(comp.agents, w_base, res.w)
+    resid_comp(comp, A, ranges, res)
     for _ in range(3):
-        huber_reweight(c, pb, r, w_base, w, Sw, Swr, k)
-    return huber_objective(c, pb, r, w_base, Sw, Swr, k)
+        huber_reweight(comp, res, w_base, k)
+    return huber_objective(comp, res, w_base, k)
 
 
 @kernel
-def build_comp(c: int, pb: KernelBody, U: np.ndarray, ws: Workspace) -> int:
-    """Projected normal equations of component c: ws.H = Jᵀ W P J, ws.g = Jᵀ W P r, at
-    the current state (ws.A, ws.r, ws.w, ws.Sw, ws.Swr); also ws.E and ws.S.
+def build_comp(comp: Component, U: np.ndarray, A: np.ndarray, res: Residuals, E: np.ndarray,
+               H: np.ndarray, g: np.ndarray, S: np.ndarray, jr: np.ndarray,
+               jc: np.ndarray) -> int:
+    """Projected normal equations of the component: H = Jᵀ W P J, g = Jᵀ W P r at the
+    state (U, A, res); also the tangent bases E and the per-group Σ w J rows S. jr, jc:
+    scratch for one Jacobian row's non-zeros (2·depth).
 
     J is the full chain Jacobian ∂d/∂δ in tangent coordinates: the row of (agent a,
     anchor i) has the entries l_b n_ai·E[b, k] for every ancestor b of a (a included),
-    n_ai the unit vector from anchor i to agent a. Returns m = 2·(agents in c).
+    n_ai the unit vector from anchor i to agent a. Returns m = 2·(agents in the component).
     """
-    A = ws.A
-    E = ws.E
-    H = ws.H
-    g = ws.g
-    S = ws.S
-    jr = ws.jr
-    jc = ws.jc
-    nr = pb.anchors.shape[0]
-    m = 2 * (pb.comp_ptr[c + 1] - pb.comp_ptr[c])
-    for q in range(pb.comp_ptr[c], pb.comp_ptr[c + 1]):
-        tangent_basis(U, pb.comp_agents[q], E)
+    agents, groups, group, anchors, _parent, lengths, _base, loc, anc_ptr, anc_idx = comp
+    r, w, Sw, Swr = res
+    nr = anchors.shape[0]
+    m = 2 * agents.shape[0]
+    for a in agents:
+        tangent_basis(U, a, E)
     for p in range(m):
         g[p] = 0.0
         for s in range(m):
             H[p, s] = 0.0
-    for t in range(pb.comp_gptr[c], pb.comp_gptr[c + 1]):
-        k = pb.comp_groups[t]
+    for k in groups:
         for p in range(m):
             S[k, p] = 0.0
-    for q in range(pb.comp_ptr[c], pb.comp_ptr[c + 1]):
-        a = pb.comp_agents[q]
-        gk = pb.group[a]
-        rb = group_mean(gk, ws.Sw, ws.Swr)
+    for a in agents:
+        gk = group[a]
+        rb = group_mean(gk, Sw, Swr)
         for i in range(nr):
-            wi = ws.w[a, i]
+            wi = w[a, i]
             if wi <= 0.0:
                 continue
-            dx = A[a, 0] - pb.anchors[i, 0]
-            dy = A[a, 1] - pb.anchors[i, 1]
-            dz = A[a, 2] - pb.anchors[i, 2]
+            dx = A[a, 0] - anchors[i, 0]
+            dy = A[a, 1] - anchors[i, 1]
+            dz = A[a, 2] - anchors[i, 2]
             dn = math.sqrt(dx * dx + dy * dy + dz * dz)
             if dn > 0.0:
                 dx /= dn
                 dy /= dn
                 dz /= dn
             nn = 0
-            for t in range(pb.anc_ptr[a], pb.anc_ptr[a + 1]):
-                b = pb.anc_idx[t]
-                lb = pb.lengths[b]
-                col = 2 * pb.loc[b]
+            for t in range(anc_ptr[a], anc_ptr[a + 1]):
+                b = anc_idx[t]
+                lb = lengths[b]
+                col = 2 * loc[b]
                 jr[nn] = lb * (dx * E[b, 0, 0] + dy * E[b, 0, 1] + dz * E[b, 0, 2])
                 jc[nn] = col
                 jr[nn + 1] = lb * (dx * E[b, 1, 0] + dy * E[b, 1, 1] + dz * E[b, 1, 2])
                 jc[nn + 1] = col + 1
                 nn += 2
-            rp = wi * (ws.r[a, i] - rb)
+            rp = wi * (r[a, i] - rb)
             for p in range(nn):
                 wj = wi * jr[p]
                 cp = jc[p]
@@ -343,10 +362,9 @@ def build_comp(c: int, pb: KernelBody, U: np.ndarray, ws: Workspace) -> int:
                     H[cp, jc[s]] += wj * jr[s]
                 if gk >= 0:
                     S[gk, cp] += wj
-    for t in range(pb.comp_gptr[c], pb.comp_gptr[c + 1]):
-        k = pb.comp_groups[t]
-        if ws.Sw[k] > 0.0:
-            inv = 1.0 / ws.Sw[k]
+    for k in groups:
+        if Sw[k] > 0.0:
+            inv = 1.0 / Sw[k]
             for p in range(m):
                 sp = S[k, p] * inv
                 if sp != 0.0:
@@ -356,18 +374,18 @@ def build_comp(c: int, pb: KernelBody, U: np.ndarray, ws: Workspace) -> int:
 
 
 @kernel
-def chain_vectors(a: int, pb: KernelBody, E: np.ndarray, kv: np.ndarray,
-                  kc: np.ndarray) -> int:
+def chain_vectors(a: int, lengths: np.ndarray, loc: np.ndarray, anc_ptr: np.ndarray,
+                  anc_idx: np.ndarray, E: np.ndarray, kv: np.ndarray, kc: np.ndarray) -> int:
     """Columns of K_a = ∂A_a/∂δ (m per rad): kv[p] = l_b E[b, k] for each ancestor b of
     a (a included) and k = 0, 1, in component column kc[p]. Returns their number."""
     nn = 0
-    for t in range(pb.anc_ptr[a], pb.anc_ptr[a + 1]):
-        b = pb.anc_idx[t]
-        lb = pb.lengths[b]
+    for t in range(anc_ptr[a], anc_ptr[a + 1]):
+        b = anc_idx[t]
+        lb = lengths[b]
         for k in range(2):
             for x in range(3):
                 kv[nn, x] = lb * E[b, k, x]
-            kc[nn] = 2 * pb.loc[b] + k
+            kc[nn] = 2 * loc[b] + k
             nn += 1
     return nn
 
@@ -387,34 +405,34 @@ def anchor_direction(A: np.ndarray, a: int, anchors: np.ndarray,
 
 
 @kernel
-def second_order_comp(c: int, pb: KernelBody, U: np.ndarray, ws: Workspace, m: int) -> None:
-    """ws.Sn = Σ w (P r) ∇²d in tangent coordinates, so that H − Sn is the exact Hessian
+def second_order_comp(comp: Component, U: np.ndarray, A: np.ndarray, res: Residuals,
+                      E: np.ndarray, m: int, Sn: np.ndarray, kv: np.ndarray, kc: np.ndarray,
+                      kn: np.ndarray) -> None:
+    """Sn = Σ w (P r) ∇²d in tangent coordinates, so that H − Sn is the exact Hessian
     (½∇²) of the projected cost (P does not depend on the angles, so this is exact too).
+    kv, kc, kn: scratch for one chain's tangent vectors (:func:`chain_vectors`).
 
     ∇²d_ai = K_aᵀ (I − n nᵀ) K_a / d_ai + Σ_b (n·∂²A_a/∂δ_b²): with the exponential map,
     ∂²u_b/∂δ_bk∂δ_bl = −u_b δ_kl, so the second sum is −l_b (n·u_b) on b's diagonal.
-    Uses ws.E as left by :func:`build_comp` at the same U.
+    Uses E as left by :func:`build_comp` at the same state.
     """
-    Sn = ws.Sn
-    kv = ws.kv
-    kc = ws.kc
-    kn = ws.kn
-    nr = pb.anchors.shape[0]
+    agents, _groups, group, anchors, _parent, lengths, _base, loc, anc_ptr, anc_idx = comp
+    r, w, Sw, Swr = res
+    nr = anchors.shape[0]
     for p in range(m):
         for q in range(m):
             Sn[p, q] = 0.0
-    for q0 in range(pb.comp_ptr[c], pb.comp_ptr[c + 1]):
-        a = pb.comp_agents[q0]
-        rb = group_mean(pb.group[a], ws.Sw, ws.Swr)
-        nn = chain_vectors(a, pb, ws.E, kv, kc)
+    for a in agents:
+        rb = group_mean(group[a], Sw, Swr)
+        nn = chain_vectors(a, lengths, loc, anc_ptr, anc_idx, E, kv, kc)
         for i in range(nr):
-            wi = ws.w[a, i]
+            wi = w[a, i]
             if wi <= 0.0:
                 continue
-            wr = wi * (ws.r[a, i] - rb)
+            wr = wi * (r[a, i] - rb)
             if wr == 0.0:
                 continue
-            dx, dy, dz, dn = anchor_direction(ws.A, a, pb.anchors, i)
+            dx, dy, dz, dn = anchor_direction(A, a, anchors, i)
             if not dn > 0.0:
                 continue
             for p in range(nn):
@@ -425,37 +443,38 @@ def second_order_comp(c: int, pb: KernelBody, U: np.ndarray, ws: Workspace, m: i
                 for q in range(nn):
                     gpq = kv[p, 0] * kv[q, 0] + kv[p, 1] * kv[q, 1] + kv[p, 2] * kv[q, 2]
                     Sn[cp, kc[q]] += f * (gpq - kn[p] * kn[q])
-            for t in range(pb.anc_ptr[a], pb.anc_ptr[a + 1]):
-                b = pb.anc_idx[t]
+            for t in range(anc_ptr[a], anc_ptr[a + 1]):
+                b = anc_idx[t]
                 nu = dx * U[b, 0] + dy * U[b, 1] + dz * U[b, 2]
-                v = -wr * pb.lengths[b] * nu
-                cb = 2 * pb.loc[b]
+                v = -wr * lengths[b] * nu
+                cb = 2 * loc[b]
                 Sn[cb, cb] += v
                 Sn[cb + 1, cb + 1] += v
 
 
 @kernel
-def accel_comp(c: int, pb: KernelBody, U: np.ndarray, ws: Workspace, dlt: np.ndarray,
-               m: int, out: np.ndarray) -> None:
+def accel_comp(comp: Component, U: np.ndarray, A: np.ndarray, res: Residuals, E: np.ndarray,
+               S: np.ndarray, dlt: np.ndarray, m: int, kv: np.ndarray, kc: np.ndarray,
+               Swc: np.ndarray, out: np.ndarray) -> None:
     """out = Jᵀ W P c, c the second directional derivative of the residuals along δ = dlt.
+    kv, kc: scratch of :func:`chain_vectors`; Swc: scratch for the per-group Σ w·c.
 
     Along the curve t ↦ exp(tδ), r(t) = r − tJδ + ½t²c + O(t³) with c_ai = −δᵀ∇²d_ai δ
     (∇²d as in :func:`second_order_comp`: |(I − nnᵀ)Kδ|²/d − Σ_b l_b (n·u_b)|δ_b|²), so
     a = H⁻¹ out is the geodesic acceleration (Transtrum & Sethna 2012) that cancels
-    the second-order term of the step. Uses ws.E and ws.S as left by :func:`build_comp`.
+    the second-order term of the step. Uses E and S as left by :func:`build_comp`.
     """
-    kv = ws.kv
-    kc = ws.kc
-    Swc = ws.Swc
-    nr = pb.anchors.shape[0]
+    agents, groups, group, anchors, _parent, lengths, _base, loc, anc_ptr, anc_idx = comp
+    w = res.w
+    Sw = res.Sw
+    nr = anchors.shape[0]
     for p in range(m):
         out[p] = 0.0
-    for t in range(pb.comp_gptr[c], pb.comp_gptr[c + 1]):
-        Swc[pb.comp_groups[t]] = 0.0
-    for q0 in range(pb.comp_ptr[c], pb.comp_ptr[c + 1]):
-        a = pb.comp_agents[q0]
-        gk = pb.group[a]
-        nn = chain_vectors(a, pb, ws.E, kv, kc)
+    for k in groups:
+        Swc[k] = 0.0
+    for a in agents:
+        gk = group[a]
+        nn = chain_vectors(a, lengths, loc, anc_ptr, anc_idx, E, kv, kc)
         vx = 0.0
         vy = 0.0
         vz = 0.0
@@ -465,33 +484,32 @@ def accel_comp(c: int, pb: KernelBody, U: np.ndarray, ws: Workspace, dlt: np.nda
             vz += kv[p, 2] * dlt[kc[p]]
         vv = vx * vx + vy * vy + vz * vz
         for i in range(nr):
-            wi = ws.w[a, i]
+            wi = w[a, i]
             if wi <= 0.0:
                 continue
-            dx, dy, dz, dn = anchor_direction(ws.A, a, pb.anchors, i)
+            dx, dy, dz, dn = anchor_direction(A, a, anchors, i)
             if not dn > 0.0:
                 continue
             vn = dx * vx + dy * vy + dz * vz
             curv = (vv - vn * vn) / dn
-            for t in range(pb.anc_ptr[a], pb.anc_ptr[a + 1]):
-                b = pb.anc_idx[t]
-                cb = 2 * pb.loc[b]
+            for t in range(anc_ptr[a], anc_ptr[a + 1]):
+                b = anc_idx[t]
+                cb = 2 * loc[b]
                 nu = dx * U[b, 0] + dy * U[b, 1] + dz * U[b, 2]
-                curv -= pb.lengths[b] * nu * (dlt[cb] * dlt[cb] + dlt[cb + 1] * dlt[cb + 1])
+                curv -= lengths[b] * nu * (dlt[cb] * dlt[cb] + dlt[cb + 1] * dlt[cb + 1])
             wc = -wi * curv
             for p in range(nn):
                 out[kc[p]] += (dx * kv[p, 0] + dy * kv[p, 1] + dz * kv[p, 2]) * wc
             if gk >= 0:
                 Swc[gk] += wc
-    for t in range(pb.comp_gptr[c], pb.comp_gptr[c + 1]):
-        k = pb.comp_groups[t]
-        if ws.Sw[k] > 0.0:
-            mean = Swc[k] / ws.Sw[k]
+    for k in groups:
+        if Sw[k] > 0.0:
+            mean = Swc[k] / Sw[k]
             for p in range(m):
-                out[p] -= ws.S[k, p] * mean
+                out[p] -= S[k, p] * mean
 
 
-@inline_kernel
+@kernel
 def cholesky_factor(M: np.ndarray, m: int, floor: float, require_finite: bool) -> bool:
     """Unpivoted Cholesky factor of M[:m, :m] in its lower triangle, in place; False
     (M partly overwritten) at the first pivot not above ``floor`` (or not finite, with
@@ -536,7 +554,7 @@ def cholesky_resolve(L: np.ndarray, m: int, b: np.ndarray, x: np.ndarray) -> Non
         x[i] = s / L[i, i]
 
 
-@inline_kernel
+@kernel
 def max_diag(H: np.ndarray, m: int) -> float:
     """Largest diagonal entry of H[:m, :m] (0 if none is positive)."""
     dmax = 0.0

@@ -9,9 +9,10 @@ from typing import NamedTuple
 
 import numpy as np
 
-from solver.kernels.common import KernelBody, Settings, Workspace
-from solver.kernels.jit import inline_kernel, kernel
-from solver.kernels.lm import lm_comp, objective_comp
+from solver.kernels.common import Component, KernelBody, Residuals, Settings, Workspace
+from solver.kernels.geometry import component_of, copy_rows
+from solver.kernels.jit import kernel
+from solver.kernels.lm import lm_comp, objective
 
 
 class Beam(NamedTuple):
@@ -41,84 +42,78 @@ def _group_cost(sw: float, swr: float, swrr: float) -> float:
     return 0.0
 
 
-@inline_kernel
+@kernel
 def new_beam(size: int, na_c: int, ngs: int) -> Beam:
     """An all-zero beam of ``size`` candidates."""
     return Beam(np.zeros((size, na_c, 3)), np.zeros((size, na_c, 3)),
                 np.zeros((size, ngs, 3)), np.zeros(size))
 
 
-@inline_kernel
-def local_groups(c: int, pb: KernelBody) -> np.ndarray:
-    """Local group index (into component c's groups) of each of its agents; -1 for the
-    anchors' clock."""
-    p0 = pb.comp_ptr[c]
-    na_c = pb.comp_ptr[c + 1] - p0
-    g0 = pb.comp_gptr[c]
-    ng_c = pb.comp_gptr[c + 1] - g0
-    lgrp = np.full(na_c, -1, dtype=np.int64)
-    for q in range(na_c):
-        gk = pb.group[pb.comp_agents[p0 + q]]
+@kernel
+def local_groups(agents: np.ndarray, groups: np.ndarray, group: np.ndarray) -> np.ndarray:
+    """Local group index (into ``groups``, the component's groups) of each of its
+    ``agents``; -1 for the anchors' clock."""
+    lgrp = np.full(agents.shape[0], -1, dtype=np.int64)
+    for q in range(agents.shape[0]):
+        gk = group[agents[q]]
         if gk >= 0:
-            for t in range(ng_c):
-                if pb.comp_groups[g0 + t] == gk:
+            for t in range(groups.shape[0]):
+                if groups[t] == gk:
                     lgrp[q] = t
     return lgrp
 
 
-@inline_kernel
-def attach_point(pb: KernelBody, a: int, pl: int, cur: Beam,
+@kernel
+def attach_point(base: np.ndarray, a: int, pl: int, beam_A: np.ndarray,
                  b: int) -> tuple[float, float, float]:
     """Where agent a's limb starts in beam entry b: its parent's position (local index
-    ``pl``) or, for a root, its base point (m)."""
+    ``pl``) in ``beam_A`` (a :class:`Beam`'s A) or, for a root, its base point (m)."""
     if pl >= 0:
-        return cur.A[b, pl, 0], cur.A[b, pl, 1], cur.A[b, pl, 2]
-    return pb.base[a, 0], pb.base[a, 1], pb.base[a, 2]
+        return beam_A[b, pl, 0], beam_A[b, pl, 1], beam_A[b, pl, 2]
+    return base[a, 0], base[a, 1], base[a, 2]
 
 
-@inline_kernel
-def pool_insert(pool: Pool, ncand: int, cost: float, b: int, d: int, sw: float, swr: float,
-                swrr: float) -> int:
-    """Insert a candidate into the sorted pool (dropped if the pool is full of better
-    ones). Returns the new number of candidates."""
-    size = pool.C.shape[0]
-    if ncand < size:
-        pos = ncand
-        ncand += 1
-    elif cost < pool.C[size - 1]:
-        pos = size - 1
-    else:
-        return ncand
-    while pos > 0 and pool.C[pos - 1] > cost:
-        pool.C[pos] = pool.C[pos - 1]
-        pool.B[pos] = pool.B[pos - 1]
-        pool.D[pos] = pool.D[pos - 1]
-        pool.S[pos, 0] = pool.S[pos - 1, 0]
-        pool.S[pos, 1] = pool.S[pos - 1, 1]
-        pool.S[pos, 2] = pool.S[pos - 1, 2]
+@kernel
+def pool_insert(pool: Pool, pos: int, cost: float, b: int, d: int, sw: float, swr: float,
+                swrr: float) -> None:
+    """Put a candidate into slot ``pos`` of the sorted pool (the first free one, or the
+    last, whose worse candidate is dropped) and move it up to its place."""
+    C, B, D, S = pool
+    while pos > 0 and C[pos - 1] > cost:
+        C[pos] = C[pos - 1]
+        B[pos] = B[pos - 1]
+        D[pos] = D[pos - 1]
+        S[pos, 0] = S[pos - 1, 0]
+        S[pos, 1] = S[pos - 1, 1]
+        S[pos, 2] = S[pos - 1, 2]
         pos -= 1
-    pool.C[pos] = cost
-    pool.B[pos] = b
-    pool.D[pos] = d
-    pool.S[pos, 0] = sw
-    pool.S[pos, 1] = swr
-    pool.S[pos, 2] = swrr
-    return ncand
+    C[pos] = cost
+    B[pos] = b
+    D[pos] = d
+    S[pos, 0] = sw
+    S[pos, 1] = swr
+    S[pos, 2] = swrr
 
 
-@inline_kernel
-def extend_level(pb: KernelBody, cfg: Settings, ranges: np.ndarray, w_base: np.ndarray,
+@kernel
+def extend_level(comp: Component, dirs: np.ndarray, ranges: np.ndarray, w_base: np.ndarray,
                  a: int, pl: int, lg: int, cur: Beam, nb: int, pool: Pool) -> int:
     """Score every beam entry extended by every grid direction for agent a (parent's
     local index ``pl``, local group ``lg``) by the projected cost of the ranges placed so
     far; keep the best in ``pool``. Returns the number of pooled candidates."""
-    dirs = cfg.dirs
-    nr = pb.anchors.shape[0]
-    la = pb.lengths[a]
+    anchors = comp.anchors
+    base = comp.base
+    la = comp.lengths[a]
+    cur_A = cur.A
+    cur_S = cur.S
+    cur_C = cur.C
+    pool_C = pool.C
+    size = pool_C.shape[0]
+    nr = anchors.shape[0]
     ncand = 0
     for b in range(nb):
-        px, py, pz = attach_point(pb, a, pl, cur, b)
-        old = _group_cost(cur.S[b, lg, 0], cur.S[b, lg, 1], cur.S[b, lg, 2]) if lg >= 0 else 0.0
+        px, py, pz = attach_point(base, a, pl, cur_A, b)
+        old = _group_cost(cur_S[b, lg, 0], cur_S[b, lg, 1], cur_S[b, lg, 2]) if lg >= 0 else 0.0
         for d in range(dirs.shape[0]):
             x = px + la * dirs[d, 0]
             y = py + la * dirs[d, 1]
@@ -129,137 +124,136 @@ def extend_level(pb: KernelBody, cfg: Settings, ranges: np.ndarray, w_base: np.n
             for i in range(nr):
                 wi = w_base[a, i]
                 if wi > 0.0:
-                    dx = x - pb.anchors[i, 0]
-                    dy = y - pb.anchors[i, 1]
-                    dz = z - pb.anchors[i, 2]
+                    dx = x - anchors[i, 0]
+                    dy = y - anchors[i, 1]
+                    dz = z - anchors[i, 2]
                     e = ranges[a, i] - math.sqrt(dx * dx + dy * dy + dz * dz)
                     sw += wi
                     swr += wi * e
                     swrr += wi * e * e
             if lg >= 0:
-                sw += cur.S[b, lg, 0]
-                swr += cur.S[b, lg, 1]
-                swrr += cur.S[b, lg, 2]
-                cost = cur.C[b] - old + _group_cost(sw, swr, swrr)
+                sw += cur_S[b, lg, 0]
+                swr += cur_S[b, lg, 1]
+                swrr += cur_S[b, lg, 2]
+                cost = cur_C[b] - old + _group_cost(sw, swr, swrr)
             else:
-                cost = cur.C[b] + swrr
-            ncand = pool_insert(pool, ncand, cost, b, d, sw, swr, swrr)
+                cost = cur_C[b] + swrr
+            if ncand < size or cost < pool_C[size - 1]:  # else the pool holds better ones
+                pool_insert(pool, min(ncand, size - 1), cost, b, d, sw, swr, swrr)
+                ncand = min(ncand + 1, size)
     return ncand
 
 
-@inline_kernel
-def is_duplicate(dirs: np.ndarray, nms_cos: float, q: int, nxt: Beam, nn: int, cur: Beam,
-                 b: int, d: int) -> bool:
-    """Whether beam entry b extended by direction d has every direction within the NMS
-    angle of one of the ``nn`` entries already kept in ``nxt``."""
-    for s in range(nn):
+@kernel
+def is_duplicate(dirs: np.ndarray, nms_cos: float, q: int, kept_U: np.ndarray,
+                 cur_U: np.ndarray, b: int, d: int) -> bool:
+    """Whether beam entry b of ``cur_U`` extended by direction d (for its agent q) has
+    every direction within the NMS angle of one of the entries of ``kept_U`` (the
+    directions of :class:`Beam` entries, first index: entry)."""
+    for s in range(kept_U.shape[0]):
         same = True
         for qq in range(q):
-            cs = (nxt.U[s, qq, 0] * cur.U[b, qq, 0] + nxt.U[s, qq, 1] * cur.U[b, qq, 1]
-                  + nxt.U[s, qq, 2] * cur.U[b, qq, 2])
+            cs = (kept_U[s, qq, 0] * cur_U[b, qq, 0] + kept_U[s, qq, 1] * cur_U[b, qq, 1]
+                  + kept_U[s, qq, 2] * cur_U[b, qq, 2])
             if cs < nms_cos:
                 same = False
                 break
         if same:
-            cs = (nxt.U[s, q, 0] * dirs[d, 0] + nxt.U[s, q, 1] * dirs[d, 1]
-                  + nxt.U[s, q, 2] * dirs[d, 2])
+            cs = (kept_U[s, q, 0] * dirs[d, 0] + kept_U[s, q, 1] * dirs[d, 1]
+                  + kept_U[s, q, 2] * dirs[d, 2])
             if cs >= nms_cos:
                 return True
     return False
 
 
-@inline_kernel
-def select_distinct(pb: KernelBody, cfg: Settings, q: int, a: int, pl: int, lg: int,
-                    cur: Beam, pool: Pool, ncand: int, nxt: Beam) -> int:
+@kernel
+def select_distinct(comp: Component, dirs: np.ndarray, nms_cos: float, q: int, a: int,
+                    pl: int, lg: int, cur: Beam, pool: Pool, ncand: int, nxt: Beam) -> int:
     """Fill ``nxt`` with the best mutually distinct pooled candidates (non-maximum
     suppression), up to the beam width. Returns how many were kept."""
-    dirs = cfg.dirs
-    la = pb.lengths[a]
-    ngs = cur.S.shape[1]
-    width = cur.C.shape[0]
+    base = comp.base
+    la = comp.lengths[a]
+    cur_U, cur_A, cur_S, _cur_C = cur
+    nxt_U, nxt_A, nxt_S, nxt_C = nxt
+    pool_C, pool_B, pool_D, pool_S = pool
+    ngs = cur_S.shape[1]
+    width = nxt_C.shape[0]
     nn = 0
     for t in range(ncand):
-        b = pool.B[t]
-        d = pool.D[t]
-        if is_duplicate(dirs, cfg.nms_cos, q, nxt, nn, cur, b, d):
+        b = pool_B[t]
+        d = pool_D[t]
+        if is_duplicate(dirs, nms_cos, q, nxt_U[:nn], cur_U, b, d):
             continue
         for qq in range(q):
             for x in range(3):
-                nxt.U[nn, qq, x] = cur.U[b, qq, x]
-                nxt.A[nn, qq, x] = cur.A[b, qq, x]
+                nxt_U[nn, qq, x] = cur_U[b, qq, x]
+                nxt_A[nn, qq, x] = cur_A[b, qq, x]
         for t2 in range(ngs):
             for x in range(3):
-                nxt.S[nn, t2, x] = cur.S[b, t2, x]
-        px, py, pz = attach_point(pb, a, pl, cur, b)
+                nxt_S[nn, t2, x] = cur_S[b, t2, x]
+        px, py, pz = attach_point(base, a, pl, cur_A, b)
         for x in range(3):
-            nxt.U[nn, q, x] = dirs[d, x]
-        nxt.A[nn, q, 0] = px + la * dirs[d, 0]
-        nxt.A[nn, q, 1] = py + la * dirs[d, 1]
-        nxt.A[nn, q, 2] = pz + la * dirs[d, 2]
+            nxt_U[nn, q, x] = dirs[d, x]
+        nxt_A[nn, q, 0] = px + la * dirs[d, 0]
+        nxt_A[nn, q, 1] = py + la * dirs[d, 1]
+        nxt_A[nn, q, 2] = pz + la * dirs[d, 2]
         if lg >= 0:
-            nxt.S[nn, lg, 0] = pool.S[t, 0]
-            nxt.S[nn, lg, 1] = pool.S[t, 1]
-            nxt.S[nn, lg, 2] = pool.S[t, 2]
-        nxt.C[nn] = pool.C[t]
+            nxt_S[nn, lg, 0] = pool_S[t, 0]
+            nxt_S[nn, lg, 1] = pool_S[t, 1]
+            nxt_S[nn, lg, 2] = pool_S[t, 2]
+        nxt_C[nn] = pool_C[t]
         nn += 1
         if nn == width:
             break
     return nn
 
 
-@inline_kernel
-def beam_search(c: int, pb: KernelBody, cfg: Settings, ranges: np.ndarray,
+@kernel
+def beam_search(comp: Component, dirs: np.ndarray, nms_cos: float, ranges: np.ndarray,
                 w_base: np.ndarray, beam: int) -> tuple[Beam, int]:
-    """Level by level (parents first), every kept partial solution of component c is
-    extended by every grid direction for the next agent; the ``beam`` best, mutually
-    distinct survive. Returns (the last level, sorted by cost, and its size)."""
-    p0 = pb.comp_ptr[c]
-    na_c = pb.comp_ptr[c + 1] - p0
-    ngs = max(pb.comp_gptr[c + 1] - pb.comp_gptr[c], 1)
-    lgrp = local_groups(c, pb)
+    """Level by level (parents first), every kept partial solution of the component is
+    extended by every grid direction ``dirs`` for the next agent; the ``beam`` best,
+    mutually distinct (``nms_cos``) survive. Returns (the last level, sorted by cost, and
+    its size)."""
+    agents = comp.agents
+    parent = comp.parent
+    loc = comp.loc
+    na_c = agents.shape[0]
+    ngs = max(comp.groups.shape[0], 1)
+    lgrp = local_groups(agents, comp.groups, comp.group)
     cur = new_beam(beam, na_c, ngs)
     nxt = new_beam(beam, na_c, ngs)
     size = 4 * beam
     pool = Pool(np.empty(size), np.empty(size, dtype=np.int64),
                 np.empty(size, dtype=np.int64), np.empty((size, 3)))
-    nb = 1
+    # 1, not as a literal: numba would compile extend_level for Literal[int](1) too
+    nb = min(1, beam)
     for q in range(na_c):
-        a = pb.comp_agents[p0 + q]
-        pa = pb.parent[a]
-        pl = pb.loc[pa] if pa >= 0 else -1
-        ncand = extend_level(pb, cfg, ranges, w_base, a, pl, lgrp[q], cur, nb, pool)
-        nb = select_distinct(pb, cfg, q, a, pl, lgrp[q], cur, pool, ncand, nxt)
+        a = agents[q]
+        pa = parent[a]
+        pl = loc[pa] if pa >= 0 else -1
+        ncand = extend_level(comp, dirs, ranges, w_base, a, pl, lgrp[q], cur, nb, pool)
+        nb = select_distinct(comp, dirs, nms_cos, q, a, pl, lgrp[q], cur, pool, ncand, nxt)
         cur, nxt = nxt, cur
     return cur, nb
 
 
-@inline_kernel
-def set_comp_directions(c: int, pb: KernelBody, src: np.ndarray, dst: np.ndarray) -> None:
-    """dst[a] = src[a] for component c's agents (save or restore a solution)."""
-    for q in range(pb.comp_ptr[c], pb.comp_ptr[c + 1]):
-        a = pb.comp_agents[q]
+@kernel
+def save_comp(agents: np.ndarray, U: np.ndarray, keep: np.ndarray) -> None:
+    """keep[q] = U[agents[q]] (a compact copy of a component's directions)."""
+    for q in range(agents.shape[0]):
+        a = agents[q]
         for x in range(3):
-            dst[a, x] = src[a, x]
+            keep[q, x] = U[a, x]
 
 
-@inline_kernel
-def save_comp(c: int, pb: KernelBody, U: np.ndarray, keep: np.ndarray) -> None:
-    """keep[q − p0] = U[a] for component c's agents a = comp_agents[q] (compact copy)."""
-    p0 = pb.comp_ptr[c]
-    for q in range(p0, pb.comp_ptr[c + 1]):
-        a = pb.comp_agents[q]
-        for x in range(3):
-            keep[q - p0, x] = U[a, x]
-
-
-@inline_kernel
-def restore_comp(c: int, pb: KernelBody, keep: np.ndarray, U: np.ndarray) -> None:
+@kernel
+def restore_comp(agents: np.ndarray, keep: np.ndarray, U: np.ndarray) -> None:
     """The inverse of :func:`save_comp`."""
-    p0 = pb.comp_ptr[c]
-    for q in range(p0, pb.comp_ptr[c + 1]):
-        a = pb.comp_agents[q]
+    for q in range(agents.shape[0]):
+        a = agents[q]
         for x in range(3):
-            U[a, x] = keep[q - p0, x]
+            U[a, x] = keep[q, x]
 
 
 @kernel
@@ -273,40 +267,44 @@ def init_comp(c: int, pb: KernelBody, cfg: Settings, U: np.ndarray, ranges: np.n
     objective wins, and :func:`sweep_comp` then escapes single-limb wrong basins.
     Returns (best objective, total LM iterations).
     """
-    p0 = pb.comp_ptr[c]
-    na_c = pb.comp_ptr[c + 1] - p0
-    cand, nb = beam_search(c, pb, cfg, ranges, ws.w_base, beam)
+    comp = component_of(pb, c)
+    agents = comp.agents
+    na_c = agents.shape[0]
+    lam_state = ws.lam_state
+    Ubest = ws.Ubest
+    trial = ws.trial
+    cand, nb = beam_search(comp, cfg.dirs, cfg.nms_cos, ranges, ws.w_base, beam)
     best = np.inf
     total_it = 0
     for s in range(min(n_seeds, nb)):
-        for q in range(na_c):
-            a = pb.comp_agents[p0 + q]
-            for x in range(3):
-                U[a, x] = cand.U[s, q, x]
-        ws.lam_state[c, 0] = 0.0
+        restore_comp(agents, cand.U[s], U)
+        lam_state[c, 0] = 0.0
         it, _conv = lm_comp(c, pb, cfg, U, ranges, ws, cfg.init_iter, ws.no_trace)
         total_it += it
-        obj = objective_comp(c, pb, cfg, U, ranges, ws)
+        obj = objective(comp, U, ranges, ws.w_base, ws.At, trial, cfg.robust, cfg.huber_k)
         if obj < best or s == 0:
             best = obj
-            set_comp_directions(c, pb, U, ws.Ubest)
-    set_comp_directions(c, pb, ws.Ubest, U)
+            copy_rows(agents, U, Ubest)
+    copy_rows(agents, Ubest, U)
     if na_c > 1:
         best, it_s = sweep_comp(c, pb, cfg, U, ranges, ws, best)
         total_it += it_s
-    ws.lam_state[c, 0] = 0.0
+    lam_state[c, 0] = 0.0
     return best, total_it
 
 
-@inline_kernel
-def sweep_candidates(c: int, pb: KernelBody, cfg: Settings, U: np.ndarray,
-                     ranges: np.ndarray, ws: Workspace, a: int, cur0: float, cur1: float,
-                     cur2: float, top_o: np.ndarray, top_d: np.ndarray) -> int:
+@kernel
+def sweep_candidates(comp: Component, dirs: np.ndarray, nms_cos: float, U: np.ndarray,
+                     ranges: np.ndarray, w_base: np.ndarray, At: np.ndarray,
+                     trial: Residuals, robust: int, huber_k: float, a: int,
+                     top_o: np.ndarray, top_d: np.ndarray) -> int:
     """The 3 best, mutually distinct grid directions for agent a away from its current
-    one (cur0, cur1, cur2), all other limbs fixed: objectives in top_o, directions in
-    top_d. Leaves U[a] at the last direction tried. Returns how many were found."""
-    dirs = cfg.dirs
-    nms_cos = cfg.nms_cos
+    one U[a], all other limbs fixed: objectives (:func:`objective`, evaluated in At,
+    ``trial``) in top_o, directions in top_d. Leaves U[a] at the last direction tried.
+    Returns how many were found."""
+    cur0 = U[a, 0]
+    cur1 = U[a, 1]
+    cur2 = U[a, 2]
     nt = 0
     for d in range(dirs.shape[0]):
         if dirs[d, 0] * cur0 + dirs[d, 1] * cur1 + dirs[d, 2] * cur2 >= nms_cos:
@@ -314,7 +312,7 @@ def sweep_candidates(c: int, pb: KernelBody, cfg: Settings, U: np.ndarray,
         U[a, 0] = dirs[d, 0]
         U[a, 1] = dirs[d, 1]
         U[a, 2] = dirs[d, 2]
-        o = objective_comp(c, pb, cfg, U, ranges, ws)
+        o = objective(comp, U, ranges, w_base, At, trial, robust, huber_k)
         clash = -1
         for t in range(nt):
             dt = top_d[t]
@@ -349,35 +347,37 @@ def sweep_comp(c: int, pb: KernelBody, cfg: Settings, U: np.ndarray, ranges: np.
     around a slightly wrong parent): for each agent, the 3 best grid directions away from its
     current one (all other limbs fixed, descendants carried along) are LM-refined and kept
     when they lower the objective. Up to two passes over the component."""
-    p0 = pb.comp_ptr[c]
-    p1 = pb.comp_ptr[c + 1]
+    comp = component_of(pb, c)
+    agents = comp.agents
     dirs = cfg.dirs
-    save = np.empty((p1 - p0, 3))
+    lam_state = ws.lam_state
+    trial = ws.trial
+    save = np.empty((agents.shape[0], 3))
     top_o = np.empty(3)
     top_d = np.empty(3, dtype=np.int64)
     total_it = 0
     for _pass in range(2):
         improved = False
-        for q in range(p0, p1):
-            a = pb.comp_agents[q]
-            save_comp(c, pb, U, save)
-            nt = sweep_candidates(c, pb, cfg, U, ranges, ws, a, save[q - p0, 0],
-                                  save[q - p0, 1], save[q - p0, 2], top_o, top_d)
+        for a in agents:
+            save_comp(agents, U, save)
+            nt = sweep_candidates(comp, dirs, cfg.nms_cos, U, ranges, ws.w_base, ws.At, trial,
+                                  cfg.robust, cfg.huber_k, a, top_o, top_d)
             for t in range(nt):
-                restore_comp(c, pb, save, U)
+                restore_comp(agents, save, U)
                 d = top_d[t]
                 U[a, 0] = dirs[d, 0]
                 U[a, 1] = dirs[d, 1]
                 U[a, 2] = dirs[d, 2]
-                ws.lam_state[c, 0] = 0.0
+                lam_state[c, 0] = 0.0
                 it, _conv = lm_comp(c, pb, cfg, U, ranges, ws, cfg.init_iter, ws.no_trace)
                 total_it += it
-                o = objective_comp(c, pb, cfg, U, ranges, ws)
+                o = objective(comp, U, ranges, ws.w_base, ws.At, trial, cfg.robust,
+                              cfg.huber_k)
                 if o < best * (1.0 - 1e-9) - 1e-12:
                     best = o
                     improved = True
-                    save_comp(c, pb, U, save)
-            restore_comp(c, pb, save, U)
+                    save_comp(agents, U, save)
+            restore_comp(agents, save, U)
         if not improved:
             break
     return best, total_it
@@ -390,12 +390,13 @@ def lost_test(c: int, pb: KernelBody, cfg: Settings, w_base: np.ndarray, obj: fl
     dof = used ranges − 2·(agents with data) − (offset groups with data); the test needs
     dof ≥ 1 (with fewer, any fit is exact and nothing can be tested).
     """
-    nr = pb.anchors.shape[0]
     chi2_thr = cfg.chi2_thr
+    comp = component_of(pb, c)
+    agents, groups, group = comp.agents, comp.groups, comp.group
+    nr = w_base.shape[1]
     n_used = 0
     n_ag = 0
-    for q in range(pb.comp_ptr[c], pb.comp_ptr[c + 1]):
-        a = pb.comp_agents[q]
+    for a in agents:
         k = 0
         for i in range(nr):
             if w_base[a, i] > 0.0:
@@ -404,12 +405,10 @@ def lost_test(c: int, pb: KernelBody, cfg: Settings, w_base: np.ndarray, obj: fl
         if k > 0:
             n_ag += 1
     n_off = 0
-    for t in range(pb.comp_gptr[c], pb.comp_gptr[c + 1]):
-        kk = pb.comp_groups[t]
+    for kk in groups:
         has = False
-        for q in range(pb.comp_ptr[c], pb.comp_ptr[c + 1]):
-            a = pb.comp_agents[q]
-            if pb.group[a] == kk:
+        for a in agents:
+            if group[a] == kk:
                 for i in range(nr):
                     if w_base[a, i] > 0.0:
                         has = True
@@ -429,10 +428,11 @@ def init_escalate(c: int, pb: KernelBody, cfg: Settings, U: np.ndarray, ranges: 
     obj, it = init_comp(c, pb, cfg, U, ranges, ws, cfg.beam, cfg.n_seeds)
     if not lost_test(c, pb, cfg, ws.w_base, obj):
         return obj, it
-    keep = np.empty((pb.comp_ptr[c + 1] - pb.comp_ptr[c], 3))
-    save_comp(c, pb, U, keep)
+    agents = component_of(pb, c).agents
+    keep = np.empty((agents.shape[0], 3))
+    save_comp(agents, U, keep)
     obj2, it2 = init_comp(c, pb, cfg, U, ranges, ws, 2 * cfg.beam, 2 * cfg.n_seeds)
     if obj2 < obj:
         return obj2, it + it2
-    restore_comp(c, pb, keep, U)
+    restore_comp(agents, keep, U)
     return obj, it + it2

@@ -52,20 +52,6 @@ def kernel(fn: Callable[..., Any]) -> Any:
     return _package_stamped(njit(**KERNEL_OPTIONS)(fn))
 
 
-def inline_kernel(fn: Callable[..., Any]) -> Any:
-    """:func:`kernel` for a helper that numba inlines into each caller (``inline="always"``:
-    the helper's IR is typed and compiled as part of the calling kernel).
-
-    For the small steps a loop calls with the named records (:class:`Workspace`,
-    :class:`KernelBody`, :class:`Settings`): a compiled call passes a record by value,
-    every array of it as ≈ 7 machine words, and references every array on entry and
-    exit; inlined, a field read is a plain load. It also keeps the number of compiled
-    functions (type inference, LLVM modules, cache files) at that of the old single
-    module. Called from Python such a helper still compiles on its own.
-    """
-    return _package_stamped(njit(**KERNEL_OPTIONS, inline="always")(fn))
-
-
 def parallel_kernel(fn: Callable[..., Any]) -> Any:
     """:func:`kernel` with ``parallel=True`` (``prange`` loops run on numba's threads)."""
     return _package_stamped(njit(**KERNEL_OPTIONS, parallel=True)(fn))

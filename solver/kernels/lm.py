@@ -17,13 +17,21 @@ import math
 
 import numpy as np
 
-from solver.kernels.common import ROBUST_HUBER, KernelBody, Settings, Workspace
+from solver.kernels.common import (
+    ROBUST_HUBER,
+    Component,
+    KernelBody,
+    Residuals,
+    Settings,
+    Workspace,
+)
 from solver.kernels.geometry import (
     accel_comp,
     build_comp,
     cholesky_resolve,
     cholesky_solve,
-    copy_weights,
+    component_of,
+    copy_rows,
     cost_comp,
     exp_step,
     forward_comp,
@@ -33,7 +41,7 @@ from solver.kernels.geometry import (
     resid_comp,
     second_order_comp,
 )
-from solver.kernels.jit import inline_kernel, kernel
+from solver.kernels.jit import kernel
 
 # LM iterations of plain Gauss-Newton before the exact Hessian is tried (newton=True).
 # From a warm start 0.03-0.2 rad away, GN's first step is the safer one, and on (near)
@@ -81,30 +89,22 @@ CONTRACTION_MAX = 0.5
 
 
 @kernel
-def accept_trial(c: int, pb: KernelBody, U: np.ndarray, ws: Workspace, robust: int,
-                 huber_k: float, cost_trial: float) -> float:
-    """Make component c's trial state (ws.Ut, At, rt, Swt, Swrt) the current one (U, ws.A,
-    r, Sw, Swr).
-
-    Returns the cost of the new state: ``cost_trial`` as evaluated, or re-evaluated
-    after the Huber weights were refreshed for the new residuals.
-    """
-    nr = pb.anchors.shape[0]
-    for q in range(pb.comp_ptr[c], pb.comp_ptr[c + 1]):
-        a = pb.comp_agents[q]
+def take_trial(agents: np.ndarray, groups: np.ndarray, Ut: np.ndarray, At: np.ndarray,
+               trial: Residuals, U: np.ndarray, A: np.ndarray, cur: Residuals) -> None:
+    """Make the component's trial state (directions Ut, positions At, ``trial``) its
+    current one (U, A, ``cur``); both share the weights."""
+    rt, _wt, Swt, Swrt = trial
+    r, _w, Sw, Swr = cur
+    nr = r.shape[1]
+    for a in agents:
         for x in range(3):
-            U[a, x] = ws.Ut[a, x]
-            ws.A[a, x] = ws.At[a, x]
+            U[a, x] = Ut[a, x]
+            A[a, x] = At[a, x]
         for i in range(nr):
-            ws.r[a, i] = ws.rt[a, i]
-    for t in range(pb.comp_gptr[c], pb.comp_gptr[c + 1]):
-        k = pb.comp_groups[t]
-        ws.Sw[k] = ws.Swt[k]
-        ws.Swr[k] = ws.Swrt[k]
-    if robust == ROBUST_HUBER:
-        huber_reweight(c, pb, ws.r, ws.w_base, ws.w, ws.Sw, ws.Swr, huber_k)
-        return cost_comp(c, pb, ws.r, ws.w, ws.Sw, ws.Swr)
-    return cost_trial
+            r[a, i] = rt[a, i]
+    for k in groups:
+        Sw[k] = Swt[k]
+        Swr[k] = Swrt[k]
 
 
 @kernel
@@ -121,53 +121,37 @@ def model_decrease(H: np.ndarray, Sn: np.ndarray, g: np.ndarray, dlt: np.ndarray
     return pred
 
 
-@inline_kernel
-def linearise(c: int, pb: KernelBody, cfg: Settings, U: np.ndarray, ranges: np.ndarray,
-              ws: Workspace) -> tuple[float, int]:
-    """State and normal equations of component c at U from the base weights (Huber-
-    reweighted if robust). Returns (cost, m = number of parameters)."""
-    copy_weights(c, pb, ws.w_base, ws.w)
-    forward_comp(c, pb, U, ws.A)
-    resid_comp(c, pb, ws.A, ranges, ws.w, ws.r, ws.Sw, ws.Swr)
-    if cfg.robust == ROBUST_HUBER:
-        huber_reweight(c, pb, ws.r, ws.w_base, ws.w, ws.Sw, ws.Swr, cfg.huber_k)
-    cost = cost_comp(c, pb, ws.r, ws.w, ws.Sw, ws.Swr)
-    m = build_comp(c, pb, U, ws)
-    return cost, m
-
-
-@inline_kernel
-def damped_solve(ws: Workspace, m: int, lam: float, floor: float,
-                 use_newton: bool) -> tuple[bool, bool]:
-    """ws.dlt from the Marquardt-damped system (M + λ diag H) δ = g, M = H − Sn (Newton,
+@kernel
+def damped_solve(H: np.ndarray, Sn: np.ndarray, g: np.ndarray, m: int, lam: float,
+                 floor: float, use_newton: bool, Hd: np.ndarray,
+                 dlt: np.ndarray) -> tuple[bool, bool]:
+    """dlt from the Marquardt-damped system (M + λ diag H) δ = g, M = H − Sn (Newton,
     when ``use_newton`` and its damped form is positive definite) or H (Gauss-Newton);
-    diag H is floored at ``floor``. ws.Hd keeps the factor. Returns (solved, Newton used).
+    diag H is floored at ``floor``. Hd keeps the factor. Returns (solved, Newton used).
     """
-    H = ws.H
-    Hd = ws.Hd
     if use_newton:
         for p in range(m):
             for s in range(m):
-                Hd[p, s] = H[p, s] - ws.Sn[p, s]
+                Hd[p, s] = H[p, s] - Sn[p, s]
             dp = H[p, p] if H[p, p] > floor else floor
             Hd[p, p] += lam * dp
-        if cholesky_solve(Hd, m, ws.g, ws.dlt):
+        if cholesky_solve(Hd, m, g, dlt):
             return True, True
     for p in range(m):
         for s in range(m):
             Hd[p, s] = H[p, s]
         dp = H[p, p] if H[p, p] > floor else floor
         Hd[p, p] += lam * dp
-    return cholesky_solve(Hd, m, ws.g, ws.dlt), False
+    return cholesky_solve(Hd, m, g, dlt), False
 
 
-@inline_kernel
-def step_norms(c: int, pb: KernelBody, dlt: np.ndarray) -> tuple[float, float]:
+@kernel
+def step_norms(agents: np.ndarray, loc: np.ndarray, dlt: np.ndarray) -> tuple[float, float]:
     """(largest limb rotation of the step (rad), squared Euclidean norm of the step)."""
     step = 0.0
     nd2 = 0.0
-    for q in range(pb.comp_ptr[c], pb.comp_ptr[c + 1]):
-        la = 2 * pb.loc[pb.comp_agents[q]]
+    for a in agents:
+        la = 2 * loc[a]
         sq = dlt[la] * dlt[la] + dlt[la + 1] * dlt[la + 1]
         nd2 += sq
         if sq > step:
@@ -175,45 +159,32 @@ def step_norms(c: int, pb: KernelBody, dlt: np.ndarray) -> tuple[float, float]:
     return math.sqrt(step), nd2
 
 
-@inline_kernel
-def add_geodesic_accel(c: int, pb: KernelBody, U: np.ndarray, ws: Workspace, m: int,
-                       nd2: float, newton: bool, dec: float) -> float:
-    """Correct ws.dlt by half its geodesic acceleration when the step is long enough
-    and the correction trusted (``ACCEL_MIN_STEP``, ``ACCEL_MAX``). Returns the model
-    decrease of the move actually taken (``dec``, that of δ, if not corrected)."""
-    if not (GEODESIC_ACCEL and nd2 > ACCEL_MIN_STEP * ACCEL_MIN_STEP):
-        return dec
-    dlt = ws.dlt
-    acc = ws.acc
-    accel_comp(c, pb, U, ws, dlt, m, ws.acc_rhs)
-    cholesky_resolve(ws.Hd, m, ws.acc_rhs, acc)
+@kernel
+def add_trusted_accel(acc: np.ndarray, dlt: np.ndarray, m: int, nd2: float) -> bool:
+    """dlt += ½·acc when the geodesic acceleration is trusted (|acc|/(2|δ|) ≤
+    ``ACCEL_MAX``, nd2 = |δ|²). Returns whether the step was corrected."""
     na2 = 0.0
     for p in range(m):
         na2 += acc[p] * acc[p]
     if na2 <= ACCEL_MAX * ACCEL_MAX * 4.0 * nd2:
         for p in range(m):
             dlt[p] += 0.5 * acc[p]
-        return model_decrease(ws.H, ws.Sn, ws.g, dlt, m, newton)  # of the move
-    return dec
+        return True
+    return False
 
 
-@inline_kernel
-def trial_cost(c: int, pb: KernelBody, U: np.ndarray, ranges: np.ndarray, ws: Workspace,
-               alpha: float) -> float:
-    """Trial state U ⊕ alpha·δ of component c in ws.Ut, At, rt, Swt, Swrt; its cost.
+@kernel
+def retract(agents: np.ndarray, loc: np.ndarray, U: np.ndarray, E: np.ndarray,
+            dlt: np.ndarray, alpha: float, Ut: np.ndarray) -> None:
+    """Ut = U ⊕ alpha·δ on the component's agents (the exponential map of each sphere).
 
     ``alpha`` = 1.0 is the full step exactly (1.0·x == x in IEEE arithmetic)."""
-    dlt = ws.dlt
-    for q in range(pb.comp_ptr[c], pb.comp_ptr[c + 1]):
-        a = pb.comp_agents[q]
-        la = 2 * pb.loc[a]
-        exp_step(U, a, ws.E, alpha * dlt[la], alpha * dlt[la + 1], ws.Ut)
-    forward_comp(c, pb, ws.Ut, ws.At)
-    resid_comp(c, pb, ws.At, ranges, ws.w, ws.rt, ws.Swt, ws.Swrt)
-    return cost_comp(c, pb, ws.rt, ws.w, ws.Swt, ws.Swrt)
+    for a in agents:
+        la = 2 * loc[a]
+        exp_step(U, a, E, alpha * dlt[la], alpha * dlt[la + 1], Ut)
 
 
-@inline_kernel
+@kernel
 def nielsen_lambda(lam: float, cost: float, cost_t: float, pred: float) -> float:
     """Nielsen's λ after an accepted step: scaled by max(1/3, 1 − (2ρ − 1)³), ρ the ratio
     of the actual to the predicted decrease; at least 1e-12."""
@@ -225,7 +196,7 @@ def nielsen_lambda(lam: float, cost: float, cost_t: float, pred: float) -> float
     return lam
 
 
-@inline_kernel
+@kernel
 def contracted(step: float, prev_step: float, newton_pair: bool, step_tol: float) -> bool:
     """Converged by the contraction of two consecutive Newton steps (``CONTRACTION_MAX``)."""
     if newton_pair and prev_step > 0.0:
@@ -235,27 +206,24 @@ def contracted(step: float, prev_step: float, newton_pair: bool, step_tol: float
     return False
 
 
-@inline_kernel
-def line_search(c: int, pb: KernelBody, cfg: Settings, U: np.ndarray, ranges: np.ndarray,
-                ws: Workspace, m: int, cost: float, cost_t: float) -> tuple[float, bool]:
-    """After a rejected step: the minimiser of the 1-D quadratic through F(0),
-    F'(0) = −2gᵀδ and F(δ) = ``cost_t`` along the same step, accepted if it lowers the
-    cost. Returns (current cost, accepted)."""
+@kernel
+def line_search_alpha(g: np.ndarray, dlt: np.ndarray, m: int, cost: float,
+                      cost_t: float) -> tuple[bool, float]:
+    """After a rejected step: the minimiser alpha (≥ 0.1) of the 1-D quadratic through
+    F(0) = ``cost``, F'(0) = −2gᵀδ and F(δ) = ``cost_t`` along the same step. Returns
+    (whether there is one: gᵀδ > 0 and ``cost_t`` finite, alpha)."""
     gd = 0.0
     for p in range(m):
-        gd += ws.g[p] * ws.dlt[p]
+        gd += g[p] * dlt[p]
     if not (gd > 0.0 and math.isfinite(cost_t)):
-        return cost, False
+        return False, 0.0
     alpha = gd / (cost_t - cost + 2.0 * gd)  # ≤ 1/2 since cost_t ≥ cost
     if alpha < 0.1:
         alpha = 0.1
-    cost_a = trial_cost(c, pb, U, ranges, ws, alpha)
-    if math.isfinite(cost_a) and cost_a < cost:
-        return accept_trial(c, pb, U, ws, cfg.robust, cfg.huber_k, cost_a), True
-    return cost, False
+    return True, alpha
 
 
-@inline_kernel
+@kernel
 def record_cost(trace: np.ndarray, it: int, cost: float) -> None:
     """trace[it − 1] = cost when the trace is that long (tests; empty in the solver)."""
     if it - 1 < trace.shape[0]:
@@ -279,16 +247,38 @@ def lm_comp(c: int, pb: KernelBody, cfg: Settings, U: np.ndarray, ranges: np.nda
     holds (λ, ν) between chunked calls (λ ≤ 0: start afresh); the weights are
     ``ws.w_base``. ``trace`` (if longer than the budget) receives the cost after each
     iteration, for tests. Returns (iterations used, converged).
+
+    One piece (≈ 110 lines) on purpose: the records are read into locals once, here, and
+    the steps are leaf helpers taking those arrays (see :mod:`solver.kernels.common`); a
+    helper that passed the state on to others would pay its arrays' reference counts per
+    iteration. The normal equations are rebuilt lazily, at the top of the iteration
+    after a state change (none after the last iteration).
     """
-    tol = cfg.tol
-    cost, m = linearise(c, pb, cfg, U, ranges, ws)
+    tol, robust, huber_k = cfg.tol, cfg.robust, cfg.huber_k
+    lam_state, w_base, A, Ut, At = ws.lam_state, ws.w_base, ws.A, ws.Ut, ws.At
+    cur, trial = ws.cur, ws.trial
+    E, H, g, S, jr, jc = ws.E, ws.H, ws.g, ws.S, ws.jr, ws.jc
+    Sn, Hd, dlt = ws.Sn, ws.Hd, ws.dlt
+    kv, kc, kn = ws.kv, ws.kc, ws.kn
+    acc, Swc, acc_rhs = ws.acc, ws.Swc, ws.acc_rhs
+    comp = component_of(pb, c)
+    agents, groups, loc = comp.agents, comp.groups, comp.loc
+    m = 2 * agents.shape[0]
+    # the state at U from the base weights (Huber-reweighted if robust)
+    copy_rows(agents, w_base, cur.w)
+    forward_comp(comp, U, A)
+    resid_comp(comp, A, ranges, cur)
+    if robust == ROBUST_HUBER:
+        huber_reweight(comp, cur, w_base, huber_k)
+    cost = cost_comp(comp, cur)
+    stale = True  # the normal equations are not those of the current state
     # Newton only once GN has had NEWTON_AFTER iterations: far from the minimum the GN
     # model is the safer one; near it GN is only linear here (residual curvature against a
     # weakly determined direction), the exact Hessian quadratic.
     newton = tol[2] > 0.0
     sn_valid = False
-    lam = ws.lam_state[c, 0]
-    nu = ws.lam_state[c, 1]
+    lam = lam_state[c, 0]
+    nu = lam_state[c, 1]
     if not (lam > 0.0):
         lam = 1e-3
         nu = 2.0
@@ -297,7 +287,11 @@ def lm_comp(c: int, pb: KernelBody, cfg: Settings, U: np.ndarray, ranges: np.nda
     prev_step = 0.0  # the last accepted, nearly undamped step (0: none yet)
     prev_newton = False  # ... and whether it was an exact-Hessian step
     while it < budget:
-        dmax = max_diag(ws.H, m)
+        if stale:
+            build_comp(comp, U, A, cur, E, H, g, S, jr, jc)
+            stale = False
+            sn_valid = False
+        dmax = max_diag(H, m)
         if not (dmax > 0.0):
             conv = True  # no information at all: nothing can move
             break
@@ -306,9 +300,9 @@ def lm_comp(c: int, pb: KernelBody, cfg: Settings, U: np.ndarray, ranges: np.nda
         # frames, where plain GN crawls linearly.
         use_n = newton and it >= NEWTON_AFTER
         if use_n and not sn_valid:
-            second_order_comp(c, pb, U, ws, m)
+            second_order_comp(comp, U, A, cur, E, m, Sn, kv, kc, kn)
             sn_valid = True
-        ok, used_newton = damped_solve(ws, m, lam, dmax * 1e-9, use_n)
+        ok, used_newton = damped_solve(H, Sn, g, m, lam, dmax * 1e-9, use_n, Hd, dlt)
         it += 1
         if not ok:
             lam *= nu
@@ -318,65 +312,88 @@ def lm_comp(c: int, pb: KernelBody, cfg: Settings, U: np.ndarray, ranges: np.nda
         # Convergence is judged on the step δ itself (its size and its model decrease
         # 2δᵀg − δᵀHδ, χ² units): it measures the distance to the minimum, while the
         # acceleration's correction can shorten the move far from it.
-        step, nd2 = step_norms(c, pb, ws.dlt)
-        dec = model_decrease(ws.H, ws.Sn, ws.g, ws.dlt, m, used_newton)
-        pred = add_geodesic_accel(c, pb, U, ws, m, nd2, used_newton, dec)
-        cost_t = trial_cost(c, pb, U, ranges, ws, 1.0)
-        if math.isfinite(cost_t) and cost_t < cost:
+        step, nd2 = step_norms(agents, loc, dlt)
+        dec = model_decrease(H, Sn, g, dlt, m, used_newton)
+        pred = dec  # the model decrease of the move actually taken
+        if GEODESIC_ACCEL and nd2 > ACCEL_MIN_STEP * ACCEL_MIN_STEP:
+            accel_comp(comp, U, A, cur, E, S, dlt, m, kv, kc, Swc, acc_rhs)
+            cholesky_resolve(Hd, m, acc_rhs, acc)
+            if add_trusted_accel(acc, dlt, m, nd2):
+                pred = model_decrease(H, Sn, g, dlt, m, used_newton)
+        retract(agents, loc, U, E, dlt, 1.0, Ut)
+        forward_comp(comp, Ut, At)
+        resid_comp(comp, At, ranges, trial)
+        cost_t = cost_comp(comp, trial)
+        full_step = math.isfinite(cost_t) and cost_t < cost
+        if full_step:
             lam = nielsen_lambda(lam, cost, cost_t, pred)
             nu = 2.0
-            cost = accept_trial(c, pb, U, ws, cfg.robust, cfg.huber_k, cost_t)
-            record_cost(trace, it, cost)
-            # Only a (nearly) undamped step measures the distance to the minimum: after
-            # rejections λ is large and an accepted step can be tiny far from it.
-            if lam <= LAM_CONVERGED:
-                if step < tol[0] or dec < tol[1]:
-                    conv = True
-                    break
-                if contracted(step, prev_step, used_newton and prev_newton, tol[0]):
-                    conv = True
-                    break
-                prev_step = step
-                prev_newton = used_newton
-            else:
-                prev_step = 0.0
-            build_comp(c, pb, U, ws)
-            sn_valid = False
-            continue
-        prev_step = 0.0
-        if step < tol[0]:
+        else:
+            prev_step = 0.0
+            if step < tol[0]:
+                lam *= nu
+                nu *= 2.0
+                record_cost(trace, it, cost)
+                conv = True  # no step of this size lowers the cost: at the minimum
+                break
+            # The model overshot (curved valley, weakly observable frame). Before raising
+            # λ, try the minimiser of the 1-D quadratic along the same step: one more
+            # evaluation, no new linearisation, and it saves the run of rejected
+            # iterations that doubling λ needs to reach that scale.
+            if LINE_SEARCH:
+                has_alpha, alpha = line_search_alpha(g, dlt, m, cost, cost_t)
+                if has_alpha:
+                    retract(agents, loc, U, E, dlt, alpha, Ut)
+                    forward_comp(comp, Ut, At)
+                    resid_comp(comp, At, ranges, trial)
+                    cost_t = cost_comp(comp, trial)
+            # λ grows either way: the undamped model was not trusted over the full step.
             lam *= nu
             nu *= 2.0
-            record_cost(trace, it, cost)
-            conv = True  # no step of this size lowers the cost: at the minimum
-            break
-        # The model overshot (curved valley, weakly observable frame). Before raising λ,
-        # try the minimiser of the 1-D quadratic along the same step: one more
-        # evaluation, no new linearisation, and it saves the run of rejected iterations
-        # that doubling λ needs to reach that scale.
-        accepted = False
-        if LINE_SEARCH:
-            cost, accepted = line_search(c, pb, cfg, U, ranges, ws, m, cost, cost_t)
-        # λ grows either way: the undamped model was not trusted over the full step.
-        lam *= nu
-        nu *= 2.0
+        if math.isfinite(cost_t) and cost_t < cost:  # the full or the line-search step
+            take_trial(agents, groups, Ut, At, trial, U, A, cur)
+            cost = cost_t
+            if robust == ROBUST_HUBER:  # refresh the weights for the new residuals
+                huber_reweight(comp, cur, w_base, huber_k)
+                cost = cost_comp(comp, cur)
+            stale = True
         record_cost(trace, it, cost)
-        if accepted:
-            build_comp(c, pb, U, ws)
-            sn_valid = False
-    ws.lam_state[c, 0] = lam
-    ws.lam_state[c, 1] = nu
+        # Only a (nearly) undamped full step measures the distance to the minimum: after
+        # rejections λ is large and an accepted step can be tiny far from it.
+        if full_step and lam <= LAM_CONVERGED:
+            if step < tol[0] or dec < tol[1]:
+                conv = True
+                break
+            if contracted(step, prev_step, used_newton and prev_newton, tol[0]):
+                conv = True
+                break
+            prev_step = step
+            prev_newton = used_newton
+        elif full_step:
+            prev_step = 0.0
+    lam_state[c, 0] = lam
+    lam_state[c, 1] = nu
     return it, conv
+
+
+@kernel
+def objective(comp: Component, U: np.ndarray, ranges: np.ndarray, w_base: np.ndarray,
+              At: np.ndarray, trial: Residuals, robust: int, huber_k: float) -> float:
+    """The minimised objective of the component at U (σ-normalised; Huber loss if
+    robust, ``robust`` and ``huber_k`` as in :class:`~solver.kernels.common.Settings`),
+    evaluated in the trial arrays (At, ``trial``) so the current state is kept."""
+    forward_comp(comp, U, At)
+    if robust == ROBUST_HUBER:
+        return huber_fixed_point(comp, At, ranges, trial, w_base, huber_k)
+    probe = Residuals(trial.r, w_base, trial.Sw, trial.Swr)  # the base weights
+    resid_comp(comp, At, ranges, probe)
+    return cost_comp(comp, probe)
 
 
 @kernel
 def objective_comp(c: int, pb: KernelBody, cfg: Settings, U: np.ndarray, ranges: np.ndarray,
                    ws: Workspace) -> float:
-    """The minimised objective of component c at U (σ-normalised; Huber loss if robust),
-    evaluated in the trial arrays (ws.At, rt, Swt, Swrt) so the current state is kept."""
-    forward_comp(c, pb, U, ws.At)
-    if cfg.robust == ROBUST_HUBER:
-        return huber_fixed_point(c, pb, ws.At, ranges, ws.w_base, ws.w, ws.rt, ws.Swt,
-                                 ws.Swrt, cfg.huber_k)
-    resid_comp(c, pb, ws.At, ranges, ws.w_base, ws.rt, ws.Swt, ws.Swrt)
-    return cost_comp(c, pb, ws.rt, ws.w_base, ws.Swt, ws.Swrt)
+    """:func:`objective` of component c (for the frame-level kernels)."""
+    w_base, At, trial = ws.w_base, ws.At, ws.trial
+    robust, huber_k = cfg.robust, cfg.huber_k
+    return objective(component_of(pb, c), U, ranges, w_base, At, trial, robust, huber_k)

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from solver.kernels.common import KernelBody, Workspace
+from solver.kernels.common import KernelBody, Residuals, Workspace
 from solver.kernels.jit import kernel
 
 
@@ -12,28 +12,27 @@ from solver.kernels.jit import kernel
 def workspace_for(pb: KernelBody) -> Workspace:
     """All scratch arrays of a solve of the packed body ``pb``, sized for its largest
     component (m = 2·agents parameters), deepest chain and number of clock groups."""
-    na = pb.lengths.shape[0]
+    group, comp_ptr, anc_ptr = pb.group, pb.comp_ptr, pb.anc_ptr
+    na = group.shape[0]
     nr = pb.anchors.shape[0]
-    nc = pb.comp_ptr.shape[0] - 1
+    nc = comp_ptr.shape[0] - 1
     ng = 0
     for a in range(na):
-        if pb.group[a] + 1 > ng:
-            ng = pb.group[a] + 1
+        if group[a] + 1 > ng:
+            ng = group[a] + 1
     mmax = 0
     for c in range(nc):
-        if 2 * (pb.comp_ptr[c + 1] - pb.comp_ptr[c]) > mmax:
-            mmax = 2 * (pb.comp_ptr[c + 1] - pb.comp_ptr[c])
+        if 2 * (comp_ptr[c + 1] - comp_ptr[c]) > mmax:
+            mmax = 2 * (comp_ptr[c + 1] - comp_ptr[c])
     depth = 1
     for a in range(na):
-        if pb.anc_ptr[a + 1] - pb.anc_ptr[a] > depth:
-            depth = pb.anc_ptr[a + 1] - pb.anc_ptr[a]
+        if anc_ptr[a + 1] - anc_ptr[a] > depth:
+            depth = anc_ptr[a + 1] - anc_ptr[a]
     ngs = max(ng, 1)
+    w = np.empty((na, nr))  # the effective weights, shared by the current and trial state
     return Workspace(
         np.empty((na, 3)),  # A
-        np.empty((na, nr)),  # r
-        np.empty((na, nr)),  # w
-        np.zeros(ngs),  # Sw
-        np.zeros(ngs),  # Swr
+        Residuals(np.empty((na, nr)), w, np.zeros(ngs), np.zeros(ngs)),  # cur
         np.empty((na, 2, 3)),  # E
         np.empty((mmax, mmax)),  # H
         np.empty(mmax),  # g
@@ -42,9 +41,7 @@ def workspace_for(pb: KernelBody) -> Workspace:
         np.empty(mmax),  # dlt
         np.empty((na, 3)),  # Ut
         np.empty((na, 3)),  # At
-        np.empty((na, nr)),  # rt
-        np.zeros(ngs),  # Swt
-        np.zeros(ngs),  # Swrt
+        Residuals(np.empty((na, nr)), w, np.zeros(ngs), np.zeros(ngs)),  # trial
         np.empty(2 * depth),  # jr
         np.empty(2 * depth, dtype=np.int64),  # jc
         np.empty((na, 3)),  # Ubest
