@@ -26,6 +26,7 @@ the single-frame, deadline and batch paths all use them.
 from __future__ import annotations
 
 import contextlib
+import functools
 import math
 import time
 from collections.abc import Iterator
@@ -118,6 +119,8 @@ class KernelSetup:
         quality_power: exponent applied to quality bytes (0 unless robust="quality").
         n_components: independent components of the body.
         n_offsets: offset slots of the outputs (max(n_groups, 1)).
+        nan_offsets: (n_offsets,) NaN, the offsets before a group has data (each frame's
+            outputs start as a copy: 1.2 µs faster than ``np.full``).
     """
 
     body: KernelBody
@@ -127,14 +130,26 @@ class KernelSetup:
     quality_power: float
     n_components: int
     n_offsets: int
+    nan_offsets: FloatArray
+
+
+def _record_of(cls: type[Any]) -> Any:
+    """``cls`` (a NamedTuple) built from one tuple of all its fields, in order, for the
+    per-frame records: the class's own constructor, a Python function, costs ≈ 0.5 µs a
+    call, ``tuple.__new__`` ≈ 0.15 µs."""
+    return functools.partial(tuple.__new__, cls)
+
+
+_new_frame_data = _record_of(FrameData)
+_new_outputs = _record_of(Outputs)
 
 
 def new_outputs(setup: KernelSetup, n_agents: int) -> Outputs:
     """Fresh output arrays for one frame (offsets NaN until a group has data)."""
-    return Outputs(np.empty(n_agents), np.empty(n_agents), np.empty((n_agents, 3)),
-                   np.zeros((n_agents, 3, 3)), np.empty(n_agents, dtype=np.bool_),
-                   np.full(setup.n_offsets, np.nan), np.zeros((setup.n_components, N_CS)),
-                   np.empty(N_SUMMARY))
+    return _new_outputs((np.empty(n_agents), np.empty(n_agents), np.empty((n_agents, 3)),
+                         np.zeros((n_agents, 3, 3)), np.empty(n_agents, dtype=np.bool_),
+                         setup.nan_offsets.copy(), np.zeros((setup.n_components, N_CS)),
+                         np.empty(N_SUMMARY)))
 
 
 def pack_body(body: Body) -> PackedBody:
@@ -346,6 +361,7 @@ class ProductionSolver:
             quality_power=self.quality_power if self.robust == "quality" else 0.0,
             n_components=len(pb.comp_ptr) - 1,
             n_offsets=max(pb.n_groups, 1),
+            nan_offsets=np.full(max(pb.n_groups, 1), np.nan),
         )
 
     @property
@@ -381,12 +397,12 @@ class ProductionSolver:
             if sigma.shape != self._shape:
                 raise ShapeError(f"sigma_m: shape {sigma.shape}, expected {self._shape}")
         if measurements.quality is None:
-            return FrameData(ranges, sigma, self._no_quality, False, 0.0)
+            return _new_frame_data((ranges, sigma, self._no_quality, False, 0.0))
         quality = np.ascontiguousarray(measurements.quality, dtype=np.uint8)
         if quality.shape != self._shape:
             raise ShapeError(f"quality: shape {quality.shape}, expected {self._shape}")
         # quality 0 = not received, always
-        return FrameData(ranges, sigma, quality, True, self._setup.quality_power)
+        return _new_frame_data((ranges, sigma, quality, True, self._setup.quality_power))
 
     def batch_frames(self, ranges: FloatArray, sigma_m: FloatArray | None = None,
                      quality: NDArray[np.uint8] | None = None) -> FrameData:
