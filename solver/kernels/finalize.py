@@ -44,7 +44,7 @@ from solver.kernels.geometry import (
     resid_comp,
     unit_to_angles,
 )
-from solver.kernels.jit import kernel
+from solver.kernels.jit import inline_kernel, kernel
 from solver.kernels.status import (
     ST_NO_DATA,
     ST_OK,
@@ -53,7 +53,7 @@ from solver.kernels.status import (
 )
 
 
-@kernel
+@inline_kernel
 def evaluate_final(comp: Component, U: np.ndarray, ranges: np.ndarray, w_base: np.ndarray,
                    A: np.ndarray, cur: Residuals, robust: int,
                    huber_k: float) -> tuple[float, float]:
@@ -132,7 +132,7 @@ def inverse_from_cholesky(L: np.ndarray, m: int, Linv: np.ndarray, C: np.ndarray
             C[j, i] = s0
 
 
-@kernel
+@inline_kernel
 def pseudo_inverse(H: np.ndarray, m: int, dmax: float, rank_rtol: float, C: np.ndarray,
                    null_diag: np.ndarray) -> int:
     """C += pseudo-inverse of H (eigenvalues ≤ rank_rtol·λ_max dropped) and null_diag +=
@@ -168,7 +168,7 @@ def pseudo_inverse(H: np.ndarray, m: int, dmax: float, rank_rtol: float, C: np.n
     return rank
 
 
-@kernel
+@inline_kernel
 def angle_covariance(H: np.ndarray, m: int, rank_rtol: float, want_cov: bool,
                      Hd: np.ndarray, Linv: np.ndarray, C: np.ndarray,
                      null_diag: np.ndarray) -> int:
@@ -209,7 +209,7 @@ def position_covariance(a: int, lengths: np.ndarray, loc: np.ndarray, anc_ptr: n
             out_cov[a, x, y] = s0
 
 
-@kernel
+@inline_kernel
 def publish_agents(comp: Component, U: np.ndarray, A: np.ndarray, E: np.ndarray,
                    C: np.ndarray, null_diag: np.ndarray, want_cov: bool,
                    out: Outputs) -> bool:
@@ -245,7 +245,7 @@ def publish_agents(comp: Component, U: np.ndarray, A: np.ndarray, E: np.ndarray,
     return any_invalid
 
 
-@kernel
+@inline_kernel
 def finalize_comp(c: int, pb: KernelBody, cfg: Settings, U: np.ndarray, ranges: np.ndarray,
                   ws: Workspace, out: Outputs) -> None:
     """Evaluate component c at U and write its published outputs and statistics.

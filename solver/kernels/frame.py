@@ -29,7 +29,7 @@ from solver.kernels.global_init import (
     restore_comp,
     save_comp,
 )
-from solver.kernels.jit import kernel
+from solver.kernels.jit import inline_kernel, kernel
 from solver.kernels.lm import lm_comp, objective_comp
 from solver.kernels.status import ST_LOST, ST_MAX_ITER, ST_OK, ST_REINIT
 from solver.kernels.workspace import workspace_for
@@ -83,7 +83,7 @@ def iterate_all(pb: KernelBody, cfg: Settings, ranges: np.ndarray, ws: Workspace
     return all_done
 
 
-@kernel
+@inline_kernel
 def research_comp(c: int, pb: KernelBody, cfg: Settings, ranges: np.ndarray, ws: Workspace,
                   max_iter: int, obj: float, U: np.ndarray, cstats: np.ndarray) -> None:
     """Component c failed the lost-track test at objective ``obj``: a global search plus

@@ -28,7 +28,7 @@ import math
 import numpy as np
 
 from solver.kernels.common import Component, KernelBody, Residuals
-from solver.kernels.jit import kernel
+from solver.kernels.jit import inline_kernel, kernel
 
 
 @kernel
@@ -290,7 +290,7 @@ def huber_reweight(comp: Component, res: Residuals, w_base: np.ndarray, k: float
                     Swr[g] += wi * r[a, i]
 
 
-@kernel
+@inline_kernel
 def huber_fixed_point(comp: Component, A: np.ndarray, ranges: np.ndarray, res: Residuals,
                       w_base: np.ndarray, k: float) -> float:
     """The Huber objective at positions A, evaluated in ``res`` (weights included): offsets

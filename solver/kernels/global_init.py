@@ -11,7 +11,7 @@ import numpy as np
 
 from solver.kernels.common import Component, KernelBody, Residuals, Settings, Workspace
 from solver.kernels.geometry import component_of, copy_rows
-from solver.kernels.jit import kernel
+from solver.kernels.jit import inline_kernel, kernel
 from solver.kernels.lm import lm_comp, objective
 
 
@@ -95,7 +95,7 @@ def pool_insert(pool: Pool, pos: int, cost: float, b: int, d: int, sw: float, sw
     S[pos, 2] = swrr
 
 
-@kernel
+@inline_kernel
 def extend_level(comp: Component, dirs: np.ndarray, ranges: np.ndarray, w_base: np.ndarray,
                  a: int, pl: int, lg: int, cur: Beam, nb: int, pool: Pool) -> int:
     """Score every beam entry extended by every grid direction for agent a (parent's
@@ -166,7 +166,7 @@ def is_duplicate(dirs: np.ndarray, nms_cos: float, q: int, kept_U: np.ndarray,
     return False
 
 
-@kernel
+@inline_kernel
 def select_distinct(comp: Component, dirs: np.ndarray, nms_cos: float, q: int, a: int,
                     pl: int, lg: int, cur: Beam, pool: Pool, ncand: int, nxt: Beam) -> int:
     """Fill ``nxt`` with the best mutually distinct pooled candidates (non-maximum
@@ -208,7 +208,7 @@ def select_distinct(comp: Component, dirs: np.ndarray, nms_cos: float, q: int, a
     return nn
 
 
-@kernel
+@inline_kernel
 def beam_search(comp: Component, dirs: np.ndarray, nms_cos: float, ranges: np.ndarray,
                 w_base: np.ndarray, beam: int) -> tuple[Beam, int]:
     """Level by level (parents first), every kept partial solution of the component is
@@ -293,7 +293,7 @@ def init_comp(c: int, pb: KernelBody, cfg: Settings, U: np.ndarray, ranges: np.n
     return best, total_it
 
 
-@kernel
+@inline_kernel
 def sweep_candidates(comp: Component, dirs: np.ndarray, nms_cos: float, U: np.ndarray,
                      ranges: np.ndarray, w_base: np.ndarray, At: np.ndarray,
                      trial: Residuals, robust: int, huber_k: float, a: int,
@@ -340,7 +340,7 @@ def sweep_candidates(comp: Component, dirs: np.ndarray, nms_cos: float, U: np.nd
     return nt
 
 
-@kernel
+@inline_kernel
 def sweep_comp(c: int, pb: KernelBody, cfg: Settings, U: np.ndarray, ranges: np.ndarray,
                ws: Workspace, best: float) -> tuple[float, int]:
     """Escape single-limb wrong basins of a refined solution (e.g. a short leaf limb fitted
@@ -420,7 +420,7 @@ def lost_test(c: int, pb: KernelBody, cfg: Settings, w_base: np.ndarray, obj: fl
     return obj > chi2_thr[dof] * dof
 
 
-@kernel
+@inline_kernel
 def init_escalate(c: int, pb: KernelBody, cfg: Settings, U: np.ndarray, ranges: np.ndarray,
                   ws: Workspace) -> tuple[float, int]:
     """:func:`init_comp`, repeated with twice the beam and seeds if its best candidate

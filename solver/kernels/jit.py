@@ -52,6 +52,22 @@ def kernel(fn: Callable[..., Any]) -> Any:
     return _package_stamped(njit(**KERNEL_OPTIONS)(fn))
 
 
+def inline_kernel(fn: Callable[..., Any]) -> Any:
+    """:func:`kernel` inlined into its callers at numba's IR level (``inline="always"``):
+    for a middle level with one caller (or two) that itself calls big kernels, e.g.
+    ``finalize_comp``, ``sweep_comp``, ``research_comp``.
+
+    Why: numba finalises every compiled function with all the code it calls linked in,
+    and LLVM optimises and emits that whole closure again; a separately compiled middle
+    level costs the compile of everything below it once more (measured against the
+    single-module kernels, alternated: a cold ``warmup(paper_arm)`` 3 % slower with no
+    kernel inlined, 13 % faster with these 15 middle levels inlined). Not a run-time
+    tool: an inlined kernel's arguments are reference-counted as a call's are (see
+    :mod:`solver.kernels.common`). Called from Python it still compiles on its own.
+    """
+    return _package_stamped(njit(**KERNEL_OPTIONS, inline="always")(fn))
+
+
 def parallel_kernel(fn: Callable[..., Any]) -> Any:
     """:func:`kernel` with ``parallel=True`` (``prange`` loops run on numba's threads)."""
     return _package_stamped(njit(**KERNEL_OPTIONS, parallel=True)(fn))

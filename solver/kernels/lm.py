@@ -41,7 +41,7 @@ from solver.kernels.geometry import (
     resid_comp,
     second_order_comp,
 )
-from solver.kernels.jit import kernel
+from solver.kernels.jit import inline_kernel, kernel
 
 # LM iterations of plain Gauss-Newton before the exact Hessian is tried (newton=True).
 # From a warm start 0.03-0.2 rad away, GN's first step is the safer one, and on (near)
@@ -121,7 +121,7 @@ def model_decrease(H: np.ndarray, Sn: np.ndarray, g: np.ndarray, dlt: np.ndarray
     return pred
 
 
-@kernel
+@inline_kernel
 def damped_solve(H: np.ndarray, Sn: np.ndarray, g: np.ndarray, m: int, lam: float,
                  floor: float, use_newton: bool, Hd: np.ndarray,
                  dlt: np.ndarray) -> tuple[bool, bool]:
@@ -390,7 +390,7 @@ def objective(comp: Component, U: np.ndarray, ranges: np.ndarray, w_base: np.nda
     return cost_comp(comp, probe)
 
 
-@kernel
+@inline_kernel
 def objective_comp(c: int, pb: KernelBody, cfg: Settings, U: np.ndarray, ranges: np.ndarray,
                    ws: Workspace) -> float:
     """:func:`objective` of component c (for the frame-level kernels)."""
