@@ -53,15 +53,17 @@ def kernel(fn: Callable[..., Any]) -> Any:
 
 
 def inline_kernel(fn: Callable[..., Any]) -> Any:
-    """:func:`kernel` for a helper that numba inlines into each caller (``inline="always"``:
-    the helper's IR is typed and compiled as part of the calling kernel).
+    """:func:`kernel` inlined into its callers at numba's IR level (``inline="always"``):
+    for a middle level with one caller (or two) that itself calls big kernels, e.g.
+    ``finalize_comp``, ``sweep_comp``, ``research_comp``.
 
-    For the small steps a loop calls with the named records (:class:`Workspace`,
-    :class:`KernelBody`, :class:`Settings`): a compiled call passes a record by value,
-    every array of it as ≈ 7 machine words, and references every array on entry and
-    exit; inlined, a field read is a plain load. It also keeps the number of compiled
-    functions (type inference, LLVM modules, cache files) at that of the old single
-    module. Called from Python such a helper still compiles on its own.
+    Why: numba finalises every compiled function with all the code it calls linked in,
+    and LLVM optimises and emits that whole closure again; a separately compiled middle
+    level costs the compile of everything below it once more (measured against the
+    single-module kernels, alternated: a cold ``warmup(paper_arm)`` 3 % slower with no
+    kernel inlined, 13 % faster with these 15 middle levels inlined). Not a run-time
+    tool: an inlined kernel's arguments are reference-counted as a call's are (see
+    :mod:`solver.kernels.common`). Called from Python it still compiles on its own.
     """
     return _package_stamped(njit(**KERNEL_OPTIONS, inline="always")(fn))
 
