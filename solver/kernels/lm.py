@@ -2,13 +2,14 @@
 
 :func:`lm_comp` is the loop; each of its steps is a named helper below.
 
-Speed (measured, not yet fixed): the helpers take the whole ``KernelBody`` /
-``Workspace`` named tuples, and numba increments and decrements the reference count of
-every array in a tuple each time a function binds it, inlined or not (25 % of a warm
-solve's CPU samples were ``NRT_incref``/``NRT_decref``; a helper reading one array costs
-500 ns through a 30-array tuple, 14 ns given the array). Until the loops unpack the
-fields they need once and call array-only helpers, a warm arm solve costs ≈ 50 µs
-against 33 µs before the split (``docs/solver.md``, "Speed and compilation").
+Speed: :func:`lm_comp` reads the records (``KernelBody``, ``Settings``, ``Workspace``)
+into locals once, at its top, and its steps take those arrays, scalars and the small
+``Component``/``Residuals`` views; numba then counts references only for the arrays a
+step uses (why: :mod:`solver.kernels.common`). When the helpers took the whole records
+instead, 25 % of a warm solve's CPU samples were ``NRT_incref``/``NRT_decref`` and a
+warm arm solve cost 50.3–51.1 µs against 34.5–35.7 µs for the single-module kernels;
+now 33.8–34.6 µs against 33.9–35.2 µs (CPU medians, alternated in one session;
+``docs/solver.md``, "Speed and compilation").
 """
 
 from __future__ import annotations
