@@ -67,6 +67,8 @@ SMALL_N = 12
 #: residual per accepted range) when that exceeds the first, up to the second.
 VARIANCE_FACTOR_MIN = 3.0
 VARIANCE_FACTOR_MAX = 100.0
+#: Added to the gate's covariance diagonal (m²): (0.1 mm)².
+GATE_FLOOR_M2 = 1e-8
 #: A rejected range whose prior probability of NLOS was below this surprised the track.
 SUSPECT_PRIOR = 0.2
 #: Responsibility below which a range counts as rejected (status counters).
@@ -725,6 +727,9 @@ def check_lost(comp_ptr: Arr, comp_agents: Arr, live: Arr, disagree: Arr, age: A
                     d[x] = raw_pos[a, x] - pos[a, x]
                     for y in range(3):
                         c3[x, y] = raw_cov[a, x, y] + cov[a, x, y]
+                    # an agent next to its fixed joint moves on a sphere: its covariance
+                    # is singular along the limb, and a failed factor is no disagreement
+                    c3[x, x] += GATE_FLOOR_M2
                 if _mahalanobis3(d, c3) > gate:
                     bad = True
                     break

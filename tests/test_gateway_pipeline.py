@@ -86,6 +86,12 @@ def _agent_messages(pipe: Pipeline, out: RoundResult) -> dict[str, Any]:
 
 
 def test_pose_message_and_solution(pipe: Pipeline) -> None:
+    # a new track is "init" and not valid for its first rounds (solver.track)
+    first = pipe.process(_round(pipe.body, 3, 0.96, (1, 2)), received_unix_s=4.96)
+    assert [a["valid"] for a in _pose(pipe, first)["agents"]] == [False, False]
+    assert [a["track"] for a in _pose(pipe, first)["agents"]] == ["init", "init"]
+    for k in range(4, 7):
+        pipe.process(_round(pipe.body, k, 0.97 + 0.01 * (k - 4), (1, 2)))
     out = pipe.process(_round(pipe.body, 7, 1.0, (1, 2)), received_unix_s=5.0)
     p = _pose(pipe, out)
     assert (p["gateway"], p["seq"], p["hub_time"], p["time"]) == ("g", 7, 1.0, 5.0)
