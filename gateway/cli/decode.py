@@ -17,6 +17,7 @@ import os
 import signal
 import stat
 import sys
+import threading
 import time
 from collections.abc import Callable, Iterator
 from types import FrameType as _PyFrame
@@ -66,14 +67,18 @@ def _chunks_from_file(stream: IO[bytes]) -> Iterator[bytes]:
         yield data
 
 
-def _chunks_from_port(port: str, baud: int, max_idle_s: float | None) -> Iterator[bytes]:
+def _chunks_from_port(port: str, baud: int, max_idle_s: float | None,
+                      stop: threading.Event) -> Iterator[bytes]:
     def on_state(state: str) -> None:
         _log.warning("%s: %s", port, state)
 
     transport = open_transport(port, baud, on_state=on_state)
     try:
         idle_since = time.monotonic()
-        while True:
+        # Ctrl-C / SIGTERM set ``stop`` instead of raising inside the transport (an
+        # exception raised in its read or its presence watch could leave its lock held
+        # and the close below waiting on it); the 0.25 s reads notice within a read.
+        while not stop.is_set():
             data = transport.read(0.25)
             if data:
                 idle_since = time.monotonic()
@@ -98,10 +103,6 @@ def _range_converter(spec: str) -> RangeConverter:
     from solver.body import resolve_body
 
     return RangeConverter(RangeConfig.from_body(resolve_body(spec)))
-
-
-def _raise_interrupt(signum: int, frame: _PyFrame | None) -> None:
-    raise KeyboardInterrupt
 
 
 def main(args: argparse.Namespace) -> int:
@@ -130,10 +131,19 @@ def main(args: argparse.Namespace) -> int:
         decoder.resync()  # opened mid-stream: the first partial frame is no error
     emit = _emitter(out, converter, args.raw, flush=port or source == "-")
     status = 0
-    previous = signal.signal(signal.SIGTERM, _raise_interrupt)
+    stop = threading.Event()
+
+    def on_signal(signum: int, frame: _PyFrame | None) -> None:
+        if port:
+            stop.set()  # the port loop ends at its next read (≤ 0.25 s)
+        else:
+            raise KeyboardInterrupt  # a blocking file or pipe read: interrupt it
+
+    previous = signal.signal(signal.SIGTERM, on_signal)
+    previous_int = signal.signal(signal.SIGINT, on_signal)
     try:
         if port:
-            chunks = _chunks_from_port(source, args.baud, args.max_idle)
+            chunks = _chunks_from_port(source, args.baud, args.max_idle, stop)
         elif source == "-":
             chunks = _chunks_from_file(sys.stdin.buffer)
         else:
@@ -162,6 +172,7 @@ def main(args: argparse.Namespace) -> int:
         status = 2
     finally:
         signal.signal(signal.SIGTERM, previous)
+        signal.signal(signal.SIGINT, previous_int)
     final: dict[str, Any] = {"counters": decoder.counters()}
     if converter is not None:
         final["range_counters"] = converter.counters()
