@@ -20,7 +20,7 @@ model combined with the round's ranges:
   plus white phase noise ``offset_phase_std_m`` per round. The median jumps when the
   reference blink loses an anchor or one of its receptions is NLOS; an offset whose
   ranges' robust (median) residual is beyond 5 σ of its prior is therefore freed for the
-  round (:mod:`solver.track_kernel`), which degrades it to the free per-round offset the
+  round (:mod:`solver.kernels.track`), which degrades it to the free per-round offset the
   single-frame solve has. (The hub's clocks themselves are not observable through this
   reference: tracking them needs the driver to keep a continuous reference.)
 * **Adaptation**: per agent and group the squared correction, normalised by its prior,
@@ -29,7 +29,7 @@ model combined with the round's ranges:
   brisk motion raises it within a few rounds, calm motion lets it decay to a prior as
   tight as the motion allows. Measured (paper arm, 100 Hz, ``uwb-sim --motion random``):
   the scale settles at 0.05–0.3 and the tracked RMSE is half the single-frame bound.
-* **Robust weights**: see :mod:`solver.track_kernel`; the prior probability of NLOS of
+* **Robust weights**: see :mod:`solver.kernels.track`; the prior probability of NLOS of
   each range comes from its quality byte by the logistic map of :class:`TrackerSettings`.
 * **Lost track**: a component whose ranges mostly disagree with it, or whose raw solve
   disagrees (beyond a χ² gate on both covariances) while fitting its ranges well, for
@@ -206,7 +206,7 @@ class Tracker:
         self._nlos_table = self.settings.nlos_prior_table()
         nb = max(ng, 1)
         n2 = 2 * npos_max
-        # posterior and predicted state (see solver.track_kernel)
+        # posterior and predicted state (see solver.kernels.track)
         self._U = np.zeros((na, 3))
         self._E = np.zeros((na, 2, 3))
         self._W = np.zeros((na, 2))
@@ -295,9 +295,9 @@ class Tracker:
 
     def _k(self):  # type: ignore[no-untyped-def]
         if self._kern is None:
-            from solver import track_kernel  # deferred: numba import and compilation
+            from solver.kernels import track  # deferred: numba import and compilation
 
-            self._kern = track_kernel
+            self._kern = track
         return self._kern
 
     # -- per round -----------------------------------------------------------------
@@ -414,7 +414,7 @@ class Tracker:
 
     def _start(self, c: int, raw: SolveResult) -> None:
         """A new track of component c from the raw solve, as this round's prediction."""
-        from solver.track_kernel import _tangent_basis
+        from solver.kernels.geometry import tangent_basis
 
         agents = self._comp_agents[c]
         groups = self._comp_groups[c]
@@ -424,7 +424,7 @@ class Tracker:
         cov = np.asarray(raw.covariance_m2)
         for k, a in enumerate(agents):
             self._Up[a] = u[k]
-            _tangent_basis(self._Up[a], self._Ep[a])
+            tangent_basis(self._Up, a, self._Ep)
             self._Wp[a] = 0.0
             self._scale_agent[a] = 1.0
             tr = float(np.trace(cov[a])) if np.isfinite(cov[a]).all() else 0.0

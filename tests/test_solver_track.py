@@ -1,4 +1,4 @@
-"""The tracker (solver.track, solver.track_kernel): its numerics, robust weights, coasting,
+"""The tracker (solver.track, solver.kernels.track): its numerics, robust weights, coasting,
 restarts, the posterior bound, and what it does to NLOS, misses and mirror jumps in a
 capture made by the simulated hub and replayed through the gateway's pipeline."""
 
@@ -19,11 +19,12 @@ from gateway.replay import replay
 from gateway.result import RoundResult
 from sim_device.hub import SimConfig, SimulatedHub
 from sim_device.radio import RadioConfig
-from solver import track_kernel as tk
 from solver.api import Angles, Measurements
 from solver.body import builtin_body
 from solver.crlb import crlb, motion_psd, posterior_crlb
 from solver.errors import OptionError
+from solver.kernels import track as tk
+from solver.kernels.geometry import tangent_basis
 from solver.kinematics import distances, positions
 from solver.production import ProductionSolver
 from solver.track import Tracker, TrackerSettings
@@ -41,8 +42,9 @@ unit3 = st.tuples(*(st.floats(-1, 1) for _ in range(3))).filter(
 @settings(max_examples=200, deadline=None)
 def test_a_move_keeps_the_direction_unit_and_the_basis_orthonormal(v, d0, d1) -> None:
     u = np.array(v) / np.linalg.norm(v)
-    e = np.empty((2, 3))
-    tk._tangent_basis(u, e)
+    basis = np.empty((1, 2, 3))
+    tangent_basis(u[None, :], 0, basis)
+    e = basis[0]
     out = np.empty(3)
     tk._move(u, e, d0, d1, out)
     assert abs(np.linalg.norm(out) - 1.0) < 1e-12

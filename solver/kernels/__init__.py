@@ -1,4 +1,5 @@
-"""Compiled (numba) inner loops of the production solver, split by algorithm.
+"""Compiled (numba) inner loops of the production solver and its tracker, split by
+algorithm.
 
 Everything one frame needs happens inside one compiled call: measurement weights,
 forward kinematics, the full kinematic-chain Jacobian in tangent-plane coordinates,
@@ -21,6 +22,8 @@ Modules, in call order from the bottom up:
 * :mod:`~solver.kernels.finalize` — observability, covariance, statistics, summary;
 * :mod:`~solver.kernels.frame` — the phases of a frame and the single-frame entry point;
 * :mod:`~solver.kernels.batch` — the batch entry points (serial and threaded);
+* :mod:`~solver.kernels.track` — the tracker's prediction and robust MAP update
+  (:mod:`solver.track`);
 * :mod:`~solver.kernels.diagnostics` — entry points for tests.
 
 Nothing is compiled at import time: numba compiles on the first call (or loads the

@@ -33,13 +33,14 @@ import math
 from typing import Any
 
 import numpy as np
-from numba import njit
 from numpy.typing import NDArray
+
+from solver.kernels.finalize import inverse_from_cholesky, position_covariance
+from solver.kernels.geometry import cholesky_factor, cholesky_resolve
+from solver.kernels.jit import kernel
 
 #: Any numpy array the kernels take (their dtypes are in the docstrings).
 Arr = NDArray[Any]
-
-_OPTS: dict[str, Any] = {"cache": True, "nogil": True, "fastmath": False, "error_model": "numpy"}
 
 #: Rounds a new track is "init" and not valid: a start from a single round may be in a
 #: wrong basin (a cold start on the full body put a leg 1 m off with a good fit), and
@@ -75,32 +76,7 @@ SUSPECT_PRIOR = 0.2
 REJECT_GAMMA = 0.5
 
 
-@njit(**_OPTS)
-def _tangent_basis(u: Arr, e: Arr) -> None:
-    """An orthonormal basis (e[0], e[1]) of the plane orthogonal to unit vector u."""
-    # the axis least aligned with u gives a well-conditioned cross product
-    ax = 0
-    if abs(u[1]) < abs(u[ax]):
-        ax = 1
-    if abs(u[2]) < abs(u[ax]):
-        ax = 2
-    k = np.zeros(3)
-    k[ax] = 1.0
-    # e0 = normalise(k - (k·u) u)
-    d = u[ax]
-    n = 0.0
-    for c in range(3):
-        e[0, c] = k[c] - d * u[c]
-        n += e[0, c] * e[0, c]
-    n = math.sqrt(n)
-    for c in range(3):
-        e[0, c] /= n
-    e[1, 0] = u[1] * e[0, 2] - u[2] * e[0, 1]
-    e[1, 1] = u[2] * e[0, 0] - u[0] * e[0, 2]
-    e[1, 2] = u[0] * e[0, 1] - u[1] * e[0, 0]
-
-
-@njit(**_OPTS)
+@kernel
 def _rotate_along(u: Arr, t: Arr, angle: float, out_u: Arr, e: Arr) -> None:
     """Move unit vector u by ``angle`` (rad) along the great circle towards tangent unit
     vector t; parallel-transport the basis ``e`` (2, 3) with it, so that rates in basis
@@ -134,7 +110,7 @@ def _rotate_along(u: Arr, t: Arr, angle: float, out_u: Arr, e: Arr) -> None:
             e[i, c] /= n
 
 
-@njit(**_OPTS)
+@kernel
 def _move(u: Arr, e: Arr, d0: float, d1: float, out_u: Arr) -> None:
     """Direction u moved by the tangent vector d0 e0 + d1 e1 (geodesic, |d| rad), basis
     transported; ``u``/``e`` are read, ``out_u`` written, ``e`` updated in place."""
@@ -149,55 +125,7 @@ def _move(u: Arr, e: Arr, d0: float, d1: float, out_u: Arr) -> None:
     _rotate_along(u, t, n, out_u, e)
 
 
-@njit(**_OPTS)
-def _chol(a: Arr, n: int) -> bool:
-    """In-place Cholesky factor (lower) of the leading n×n block; False if not PD."""
-    for j in range(n):
-        s = a[j, j]
-        for k in range(j):
-            s -= a[j, k] * a[j, k]
-        if not s > 0.0:
-            return False
-        s = math.sqrt(s)
-        a[j, j] = s
-        for i in range(j + 1, n):
-            t = a[i, j]
-            for k in range(j):
-                t -= a[i, k] * a[j, k]
-            a[i, j] = t / s
-    return True
-
-
-@njit(**_OPTS)
-def _chol_solve(l: Arr, n: int, b: Arr) -> None:
-    """Solve (L Lᵀ) x = b in place (b: vector of length ≥ n)."""
-    for i in range(n):
-        s = b[i]
-        for k in range(i):
-            s -= l[i, k] * b[k]
-        b[i] = s / l[i, i]
-    for i in range(n - 1, -1, -1):
-        s = b[i]
-        for k in range(i + 1, n):
-            s -= l[k, i] * b[k]
-        b[i] = s / l[i, i]
-
-
-@njit(**_OPTS)
-def _inverse_from_factor(l: Arr, n: int, out: Arr) -> None:
-    """(L Lᵀ)⁻¹ into ``out[:n, :n]`` from the Cholesky factor in ``l`` (lower triangle):
-    n triangular solves, cheaper than a LAPACK call for the small components."""
-    col = np.empty(n)
-    for j in range(n):
-        for i in range(n):
-            col[i] = 0.0
-        col[j] = 1.0
-        _chol_solve(l, n, col)
-        for i in range(n):
-            out[i, j] = col[i]
-
-
-@njit(**_OPTS)
+@kernel
 def predict(dt: float, U: Arr, E: Arr, W: Arr, B: Arr, BR: Arr, P: Arr, comp_ptr: Arr,
         comp_agents: Arr, comp_gptr: Arr, comp_groups: Arr, q_angle: float, q_offset: float,
         phase_var: float, scale_agent: Arr, scale_group: Arr, Up: Arr, Ep: Arr, Wp: Arr,
@@ -256,7 +184,7 @@ def predict(dt: float, U: Arr, E: Arr, W: Arr, B: Arr, BR: Arr, P: Arr, comp_ptr
             Pp[c, npos + i, npos + i] += q * dt
 
 
-@njit(**_OPTS)
+@kernel
 def _emg_pdf(e: float, sd: float, mu: float) -> float:
     """Density of sd·z + x, z standard normal, x exponential of mean mu (both > 0)."""
     lam = 1.0 / mu
@@ -266,7 +194,7 @@ def _emg_pdf(e: float, sd: float, mu: float) -> float:
         if arg < 25.0 else 0.0
 
 
-@njit(**_OPTS)
+@kernel
 def _los_gamma(e: float, v: float, prior_nlos: float, mu: float) -> float:
     """Posterior probability of line of sight for residual e (m), LOS variance v (m²)."""
     if prior_nlos <= 0.0:
@@ -282,11 +210,12 @@ def _los_gamma(e: float, v: float, prior_nlos: float, mu: float) -> float:
     return num / den
 
 
-@njit(**_OPTS)
+@kernel
 def _forward(c: int, comp_ptr: Arr, comp_agents: Arr, loc: Arr, parent: Arr, base: Arr,
         lengths: Arr, Up: Arr, Ep: Arr, dpos: Arr, u_it: Arr, pos: Arr, ju: Arr) -> None:
     """Directions, positions and direction Jacobians of component c at error state
-    ``dpos`` (its first 2A entries are the agents' tangent coordinates)."""
+    ``dpos`` (its first 2A entries are the agents' tangent coordinates); ``ju[a, i]`` is
+    the derivative of agent a's direction along its i-th coordinate."""
     k0 = comp_ptr[c]
     for k in range(comp_ptr[c + 1] - k0):
         a = comp_agents[k0 + k]
@@ -306,14 +235,14 @@ def _forward(c: int, comp_ptr: Arr, comp_agents: Arr, loc: Arr, parent: Arr, bas
             for x in range(3):
                 dot += u_it[a, x] * Ep[a, i, x]
             for x in range(3):
-                ju[a, x, i] = (Ep[a, i, x] - dot * u_it[a, x]) / n
+                ju[a, i, x] = (Ep[a, i, x] - dot * u_it[a, x]) / n
         p = parent[a]
         for x in range(3):
             b = base[a, x] if p < 0 else pos[p, x]
             pos[a, x] = b + lengths[a] * u_it[a, x]
 
 
-@njit(**_OPTS)
+@kernel
 def _release_jumped_offsets(c: int, ranges: Arr, sigma: Arr, comp_ptr: Arr, comp_agents: Arr,
         comp_gptr: Arr, comp_groups: Arr, loc: Arr, glocal: Arr, parent: Arr, base: Arr,
         lengths: Arr, anchors: Arr, Up: Arr, Ep: Arr, Bp: Arr, Pp: Arr, dpos: Arr, u_it: Arr,
@@ -372,7 +301,7 @@ def _release_jumped_offsets(c: int, ranges: Arr, sigma: Arr, comp_ptr: Arr, comp
             M0[i, i] = MEDIAN_VAR * s_min * s_min / n
 
 
-@njit(**_OPTS)
+@kernel
 def update(ranges: Arr, sigma: Arr, prior_nlos: Arr, nlos_mean_m: float, Up: Arr, Ep: Arr,
         Wp: Arr, Bp: Arr, BRp: Arr, Pp: Arr, comp_ptr: Arr, comp_agents: Arr, comp_gptr: Arr,
         comp_groups: Arr, loc: Arr, glocal: Arr, parent: Arr, group: Arr, anc_ptr: Arr,
@@ -396,13 +325,14 @@ def update(ranges: Arr, sigma: Arr, prior_nlos: Arr, nlos_mean_m: float, Up: Arr
     M = np.empty((nmax, nmax))
     L = np.empty((nmax, nmax))
     Lp = np.empty((nmax, nmax))
+    Linv = np.empty((nmax, nmax))  # scratch of inverse_from_cholesky
     Ppost = np.empty((nmax, nmax))
     rhs = np.empty(nmax)
     dpos = np.zeros(nmax)
     dnew = np.empty(nmax)
     u_it = np.empty((na, 3))
     pos = np.empty((na, 3))
-    ju = np.empty((na, 3, 2))
+    ju = np.empty((na, 2, 3))
     hidx = np.empty(nmax, dtype=np.int64)  # a range row's non-zero columns ...
     hval = np.empty(nmax)  # ... and values
     gam = np.ones((na, nr))
@@ -423,14 +353,15 @@ def update(ranges: Arr, sigma: Arr, prior_nlos: Arr, nlos_mean_m: float, Up: Arr
                                 dpos, u_it, pos, ju, M)
         prior_pp = Pp[c, :npos, :npos].copy()
         L[:npos, :npos] = prior_pp
-        if not _chol(L, npos):
+        if not cholesky_factor(L, npos, 0.0, False):
             # a broken prior (should not happen): keep the prediction
             continue
         if npos <= SMALL_N:
             prior_pp_inv = np.empty((npos, npos))
-            _inverse_from_factor(L, npos, prior_pp_inv)
+            inverse_from_cholesky(L, npos, Linv, prior_pp_inv)
         else:
-            prior_pp_inv = np.linalg.inv(prior_pp)
+            # C order in both branches (LAPACK returns Fortran order): one array type
+            prior_pp_inv = np.ascontiguousarray(np.linalg.inv(prior_pp))
         cost = 0.0
         for _ in range(MAX_STEPS):
             _forward(c, comp_ptr, comp_agents, loc, parent, base, lengths, Up, Ep, dpos,
@@ -469,8 +400,8 @@ def update(ranges: Arr, sigma: Arr, prior_nlos: Arr, nlos_mean_m: float, Up: Arr
                         km = loc[m]
                         for i in range(2):
                             hidx[nz_n] = 2 * km + i
-                            hval[nz_n] = lengths[m] * (nx * ju[m, 0, i] + ny * ju[m, 1, i]
-                                                       + nz * ju[m, 2, i])
+                            hval[nz_n] = lengths[m] * (nx * ju[m, i, 0] + ny * ju[m, i, 1]
+                                                       + nz * ju[m, i, 2])
                             nz_n += 1
                     e = z - pred
                     # the residual's spread: noise plus the state's current uncertainty
@@ -492,15 +423,13 @@ def update(ranges: Arr, sigma: Arr, prior_nlos: Arr, nlos_mean_m: float, Up: Arr
                         rhs[ii] += wh * r
                         for j2 in range(nz_n):
                             Lp[ii, hidx[j2]] += wh * hval[j2]
-            # a copy (_chol factors Lp in place; a full-size slice would be a view)
+            # a copy (the factor overwrites Lp; a full-size slice would be a view)
             info = Lp[:npos, :npos].copy()
-            if not _chol(Lp, npos):
+            if not cholesky_factor(Lp, npos, 0.0, False):
                 break
-            for i in range(npos):
-                dnew[i] = rhs[i]
-            _chol_solve(Lp, npos, dnew)
+            cholesky_resolve(Lp, npos, rhs, dnew)
             if npos <= SMALL_N:
-                _inverse_from_factor(Lp, npos, M)
+                inverse_from_cholesky(Lp, npos, Linv, M)
             else:
                 M[:npos, :npos] = np.linalg.inv(info)
             moved = 0.0
@@ -605,27 +534,14 @@ def update(ranges: Arr, sigma: Arr, prior_nlos: Arr, nlos_mean_m: float, Up: Arr
             g = comp_groups[comp_gptr[c] + l]
             B[g] = Bp[g] + dpos[2 * na_c + l]
             BR[g] = BRp[g] + dvel[2 * na_c + l]
-        # position covariance: K P_δδ Kᵀ over each agent's chain
+        # position covariance K P_δδ Kᵀ over each agent's chain (ju has the layout of
+        # a tangent basis: the derivative of the direction along each coordinate)
         for k in range(na_c):
-            a = comp_agents[k0 + k]
-            for x in range(3):
-                for y in range(3):
-                    s = 0.0
-                    for t1 in range(anc_ptr[a], anc_ptr[a + 1]):
-                        m1 = anc_idx[t1]
-                        i1 = 2 * loc[m1]
-                        for t2 in range(anc_ptr[a], anc_ptr[a + 1]):
-                            m2 = anc_idx[t2]
-                            i2 = 2 * loc[m2]
-                            for p1 in range(2):
-                                for p2 in range(2):
-                                    s += (lengths[m1] * ju[m1, x, p1]
-                                          * Ppost[i1 + p1, i2 + p2]
-                                          * lengths[m2] * ju[m2, y, p2])
-                    cov_out[a, x, y] = s
+            position_covariance(comp_agents[k0 + k], lengths, loc, anc_ptr, anc_idx, ju,
+                                Ppost, cov_out)
 
 
-@njit(**_OPTS)
+@kernel
 def agent_residuals(ranges: Arr, sigma: Arr, pos: Arr, group: Arr, offsets: Arr,
         anchors: Arr, out: Arr) -> None:
     """Per agent, the RMS of the range residuals z − ‖p − anchor‖ − b (m) of a solution
@@ -647,7 +563,7 @@ def agent_residuals(ranges: Arr, sigma: Arr, pos: Arr, group: Arr, offsets: Arr,
         out[a] = math.sqrt(s / n) if n > 0 and math.isfinite(b) else math.nan
 
 
-@njit(**_OPTS)
+@kernel
 def prepare(ranges: Arr, sigma: Arr, quality: Arr, has_quality: bool, nlos_table: Arr,
         prior_good: float, masked: Arr, prior: Arr, finite: Arr) -> None:
     """The ranges the update uses (``masked``: NaN where the quality byte says "not
@@ -668,7 +584,7 @@ def prepare(ranges: Arr, sigma: Arr, quality: Arr, has_quality: bool, nlos_table
                 finite[a] += 1
 
 
-@njit(**_OPTS)
+@kernel
 def adapt(nis: Arr, eta: Arr, scale: Arr, gain: float, lo: float, hi: float) -> None:
     """Process-noise scales from normalised corrections: log s += gain (min(ν/η, 4) − 1)
     where η > 0.05 (a correction the data could make), within [lo, hi]."""
@@ -678,7 +594,7 @@ def adapt(nis: Arr, eta: Arr, scale: Arr, gain: float, lo: float, hi: float) -> 
             scale[i] = min(max(scale[i] * math.exp(gain * (r - 1.0)), lo), hi)
 
 
-@njit(**_OPTS)
+@kernel
 def _mahalanobis3(d: Arr, c: Arr) -> float:
     """dᵀ c⁻¹ d for a 3-vector and a 3×3 covariance (inf when c is singular)."""
     a = np.empty((3, 3))
@@ -688,13 +604,13 @@ def _mahalanobis3(d: Arr, c: Arr) -> float:
     b = np.empty(3)
     for i in range(3):
         b[i] = d[i]
-    if not _chol(a, 3):
+    if not cholesky_factor(a, 3, 0.0, False):
         return math.inf
-    _chol_solve(a, 3, b)
+    cholesky_resolve(a, 3, b, b)
     return d[0] * b[0] + d[1] * b[1] + d[2] * b[2]
 
 
-@njit(**_OPTS)
+@kernel
 def check_lost(comp_ptr: Arr, comp_agents: Arr, live: Arr, disagree: Arr, age: Arr, used: Arr,
         surprise: Arr, raw_ok: bool, raw_valid: Arr, raw_pos: Arr, raw_cov: Arr, pos: Arr,
         cov: Arr, gate: float, reinit_after: int) -> None:
@@ -739,7 +655,7 @@ def check_lost(comp_ptr: Arr, comp_agents: Arr, live: Arr, disagree: Arr, age: A
             live[c] = False
 
 
-@njit(**_OPTS)
+@kernel
 def outputs(U: Arr, pos: Arr, cov: Arr, live_agent: Arr, max_std: float, n_used: Arr,
         finite: Arr, unknowns: Arr, comp_of: Arr, live: Arr, age: Arr, az: Arr, po: Arr,
         std: Arr, valid: Arr, coasting: Arr, rejected_now: Arr, state: Arr) -> None:
@@ -772,7 +688,7 @@ def outputs(U: Arr, pos: Arr, cov: Arr, live_agent: Arr, max_std: float, n_used:
         rejected_now[a] = finite[a] - n_used[a]
 
 
-@njit(**_OPTS)
+@kernel
 def round_update(ranges: Arr, sigma: Arr, quality: Arr, has_quality: bool, nlos_table: Arr,
         prior_good: float, nlos_mean_m: float, Up: Arr, Ep: Arr, Wp: Arr, Bp: Arr, BRp: Arr,
         Pp: Arr, comp_ptr: Arr, comp_agents: Arr, comp_gptr: Arr, comp_groups: Arr, loc: Arr,
