@@ -22,6 +22,17 @@ The result for a group member is ``d_ij + b_k + e_ij`` with ``b_k`` the residual
 offset: bounded by the body's size (metres), the same for every member of the group
 within a round, and left for the solver to estimate.
 
+The coarse reference is taken afresh every round, so ``b_k`` alone says nothing about
+the group's clock from one round to the next (it is minus the median range of the
+reference blink). What links the rounds is reported beside it: the *offset step*
+``s_k = rate × (tau_ref - tau_ref') - wrap40(C_k - C_k')`` (metres; primes for the
+previous round), the change of ``b_k`` that a clock running at the tracked rate
+implies, so that ``b_k = b_k' + s_k`` up to the clock's own noise over one round. A
+tracker that follows ``b_k`` through the steps follows the clock's phase
+(:mod:`solver.track`). The step is NaN where that link is broken: the group's first
+round, after a hub reboot, a late round, a rate tracker not locked or restarted in this
+round, or reference blinks more than :data:`MAX_STEP_GAP_S` apart.
+
 No solver import: :meth:`RangeConfig.from_body` reads a body by duck typing.
 """
 
@@ -57,6 +68,10 @@ _MASK40 = WRAP40 - 1
 _FOLLOW_TOL_TICKS = 2000
 #: Clock-group name a body uses for "synchronised with the anchors" (solver.body.ANCHOR_CLOCK).
 ANCHOR_CLOCK = "anchors"
+#: Longest time between two reference blinks of a group over which an offset step is
+#: reported, s: beyond it the rate's error (about 1 ppb, 0.3 m/s) moves the offset by
+#: more than the body's size, and the group's offset starts afresh.
+MAX_STEP_GAP_S = 1.0
 
 FloatArray = NDArray[np.float64]
 
@@ -361,6 +376,10 @@ class RoundRanges:
         quality: (n_agents, n_anchors) quality bytes as received (0 = not heard).
         groups: clock group of each row (None = synchronised with the anchors).
         clocks: clock group → :class:`ClockEstimate` after this round.
+        offset_steps_m: clock group → offset step ``s_k`` (m; see the module
+            docstring): the group's residual offset this round is the previous round's
+            plus the step, up to the clock's noise; NaN where that link is broken.
+            Groups without a blink this round are absent.
         unknown_agents: radio ids in the frame that the configuration does not know
             (their blocks are dropped).
         reboot: the hub restarted just before this round.
@@ -377,6 +396,7 @@ class RoundRanges:
     quality: NDArray[np.uint8]
     groups: tuple[str | None, ...]
     clocks: Mapping[str, ClockEstimate] = field(default_factory=dict)
+    offset_steps_m: Mapping[str, float] = field(default_factory=dict)
     unknown_agents: tuple[int, ...] = ()
     reboot: bool = False
     late: bool = False
@@ -440,6 +460,9 @@ class RangeConverter:
         self._rx_delay = config.rx_delay_ticks
         self._last_raw: int | None = None
         self._total_ticks = 0
+        # clock group -> (coarse reference C, tau of its blink) of the latest round, ticks
+        self._last_ref: dict[str, tuple[int, int]] = {}
+        self._max_step_ticks = MAX_STEP_GAP_S / TICK_S
         self._counts = dict.fromkeys(RANGE_COUNTER_KEYS, 0)
         self._warned_unknown: set[int] = set()
 
@@ -472,6 +495,7 @@ class RangeConverter:
             self._counts["reboots"] += 1
             for clock in self._clocks.values():
                 clock.forget_pairs()
+            self._last_ref.clear()
         else:
             self._total_ticks += (hub_time - last) % WRAP40
         self._last_raw = hub_time
@@ -531,10 +555,10 @@ class RangeConverter:
         quals = bytearray()
         unknown: list[int] = []
         missing = implausible = 0
-        # clock group -> (coarse reference C, reference blink's rx) and its blinks
-        refs: dict[str, tuple[int, int]] = {}
+        # clock group -> (coarse reference C, reference blink's rx, its tau) and its blinks
+        refs: dict[str, tuple[int, int, int]] = {}
         blinks: dict[str, dict[int, tuple[int, list[int | None]]]] = {}
-        pending: list[tuple[int, str, int, float, list[int | None]]] = []
+        pending: list[tuple[int, str, int, float, list[int | None], int]] = []
 
         for blk in round.agents:
             aid = blk.agent_id
@@ -580,16 +604,20 @@ class RangeConverter:
             tau = hub_total + (((first_rx - hub_raw + half) & mask) - half)
             blinks.setdefault(group, {})[aid] = (tau, ds)
             if group not in refs and self._clocks[group].follows(aid, tau, ds) is not False:
-                refs[group] = (_coarse_reference(ds), first_rx)
-            pending.append((base, group, first_rx, tx_delay, ds))
-        for _, group, first_rx, _, ds in pending:
+                refs[group] = (_coarse_reference(ds), first_rx, tau)
+            pending.append((base, group, first_rx, tx_delay, ds, tau))
+        for _, group, first_rx, _, ds, tau in pending:
             if group not in refs:  # no member followed its previous blink: take the first
-                refs[group] = (_coarse_reference(ds), first_rx)
+                refs[group] = (_coarse_reference(ds), first_rx, tau)
 
         clocks = self._clocks
+        steps: dict[str, float] = {}
         for group, gb in blinks.items():
             if behind:
-                break  # an older round than the trackers' last: their pairs stay as they are
+                # an older round than the trackers' last: their pairs stay as they are,
+                # and so does the reference the next round's step starts from
+                steps[group] = math.nan
+                continue
             clock = clocks[group]
             rejects, relocks = clock.rejects, clock.relocks
             clock.update(gb)
@@ -597,9 +625,19 @@ class RangeConverter:
                 counts["clock_rejects"] += 1
             if clock.relocks > relocks:
                 counts["clock_relocks"] += 1
+            c_ref, _, tau_ref = refs[group]
+            last = self._last_ref.get(group)
+            self._last_ref[group] = (c_ref, tau_ref)
+            dtau = 0 if last is None else tau_ref - last[1]
+            if (last is None or clock.relocks > relocks or not clock.locked
+                    or not 0 < dtau <= self._max_step_ticks):
+                steps[group] = math.nan
+            else:
+                steps[group] = (clock.rate * dtau
+                                - (((c_ref - last[0] + half) & mask) - half)) * M_PER_TICK
 
-        for base, group, first_rx, tx_delay, ds in pending:
-            c_ref, rx_ref = refs[group]
+        for base, group, first_rx, tx_delay, ds, _ in pending:
+            c_ref, rx_ref, _ = refs[group]
             # refer the blink to the reference blink's instant with the tracked rate
             drift = clocks[group].rate * (((first_rx - rx_ref + half) & mask) - half)
             for i in anchors:
@@ -634,6 +672,7 @@ class RangeConverter:
             quality=quality,
             groups=tuple(groups),
             clocks={g: c.estimate() for g, c in clocks.items()},
+            offset_steps_m=steps,
             unknown_agents=tuple(unknown),
             reboot=reboot,
             late=late,
@@ -654,6 +693,7 @@ class RangeConverter:
 
 __all__ = [
     "ANCHOR_CLOCK",
+    "MAX_STEP_GAP_S",
     "RANGE_COUNTER_KEYS",
     "AgentClock",
     "ClockEstimate",

@@ -374,7 +374,7 @@ class TrackerConfig:
         _TRACK.offset_accel_psd, "white acceleration density of each clock group's range "
         "offset", lo=1e-9, hi=1e6, unit="m²/s³")
     offset_phase_std_m: float = setting(
-        _TRACK.offset_phase_std_m, "white noise of each offset per round", lo=0.0, hi=1.0,
+        _TRACK.offset_phase_std_m, "white phase noise of each offset per round", lo=0.0, hi=1.0,
         unit="m")
     nlos_mean_m: float = setting(_TRACK.nlos_mean_m, "mean extra length of an NLOS range "
                                  "(exponential)", lo=1e-4, hi=10.0, unit="m")

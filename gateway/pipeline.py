@@ -190,7 +190,8 @@ class Pipeline:
         reset = self._maybe_reset(t, epoch)
         meas = self.measurements(rr)
         tracker = self.tracker
-        initial = tracker.predict(t) if tracker is not None else self.predictor.predict(t)
+        initial = (tracker.predict(t, rr.offset_steps_m) if tracker is not None
+                   else self.predictor.predict(t))
         t0 = time.perf_counter()
         result = self.solver.solve(meas, initial, max_iterations=self.cfg.solver.max_iterations,
                                    deadline=deadline)

@@ -14,15 +14,15 @@ model combined with the round's ranges:
   motion, and the adaptive factor (below) raises it for brisk motion (a 3 Hz, 1 rad swing
   is 355 rad/s², a factor ≈ 50).
 * **Clock model**: a group's range offset is what the driver leaves after its coarse
-  reference (``drivers.ranges``: the median rx − tx of the group's reference blink), i.e.
-  minus the median range of that blink plus its noise: it moves with the reference
-  agent's motion. It is modelled as white acceleration ``offset_accel_psd`` (m²/s³)
-  plus white phase noise ``offset_phase_std_m`` per round. The median jumps when the
-  reference blink loses an anchor or one of its receptions is NLOS; an offset whose
-  ranges' robust (median) residual is beyond 5 σ of its prior is therefore freed for the
-  round (:mod:`solver.kernels.track`), which degrades it to the free per-round offset the
-  single-frame solve has. (The hub's clocks themselves are not observable through this
-  reference: tracking them needs the driver to keep a continuous reference.)
+  reference (``drivers.ranges``: the median rx − tx of the group's reference blink).
+  The driver's offset step of each round (``RoundRanges.offset_steps_m``) carries it
+  over from the previous round as the group's clock implies, so the offset follows the
+  clock's phase: random-walk frequency (white acceleration ``offset_accel_psd``,
+  m²/s³, its scale adapted online as the limbs' is) plus white phase noise
+  ``offset_phase_std_m`` per round. A round without a step (first round, reboot, late
+  round, clock relock, long gap) frees the offset and its rate: the free per-round
+  offset of the single-frame solve. An offset whose ranges' robust (median) residual is
+  beyond 5 σ of its prior is also freed for the round (:mod:`solver.kernels.track`).
 * **Adaptation**: per agent and group the squared correction, normalised by its prior,
   is compared with its expectation every round; the process noise scale s moves as
   log s += ``adapt_gain`` · (min(ratio, 4) − 1), within [``adapt_min``, ``adapt_max``]:
@@ -46,6 +46,7 @@ Units: SI throughout (m, s, rad).
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping
 from dataclasses import dataclass, fields
 from typing import Any
 
@@ -86,7 +87,7 @@ class TrackerSettings:
 
     angle_accel_psd: float = 25.0
     offset_accel_psd: float = 2.0
-    offset_phase_std_m: float = 0.01
+    offset_phase_std_m: float = 0.003
     adapt_gain: float = 0.3
     adapt_min: float = 0.05
     adapt_max: float = 400.0
@@ -230,6 +231,7 @@ class Tracker:
         self._eta_g = np.zeros(nb)
         self._cost = np.zeros(nc)
         self._raw_offsets = np.zeros(nb)
+        self._steps = np.full(nb, math.nan)  # the round's offset steps, m (NaN: none)
         self._masked = np.empty((na, nr))
         self._prior = np.empty((na, nr))
         self._finite = np.zeros(na, dtype=np.int64)
@@ -301,9 +303,16 @@ class Tracker:
         return self._kern
 
     # -- per round -----------------------------------------------------------------
-    def predict(self, t_s: float) -> Angles | None:
+    def predict(self, t_s: float,
+                offset_steps_m: Mapping[str, float] | None = None) -> Angles | None:
         """The state moved on to hub time ``t_s`` (s); its angles are the raw solve's warm
-        start (None while no component has a track; NaN for components without one)."""
+        start (None while no component has a track; NaN for components without one).
+
+        ``offset_steps_m``: clock group → the round's offset step from the driver
+        (:attr:`drivers.ranges.RoundRanges.offset_steps_m`, m), which carries each
+        group's offset over from the previous round; a group without a finite step
+        (None: every group) has its offset and rate freed.
+        """
         if self._t is None or not self._any_live:
             self._predicted = False
             return None
@@ -312,8 +321,14 @@ class Tracker:
         pb = self._pb
         na = pb.n_agents
         az, po = np.empty(na), np.empty(na)
+        steps = self._steps
+        if offset_steps_m:
+            for g, name in enumerate(self._group_names):
+                steps[g] = offset_steps_m.get(name, math.nan)
+        else:
+            steps[:] = math.nan
         self._call(self._k().predict, dt, self._U, self._E, self._W, self._B, self._BR,
-                   self._P, pb.comp_ptr, pb.comp_agents, pb.comp_gptr, pb.comp_groups,
+                   self._P, steps, pb.comp_ptr, pb.comp_agents, pb.comp_gptr, pb.comp_groups,
                    s.angle_accel_psd, s.offset_accel_psd, s.offset_phase_std_m ** 2,
                    self._scale_agent, self._scale_group,
                    self._Up, self._Ep, self._Wp, self._Bp, self._BRp, self._Pp,

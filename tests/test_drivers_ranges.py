@@ -398,3 +398,68 @@ def test_tracker_config_rejects_bad_outlier_settings() -> None:
         ClockTrackerConfig(outlier_mads=0.0)
     with pytest.raises(ValueError, match="outlier_floor_ticks"):
         ClockTrackerConfig(outlier_floor_ticks=-1.0)
+
+
+# --- offset steps: the link between the rounds' residual offsets ----------------------
+
+@given(
+    rate=st.floats(-20e-6, 20e-6),
+    offset=st.floats(0, WRAP40 - 1),
+    tau0=st.floats(0, WRAP40 - 1),
+    seed=st.integers(0, 1000),
+)
+@settings(max_examples=30, deadline=None)
+def test_offset_steps_carry_each_group_offset_from_round_to_round(
+    rate: float, offset: float, tau0: float, seed: int
+) -> None:
+    """The residual offset jumps by centimetres from round to round (the reference blink
+    loses anchors, so its median range changes; the body moves millimetres, as at
+    1 m/s); the step predicts each jump to the timestamps' quantisation."""
+    rng = np.random.default_rng(seed)
+    d0 = random_distances(4, 6, seed)
+    hub = HubModel(d0.copy(), [3, 4, 5, 6], ["g", "g", "g", None], {"g": SimClock(offset, rate)},
+                   tau0_ticks=tau0, period_s=0.01, seed=seed)
+    conv = RangeConverter(hub.config())
+    prev: float | None = None
+    checked = 0
+    jumps = []
+    for k in range(40):
+        hub.distances_m = hub.distances_m + rng.uniform(-0.01, 0.01, d0.shape)
+        missing = [(0, int(i)) for i in rng.choice(6, size=int(rng.integers(0, 3)), replace=False)]
+        rr = conv.convert(hub.round(missing=missing))
+        b = float(_offsets(rr, hub.distances_m)[0])
+        step = rr.offset_steps_m["g"]
+        assert set(rr.offset_steps_m) == {"g"}  # synchronised agents have no offset
+        if k == 0:
+            assert math.isnan(step)  # nothing to step from
+        if prev is not None and math.isfinite(step):
+            jumps.append(abs(b - prev))
+            assert abs(b - prev - step) < 3 * QUANT_M
+            checked += 1
+        prev = b
+    assert checked >= 35  # locked after lock_observations rounds, then every round
+    assert max(jumps) > 5 * QUANT_M  # the offsets did jump: the steps carried them
+
+
+def test_offset_steps_break_at_a_reboot_a_late_round_and_a_long_gap() -> None:
+    hub = HubModel(random_distances(3, 4, 5), [1, 2, 3], ["g", "g", None],
+                   {"g": SimClock(3e11, 9e-6)}, tau0_ticks=4e11)
+    rounds = [hub.round() for _ in range(8)]
+    conv = RangeConverter(hub.config())
+    order = [0, 1, 2, 3, 5, 4, 6]  # round 4 overtaken by 5
+    out = {rr.seq: rr for rr in (conv.feed(df) for df in StreamDecoder().feed(
+        b"".join(encode_frame(rounds[k]) for k in order))) if rr is not None}
+    steps = [out[k].offset_steps_m["g"] for k in range(7)]
+    # the rate tracker locks at its third observation (the fourth round)
+    assert [math.isfinite(s) for s in steps] == [False, False, False, True, False, True, True]
+    assert out[4].late
+    # a reboot: the clock's pairs and the reference are forgotten
+    rr = conv.convert(rounds[7], reboot=True)
+    assert math.isnan(rr.offset_steps_m["g"])
+    # a gap longer than MAX_STEP_GAP_S
+    hub.n_round += int(1.5 / hub.period_s)
+    conv.convert(hub.round())
+    rr = conv.convert(hub.round())
+    assert math.isfinite(rr.offset_steps_m["g"])
+    hub.n_round += int(1.5 / hub.period_s)
+    assert math.isnan(conv.convert(hub.round()).offset_steps_m["g"])

@@ -106,14 +106,15 @@ def test_tracker_keys_are_checked_on_load() -> None:
 
 # --- the tracker on synthetic rounds --------------------------------------------------
 
-def _rounds(body, n: int, rng: np.random.Generator, dt: float = 0.01):
+def _rounds(body, n: int, rng: np.random.Generator, dt: float = 0.01, offsets_at=None):
     """A slow smooth motion: (t, azimuth, polar, ranges) per round, ranges with the
-    body's σ and a fixed offset per group."""
-    offs = np.concatenate([rng.uniform(-0.3, 0.3, body.n_groups), [0.0]])
+    body's σ and an offset per group: fixed, or ``offsets_at(k)`` in round k."""
+    fixed = rng.uniform(-0.3, 0.3, body.n_groups)
     for k in range(n):
         t = k * dt
         az = np.array([0.3 + 0.4 * math.sin(0.7 * t), 0.5 + 0.3 * math.sin(1.1 * t)])
         po = np.array([1.4 + 0.3 * math.cos(0.5 * t), 1.2 + 0.2 * math.cos(0.9 * t)])
+        offs = np.concatenate([fixed if offsets_at is None else offsets_at(k), [0.0]])
         d = distances(body, positions(body, az, po)) + offs[body.group_index][:, None]
         yield t, az, po, d + rng.normal(0.0, 1.0, d.shape) * body.sigma_matrix
 
@@ -129,6 +130,68 @@ def _track(body, rounds, tracker: Tracker, solver: ProductionSolver, edit=None):
         raw = solver.solve(m, init)
         out.append((positions(body, az, po), raw, tracker.update(t, m, raw)))
     return out
+
+
+def _clock_rounds(body, n: int, rng: np.random.Generator, jump_at: int | None = None):
+    """:func:`_rounds` whose group offsets move as the driver leaves them: a different
+    coarse reference every round (centimetres of jump) that the offset step undoes, so
+    the step is exact; at ``jump_at`` the clock restarts (0.5 m jump) and the step is
+    NaN, as the driver reports it. Yields (t, az, po, ranges, steps, true offsets)."""
+    table = rng.uniform(-0.05, 0.05, (n, body.n_groups))
+    if jump_at is not None:
+        table[jump_at:] += 0.5
+    prev = None
+    for k, (t, az, po, r) in enumerate(_rounds(body, n, rng, offsets_at=table.__getitem__)):
+        offs = table[k]
+        if prev is None or k == jump_at:
+            steps = dict.fromkeys(body.groups, math.nan)
+        else:
+            steps = dict(zip(body.groups, (offs - prev).tolist(), strict=True))
+        prev = offs
+        yield t, az, po, r, steps, offs
+
+
+def _track_clock(body, rounds, tracker: Tracker, solver: ProductionSolver, use_steps: bool):
+    """Offset errors (tracked, raw) per round and group, m, and the track states."""
+    out = []
+    for t, _az, _po, r, steps, offs in rounds:
+        m = Measurements(ranges_m=r, quality=np.full(r.shape, 230, dtype=np.uint8))
+        raw = solver.solve(m, tracker.predict(t, steps if use_steps else None))
+        tr = tracker.update(t, m, raw)
+        err_t = [tr.solution.offsets_m[g] - o for g, o in zip(body.groups, offs, strict=True)]
+        err_r = [raw.offsets_m[g] - o for g, o in zip(body.groups, offs, strict=True)]
+        out.append((err_t, err_r, tr.state))
+    return out
+
+
+@pytest.mark.parametrize("case", ["group", "asynchronous"])
+def test_the_offset_steps_let_the_tracker_follow_each_clock(case: str) -> None:
+    """With the driver's steps the tracked offsets average over rounds (a clock of small
+    white phase); without them each round's offset is free (known only through the
+    round's ranges and the tracked pose)."""
+    body = ARM.with_clock_case(case)
+    ts = TrackerSettings(offset_phase_std_m=0.0005, offset_accel_psd=0.01)
+    rms = {}
+    for use in (True, False):
+        out = _track_clock(body, _clock_rounds(body, 800, np.random.default_rng(5)),
+                           Tracker(body, ts), ProductionSolver(body), use)[200:]
+        et = np.array([o[0] for o in out])
+        er = np.array([o[1] for o in out])
+        rms[use] = (float(np.sqrt(np.mean(et ** 2))), float(np.sqrt(np.mean(er ** 2))))
+    assert rms[True][0] < 0.75 * rms[False][0]
+
+
+def test_a_clock_restart_frees_the_offset_and_the_track_goes_on() -> None:
+    """A NaN step (the driver lost the clock's continuity: a relock, a reboot) with a
+    0.5 m jump of the offset: the round's offset is free, so the jump is neither taken
+    for NLOS on every range nor a lost track."""
+    body = ARM.with_clock_case("asynchronous")
+    out = _track_clock(body, _clock_rounds(body, 400, np.random.default_rng(6), jump_at=300),
+                       Tracker(body, TrackerSettings(offset_phase_std_m=0.0005)),
+                       ProductionSolver(body), True)
+    assert all(s == ("tracking", "tracking") for _, _, s in out[10:])
+    err = np.abs(np.array([o[0] for o in out[300:]]))
+    assert err.max() < 0.01
 
 
 @pytest.mark.parametrize("case", ["synchronous", "asynchronous"])

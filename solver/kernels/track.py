@@ -60,6 +60,9 @@ JUMP_GATE = 5.0
 MEDIAN_VAR = 1.571
 #: Variance given to a freed offset (m²): no constraint on any range.
 FREE_OFFSET_VAR_M2 = 1.0
+#: Variance given to the rate of an offset whose clock lost its continuity ((m/s)²):
+#: the driver's rate is good to ≈ 1 ppb, 0.3 m/s.
+FREE_OFFSET_RATE_VAR = 1.0
 #: Components up to this many position coordinates invert by triangular solves, larger
 #: ones through LAPACK (measured: the paper arm's 6 and a limb's 7-9 are faster without
 #: the library call's overhead; the full body's one-group 33 is 7x faster with it).
@@ -126,14 +129,18 @@ def _move(u: Arr, e: Arr, d0: float, d1: float, out_u: Arr) -> None:
 
 
 @kernel
-def predict(dt: float, U: Arr, E: Arr, W: Arr, B: Arr, BR: Arr, P: Arr, comp_ptr: Arr,
-        comp_agents: Arr, comp_gptr: Arr, comp_groups: Arr, q_angle: float, q_offset: float,
-        phase_var: float, scale_agent: Arr, scale_group: Arr, Up: Arr, Ep: Arr, Wp: Arr,
-        Bp: Arr, BRp: Arr, Pp: Arr, live_agent: Arr, az: Arr, po: Arr) -> None:
+def predict(dt: float, U: Arr, E: Arr, W: Arr, B: Arr, BR: Arr, P: Arr, steps: Arr,
+        comp_ptr: Arr, comp_agents: Arr, comp_gptr: Arr, comp_groups: Arr, q_angle: float,
+        q_offset: float, phase_var: float, scale_agent: Arr, scale_group: Arr, Up: Arr,
+        Ep: Arr, Wp: Arr, Bp: Arr, BRp: Arr, Pp: Arr, live_agent: Arr, az: Arr,
+        po: Arr) -> None:
     """The state moved on by ``dt`` seconds into the ``*p`` arrays (the inputs stay), and
     the predicted directions as azimuth ``az`` / polar ``po`` (rad; NaN for agents
     without a live track).
 
+    ``steps`` (m, per group) are the driver's offset steps (``drivers.ranges``): the
+    change of each group's offset that its clock implies, added to the prediction; a
+    NaN step (the clock's continuity is broken) frees the offset and its rate.
     ``q_angle`` rad²/s³ and ``q_offset`` m²/s³ are the white-acceleration densities,
     multiplied by each agent's / group's adaptive ``scale_*``; ``phase_var`` (m²) is the
     white phase noise added to every offset's variance per round.
@@ -154,6 +161,8 @@ def predict(dt: float, U: Arr, E: Arr, W: Arr, B: Arr, BR: Arr, P: Arr, comp_ptr
             po[a] = math.nan
     for g in range(B.shape[0]):
         Bp[g] = B[g] + dt * BR[g]
+        if math.isfinite(steps[g]):
+            Bp[g] += steps[g]
         BRp[g] = BR[g]
     dt2 = dt * dt
     dt3 = dt2 * dt
@@ -182,6 +191,15 @@ def predict(dt: float, U: Arr, E: Arr, W: Arr, B: Arr, BR: Arr, P: Arr, comp_ptr
             Pp[c, i, npos + i] += q * dt2 / 2.0
             Pp[c, npos + i, i] += q * dt2 / 2.0
             Pp[c, npos + i, npos + i] += q * dt
+        for l in range(ng_c):
+            if not math.isfinite(steps[comp_groups[comp_gptr[c] + l]]):
+                i = 2 * na_c + l
+                for j in range(2 * npos):
+                    for k in (i, npos + i):
+                        Pp[c, k, j] = 0.0
+                        Pp[c, j, k] = 0.0
+                Pp[c, i, i] = FREE_OFFSET_VAR_M2
+                Pp[c, npos + i, npos + i] = FREE_OFFSET_RATE_VAR
 
 
 @kernel
