@@ -19,9 +19,16 @@ steps (the iterated EKF), the rates follow by the prior's regression on the posi
 Robust weights (per range, each Gauss–Newton step): a two-component mixture, line of
 sight N(e; 0, v) against non-line-of-sight, e = σ·z + bias with an exponential bias of
 mean μ (the exponentially modified Gaussian), prior probability π(quality byte). The
-weight is σ⁻² times the posterior probability of line of sight (EM's responsibility), so
-a range that is too long for its prior and its neighbours is dropped, one that is short
-is never taken for NLOS (a positive bias cannot make it short).
+weight is σ⁻² times the posterior probability γ of line of sight (EM's responsibility),
+so a range that is too long for its prior and its neighbours is dropped as a
+line-of-sight range, one that is short is never taken for NLOS (a positive bias cannot
+make it short). The remaining 1 − γ keeps the NLOS component's information in the
+update: the exponential bias matched by its moments (mean μ, variance μ²), i.e. the
+range less μ with variance σ² + μ². That is little per range (1/600 of a line-of-sight
+range's weight at the defaults) but what is left when the body blocks most links:
+measured on ``uwb-sim --shadowing on`` (62 % of the paper arm's links blocked,
+asynchronous), 15.4 / 16.7 × the bound against 22.4 / 24.0 without it; the other
+scenarios of ``bench/bench_robust.py`` are unchanged or better.
 
 Every function takes plain arrays and scalars: numba references every array of a
 named tuple each time a function binds one (see ``solver/kernels/lm.py``).
@@ -340,6 +347,7 @@ def update(ranges: Arr, sigma: Arr, prior_nlos: Arr, nlos_mean_m: float, Up: Arr
     na = Up.shape[0]
     nr = anchors.shape[0]
     nmax = P.shape[1] // 2
+    nlos_var = nlos_mean_m * nlos_mean_m  # the exponential bias's variance
     M = np.empty((nmax, nmax))
     L = np.empty((nmax, nmax))
     Lp = np.empty((nmax, nmax))
@@ -434,11 +442,15 @@ def update(ranges: Arr, sigma: Arr, prior_nlos: Arr, nlos_mean_m: float, Up: Arr
                     gam[a, j] = gm
                     w = gm / (s * s)
                     cost += w * e * e
+                    wn = (1.0 - gm) / (s * s + nlos_var)
                     r = e + hd
+                    # the LOS part pulls the residual to 0, the NLOS part to the bias
+                    rw = w * r + wn * (r - nlos_mean_m)
+                    wt = w + wn
                     for i in range(nz_n):
                         ii = hidx[i]
-                        wh = w * hval[i]
-                        rhs[ii] += wh * r
+                        rhs[ii] += hval[i] * rw
+                        wh = wt * hval[i]
                         for j2 in range(nz_n):
                             Lp[ii, hidx[j2]] += wh * hval[j2]
             # a copy (the factor overwrites Lp; a full-size slice would be a view)
