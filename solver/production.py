@@ -25,11 +25,9 @@ the single-frame, deadline and batch paths all use them.
 
 from __future__ import annotations
 
-import contextlib
 import functools
 import math
 import time
-from collections.abc import Iterator
 from dataclasses import dataclass
 from typing import Any
 
@@ -41,7 +39,6 @@ from solver.body import Body
 from solver.errors import OptionError, ShapeError
 from solver.init import fibonacci_sphere, grid_spacing_rad, lost_threshold_table
 from solver.kernels.common import (
-    CS_STATUS,
     N_CS,
     N_SUMMARY,
     ROBUST_HUBER,
@@ -58,7 +55,7 @@ from solver.kernels.common import (
     Outputs,
     Settings,
 )
-from solver.kernels.status import ST_DEADLINE, STATUS_NAMES
+from solver.kernels.status import STATUS_NAMES
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
@@ -257,7 +254,8 @@ class ProductionSolver:
         init_beam: partial solutions kept per level of the initialiser.
         init_seeds: complete candidates refined by LM.
         init_iterations: LM iterations per refined candidate.
-        deadline_chunk: LM iterations per compiled call when a deadline is given.
+        deadline_chunk: LM iterations between two readings of the clock when a deadline
+            is given.
 
     Raises:
         OptionError: an option out of range (named in the message); a
@@ -329,11 +327,8 @@ class ProductionSolver:
         self._setup = self._kernel_setup(pb)
         self._kern: Any = None
         # Compiled overloads of the entry points for the common frame, by entry point
-        # (see _call): solve_frame and the deadline path's phases.
+        # (see _call).
         self._entries: dict[str, Any] = {}
-        # Slowest cold solve (global search) measured so far, CPU seconds (0: none yet);
-        # see solve() for how a deadline uses it.
-        self._search_s = 0.0
 
     def _kernel_setup(self, pb: PackedBody) -> KernelSetup:
         """The kernels' fixed arguments from the options (see :class:`KernelSetup`)."""
@@ -511,62 +506,25 @@ class ProductionSolver:
             raise OptionError(f"max_iterations: {max_iterations} must be ≥ 1")
         setup = self._setup
         out = new_outputs(setup, na)
-        # The common frame (body σ, no quality bytes, a plain float64 array, as the
-        # gateway sends) always has the same argument types, so after the first call the
-        # compiled overloads are called directly (see _call). Anything else (σ or quality
-        # given, a read-only or unaligned ranges array) goes through the dispatcher.
+        # The common frame (body σ, plain writeable float64 ranges and, if any, uint8
+        # quality bytes, as the gateway sends) always has the same argument types (a
+        # frame without quality bytes carries a writeable (1, 1) placeholder of the same
+        # type), so after the first call the compiled overloads are called directly
+        # (see _call). Anything else (σ given, a read-only or unaligned array) goes
+        # through the dispatcher.
         ranges = frame.ranges
-        common = (frame.sigma is setup.sigma and not frame.use_quality
+        quality = frame.quality
+        common = (frame.sigma is setup.sigma
                   and type(ranges) is np.ndarray and ranges.flags.writeable
-                  and ranges.flags.aligned)
-        # With a deadline, a warm solve still goes through the one-call path when the time
-        # left covers the slowest cold solve this solver has measured: a warm solve is at
-        # most its iterations plus one global search without escalation (when the track is
-        # lost), a cold one the escalating search. The chunked path checks the clock
-        # between compiled calls but costs ≈ 25 µs more per frame in crossings.
-        one_call = deadline is None or (
-            not cold and self._search_s > 0.0
-            and deadline - time.perf_counter() >= self._search_s)
-        if one_call:
-            args = (setup.body, setup.settings, frame, U, cold, mi, out)
-            if cold:
-                with self._measured_search(k.solve_frame):
-                    self._call(k.solve_frame, args, common)
-            else:
-                self._call(k.solve_frame, args, common)
-        else:
-            assert deadline is not None  # one_call is True without a deadline
-            self._solve_deadline(k, frame, U, cold, mi, deadline, out, common)
+                  and ranges.flags.aligned
+                  and type(quality) is np.ndarray and quality.flags.writeable
+                  and quality.flags.aligned)
+        # One compiled call with or without a deadline: the kernel reads the clock
+        # between chunks of iterations itself (solver.kernels.clock).
+        dl = math.inf if deadline is None else float(deadline)
+        self._call(k.solve_frame, (setup.body, setup.settings, frame, U, cold, mi, dl,
+                                   self.deadline_chunk, out), common)
         return self._result(out)
-
-    def _solve_deadline(self, k: Any, frame: FrameData, U: FloatArray, cold: bool, mi: int,
-                        deadline: float, out: Outputs, common: bool) -> None:
-        """The same phases as ``solve_frame``, in compiled chunks with the clock checked
-        between them; components still iterating at the deadline get status "deadline".
-        ``common``: the frame has the common argument types (see :meth:`_call`)."""
-        pb = self._setup.body
-        cfg = self._setup.settings
-        ranges = frame.ranges
-        ws = self._call(k.workspace_for, (pb,), True)
-        self._call(k.begin_frame, (frame, ws, out.cstats), common)
-        if cold:
-            with self._measured_search(k.init_all):
-                self._call(k.init_all, (pb, cfg, ranges, ws, U, out.cstats), common)
-        used = 0
-        hit = False
-        while used < mi:
-            if time.perf_counter() >= deadline:
-                hit = True
-                break
-            n = min(self.deadline_chunk, mi - used)
-            if self._call(k.iterate_all, (pb, cfg, ranges, ws, n, U, out.cstats), common):
-                break
-            used += n
-        if hit:
-            out.cstats[ws.active[: self._setup.n_components], CS_STATUS] = ST_DEADLINE
-        elif cfg.reinit and not cold and time.perf_counter() < deadline:
-            self._call(k.reinit_all, (pb, cfg, ranges, ws, mi, U, out.cstats), common)
-        self._call(k.finalize_all, (pb, cfg, ranges, ws, U, out), common)
 
     def _call(self, dispatcher: Any, args: tuple[Any, ...], common: bool) -> Any:
         """``dispatcher(*args)``, through its compiled overload when ``common`` (the
@@ -581,18 +539,6 @@ class ProductionSolver:
         if common:
             self._entries[dispatcher.__name__] = _compiled_entry(dispatcher, args)
         return res
-
-    @contextlib.contextmanager
-    def _measured_search(self, dispatcher: Any) -> Iterator[None]:
-        """Time a cold solve (the global search) in CPU seconds — being preempted is not
-        the solver's cost — and keep the slowest; a call that compiled or loaded code from
-        the cache says nothing about solving and is not kept."""
-        n_compiled = len(dispatcher.overloads)
-        c0 = time.thread_time()
-        yield
-        cpu_s = time.thread_time() - c0
-        if len(dispatcher.overloads) == n_compiled and cpu_s > self._search_s:
-            self._search_s = cpu_s
 
     def _result(self, out: Outputs) -> SolveResult:
         """The :class:`SolveResult` of the kernel outputs ``out``."""
@@ -653,9 +599,10 @@ def _check_pos(name: str, v: float) -> None:
 def warmup(body: Body, **options: Any) -> float:
     """Compile (or load from the numba cache) every kernel the solver and batch use.
 
-    Solves a synthetic frame cold and warm, each also with a deadline (the chunked
-    path), with quality bytes, and as a 2-frame batch (the kernel
-    :func:`solver.batch.solve_batch` runs). Returns the seconds it took.
+    Solves a synthetic frame cold and warm, also with a deadline and with quality bytes
+    (one specialisation of the single-frame kernel serves all four), and as a 2-frame
+    batch (the kernel :func:`solver.batch.solve_batch` runs). Returns the seconds it
+    took.
     Safe to call more than once.
     """
     from solver.kinematics import distances, positions
@@ -671,7 +618,6 @@ def warmup(body: Body, **options: Any) -> float:
     res = s.solve(m, None)
     s.solve(m, res.angles)
     s.solve(m, res.angles, deadline=time.perf_counter() + 1.0)
-    s.solve(m, None, deadline=time.perf_counter() + 1.0)  # cold under a deadline: init_all
     s.solve(Measurements(ranges_m=r, quality=np.full(r.shape, 200, dtype=np.uint8)), res.angles)
     cold = np.ones(2, dtype=np.bool_)
     s.solve_frames(s.batch_frames(np.stack([r, r])), np.zeros((2, na, 3)), cold,

@@ -232,6 +232,17 @@ def test_warmup_runs_every_entry_point() -> None:
     assert specialisations() == before
 
 
+def test_the_kernels_clock_is_perf_counters() -> None:
+    """The deadline is a time.perf_counter() value checked inside the compiled call."""
+    from solver.kernels.clock import monotonic_s
+
+    for _ in range(5):
+        t0 = time.perf_counter()
+        t = monotonic_s()
+        t1 = time.perf_counter()
+        assert t0 <= t <= t1
+
+
 def _same_result(a: object, b: object) -> None:
     import dataclasses
 
@@ -264,11 +275,14 @@ def test_direct_compiled_call_equals_the_dispatcher_and_results_are_complete() -
         ro.flags.writeable = False  # another numba type: always the dispatcher
         other = s.solve(Measurements(ro), start)
         _same_result(first, other)
-        # the deadline path's phases likewise (no cold solve measured yet: chunked path)
+        # a deadline and quality bytes go through the same compiled entry point
         far = time.perf_counter() + 60.0
-        chunked = s.solve(Measurements(ranges), start, deadline=far)
-        assert {"begin_frame", "iterate_all", "finalize_all"} <= set(s._entries)
-        _same_result(chunked, s.solve(Measurements(ro), start, deadline=far))
+        timed = s.solve(Measurements(ranges), start, deadline=far)
+        q = np.full(ranges.shape, 255, dtype=np.uint8)
+        with_q = s.solve(Measurements(ranges, quality=q), start)
+        assert set(s._entries) == {"solve_frame"}
+        _same_result(timed, s.solve(Measurements(ro), start, deadline=far))
+        _same_result(with_q, s.solve(Measurements(ro, quality=q), start))
         # the result is the complete frozen dataclass __init__ would build
         assert set(vars(first)) == {f.name for f in dataclasses.fields(SolveResult)}
         rebuilt = dataclasses.replace(first)

@@ -519,8 +519,7 @@ def test_deadline_in_the_past_returns_best_estimate_flagged(arm: Body) -> None:
     assert res2.iterations == ref.iterations
     # max_iterations is honoured
     assert s.solve(Measurements(ranges), start, max_iterations=1).iterations == 1
-    # Once a global search has been measured, a warm solve with time to spare runs as one
-    # compiled call; one without the time is still cut off at the deadline.
+    # after a cold solve under a deadline as well (the deadline is one compiled call)
     s.solve(Measurements(ranges), None, deadline=time.perf_counter() + 60.0)
     res3 = s.solve(Measurements(ranges), start, deadline=time.perf_counter() + 60.0)
     np.testing.assert_allclose(res3.positions_m, ref.positions_m, atol=1e-12)

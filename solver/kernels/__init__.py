@@ -20,7 +20,9 @@ Modules, in call order from the bottom up:
 * :mod:`~solver.kernels.lm` — the LM/Newton iteration on one component;
 * :mod:`~solver.kernels.global_init` — the global initialiser and the lost-track test;
 * :mod:`~solver.kernels.finalize` — observability, covariance, statistics, summary;
+* :mod:`~solver.kernels.clock` — the monotonic clock inside compiled code (deadlines);
 * :mod:`~solver.kernels.frame` — the phases of a frame and the single-frame entry point;
+  with or without a deadline;
 * :mod:`~solver.kernels.batch` — the batch entry points (serial and threaded);
 * :mod:`~solver.kernels.track` — the tracker's prediction and robust MAP update
   (:mod:`solver.track`);

@@ -3,6 +3,8 @@ over numba's worker threads), each through :func:`solver.kernels.frame.solve_fra
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 from numba import prange
 
@@ -43,7 +45,7 @@ def solve_frames(pb: KernelBody, cfg: Settings, frames: FrameData, U0: np.ndarra
         frame = FrameData(frames.ranges[f], sf, qf, frames.use_quality, frames.quality_power)
         frame_out = Outputs(out.az[f], out.po[f], out.pos[f], cov, out.valid[f], out.off[f],
                             cstats, out.summary[f])
-        solve_frame_ws(pb, cfg, frame, U, c0, max_iter, ws, frame_out)
+        solve_frame_ws(pb, cfg, frame, U, c0, max_iter, math.inf, 1, ws, frame_out)
 
 
 @kernel

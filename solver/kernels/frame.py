@@ -1,15 +1,18 @@
 """The phases of one frame and the single-frame entry point.
 
-:func:`solve_frame` chains the phases in one compiled call; the deadline path of
-:class:`solver.production.ProductionSolver` calls :func:`begin_frame`,
-:func:`init_all`, :func:`iterate_all` (in chunks), :func:`reinit_all` and
-:func:`finalize_all` separately, checking the clock in between.
+:func:`solve_frame` chains the phases (:func:`begin_frame`, :func:`init_all`,
+:func:`iterate_all`, :func:`reinit_all`, :func:`finalize_all`) in one compiled call;
+with a deadline it iterates in chunks and reads the clock in between
+(:mod:`solver.kernels.clock`), so a solve under a deadline is one call too.
 """
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
+from solver.kernels.clock import monotonic_s
 from solver.kernels.common import (
     CS_CONVERGED,
     CS_ITERS,
@@ -31,12 +34,11 @@ from solver.kernels.global_init import (
 )
 from solver.kernels.jit import inline_kernel, kernel
 from solver.kernels.lm import lm_comp, objective_comp
-from solver.kernels.status import ST_LOST, ST_MAX_ITER, ST_OK, ST_REINIT
+from solver.kernels.status import ST_DEADLINE, ST_LOST, ST_MAX_ITER, ST_OK, ST_REINIT
 from solver.kernels.workspace import workspace_for
 
-# What the Python side calls (angles_to_unit and workspace_for re-exported for it).
-__all__ = ["angles_to_unit", "begin_frame", "finalize_all", "init_all", "iterate_all",
-           "reinit_all", "solve_frame", "solve_frame_ws", "workspace_for"]
+# What the Python side calls (angles_to_unit re-exported for it).
+__all__ = ["angles_to_unit", "solve_frame", "solve_frame_ws"]
 
 
 @kernel
@@ -133,24 +135,49 @@ def finalize_all(pb: KernelBody, cfg: Settings, ranges: np.ndarray, ws: Workspac
 
 @kernel
 def solve_frame_ws(pb: KernelBody, cfg: Settings, frame: FrameData, U: np.ndarray,
-                   cold: bool, max_iter: int, ws: Workspace, out: Outputs) -> None:
-    """Solve one frame completely (no deadline) with a caller-provided workspace.
+                   cold: bool, max_iter: int, deadline_s: float, chunk: int, ws: Workspace,
+                   out: Outputs) -> None:
+    """Solve one frame with a caller-provided workspace.
 
     ``U`` (n_agents, 3) holds the start directions (ignored when ``cold``) and receives
     the solution; at most ``max_iter`` LM iterations per component after any search.
+    ``deadline_s``: a CLOCK_MONOTONIC time (``time.perf_counter()``'s, s) or inf for
+    none. With a deadline the iterations run ``chunk`` at a time with the clock read in
+    between; components still iterating at the deadline get status "deadline", and the
+    lost-track test runs only if time is left. The global search of a cold start is not
+    interrupted (it is bounded by its beam).
     """
     ranges = frame.ranges
-    begin_frame(frame, ws, out.cstats)
+    cstats = out.cstats
+    begin_frame(frame, ws, cstats)
     if cold:
-        init_all(pb, cfg, ranges, ws, U, out.cstats)
-    iterate_all(pb, cfg, ranges, ws, max_iter, U, out.cstats)
-    if cfg.reinit and not cold:
-        reinit_all(pb, cfg, ranges, ws, max_iter, U, out.cstats)
+        init_all(pb, cfg, ranges, ws, U, cstats)
+    hit = False
+    if math.isinf(deadline_s):
+        iterate_all(pb, cfg, ranges, ws, max_iter, U, cstats)
+    else:
+        used = 0
+        while used < max_iter:
+            if monotonic_s() >= deadline_s:
+                hit = True
+                break
+            n = min(chunk, max_iter - used)
+            if iterate_all(pb, cfg, ranges, ws, n, U, cstats):
+                break
+            used += n
+    if hit:
+        active = ws.active
+        for c in range(pb.comp_ptr.shape[0] - 1):
+            if active[c]:
+                cstats[c, CS_STATUS] = ST_DEADLINE
+    elif cfg.reinit and not cold and (math.isinf(deadline_s) or monotonic_s() < deadline_s):
+        reinit_all(pb, cfg, ranges, ws, max_iter, U, cstats)
     finalize_all(pb, cfg, ranges, ws, U, out)
 
 
 @kernel
 def solve_frame(pb: KernelBody, cfg: Settings, frame: FrameData, U: np.ndarray, cold: bool,
-                max_iter: int, out: Outputs) -> None:
-    """Solve one frame completely (no deadline) in one call; see :func:`solve_frame_ws`."""
-    solve_frame_ws(pb, cfg, frame, U, cold, max_iter, workspace_for(pb), out)
+                max_iter: int, deadline_s: float, chunk: int, out: Outputs) -> None:
+    """Solve one frame in one call (its own workspace); see :func:`solve_frame_ws`."""
+    solve_frame_ws(pb, cfg, frame, U, cold, max_iter, deadline_s, chunk, workspace_for(pb),
+                   out)
