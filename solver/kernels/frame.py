@@ -152,25 +152,26 @@ def solve_frame_ws(pb: KernelBody, cfg: Settings, frame: FrameData, U: np.ndarra
     begin_frame(frame, ws, cstats)
     if cold:
         init_all(pb, cfg, ranges, ws, U, cstats)
+    # one call site of the iterations (a second would double LLVM's work on them):
+    # without a deadline the whole budget at once
+    timed = not math.isinf(deadline_s)
+    step = chunk if timed else max_iter
     hit = False
-    if math.isinf(deadline_s):
-        iterate_all(pb, cfg, ranges, ws, max_iter, U, cstats)
-    else:
-        used = 0
-        while used < max_iter:
-            if monotonic_s() >= deadline_s:
-                hit = True
-                break
-            n = min(chunk, max_iter - used)
-            if iterate_all(pb, cfg, ranges, ws, n, U, cstats):
-                break
-            used += n
+    used = 0
+    while used < max_iter:
+        if timed and monotonic_s() >= deadline_s:
+            hit = True
+            break
+        n = min(step, max_iter - used)
+        if iterate_all(pb, cfg, ranges, ws, n, U, cstats):
+            break
+        used += n
     if hit:
         active = ws.active
         for c in range(pb.comp_ptr.shape[0] - 1):
             if active[c]:
                 cstats[c, CS_STATUS] = ST_DEADLINE
-    elif cfg.reinit and not cold and (math.isinf(deadline_s) or monotonic_s() < deadline_s):
+    elif cfg.reinit and not cold and (not timed or monotonic_s() < deadline_s):
         reinit_all(pb, cfg, ranges, ws, max_iter, U, cstats)
     finalize_all(pb, cfg, ranges, ws, U, out)
 
