@@ -378,8 +378,9 @@ class RoundRanges:
         clocks: clock group → :class:`ClockEstimate` after this round.
         offset_steps_m: clock group → offset step ``s_k`` (m; see the module
             docstring): the group's residual offset this round is the previous round's
-            plus the step, up to the clock's noise; NaN where that link is broken.
-            Groups without a blink this round are absent.
+            plus the step, up to the clock's noise; NaN where that link is broken or
+            the group has no blink this round. Every configured clock group is
+            present.
         unknown_agents: radio ids in the frame that the configuration does not know
             (their blocks are dropped).
         reboot: the hub restarted just before this round.
@@ -611,12 +612,11 @@ class RangeConverter:
                 refs[group] = (_coarse_reference(ds), first_rx, tau)
 
         clocks = self._clocks
-        steps: dict[str, float] = {}
+        steps = dict.fromkeys(clocks, math.nan)
         for group, gb in blinks.items():
             if behind:
                 # an older round than the trackers' last: their pairs stay as they are,
                 # and so does the reference the next round's step starts from
-                steps[group] = math.nan
                 continue
             clock = clocks[group]
             rejects, relocks = clock.rejects, clock.relocks
@@ -629,10 +629,8 @@ class RangeConverter:
             last = self._last_ref.get(group)
             self._last_ref[group] = (c_ref, tau_ref)
             dtau = 0 if last is None else tau_ref - last[1]
-            if (last is None or clock.relocks > relocks or not clock.locked
-                    or not 0 < dtau <= self._max_step_ticks):
-                steps[group] = math.nan
-            else:
+            if (last is not None and clock.relocks == relocks and clock.locked
+                    and 0 < dtau <= self._max_step_ticks):
                 steps[group] = (clock.rate * dtau
                                 - (((c_ref - last[0] + half) & mask) - half)) * M_PER_TICK
 
