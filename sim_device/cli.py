@@ -31,7 +31,7 @@ from types import FrameType
 from typing import IO
 
 from sim_device.clocks import TYPICAL_OSCILLATOR, ClockSettings, OscillatorSettings
-from sim_device.errors import SimError
+from sim_device.errors import ConfigError, SimError
 from sim_device.faults import ALL_FAULTS, FAULT_HELP, FaultConfig
 from sim_device.hub import SimConfig, SimulatedHub
 from sim_device.links import open_link
@@ -39,7 +39,10 @@ from sim_device.motion import MOTIONS
 from sim_device.radio import RadioConfig
 from sim_device.runner import run
 from sim_device.shadowing import ShadowingConfig
+from sim_device.wearer import WearerPerturbation
 from solver.body import BUILTIN_BODIES, CLOCK_CASES
+from solver.body_toml import write_body
+from solver.errors import BodyError
 
 _EPILOG = """\
 examples:
@@ -97,6 +100,15 @@ def build_parser() -> argparse.ArgumentParser:
                    help="regroup the agents' clocks (default: the body's own grouping)")
     g.add_argument("--rate", type=float, default=100.0, metavar="HZ",
                    help="ranging rounds per second (default 100)")
+    g.add_argument("--wearer-perturb", metavar="SPEC",
+                   help="simulate a wearer that differs from the body file, e.g. "
+                   "limbs=0.02,anchors=0.01,delays=25: limb lengths +-0.02 m, anchors moved "
+                   "up to 0.01 m, antenna delays +-25 ticks (rx_delays=, tx_delays= "
+                   "separately); the gateway keeps the file's body (docs/sim.md)")
+    g.add_argument("--wearer-seed", type=int, metavar="N",
+                   help="seed of the wearer's draw (default: --seed)")
+    g.add_argument("--wearer-out", metavar="FILE",
+                   help="write the simulated (true) body as a body TOML file")
     g.add_argument("--blink-spacing", type=float, metavar="S",
                    help="time between two agents' blinks in a round (default 1 ms, less if "
                    "the round would not fit)")
@@ -242,6 +254,9 @@ def config_from_args(args: argparse.Namespace) -> SimConfig:
             quality=(args.shadow_quality[0], args.shadow_quality[1]),
             miss_prob=args.shadow_miss_prob,
         ),
+        wearer=(None if args.wearer_perturb is None
+                else WearerPerturbation.parse(args.wearer_perturb)),
+        wearer_seed=args.wearer_seed,
         faults=FaultConfig(
             rates=rates,
             at=tuple(args.fault_at),
@@ -253,6 +268,21 @@ def config_from_args(args: argparse.Namespace) -> SimConfig:
             late_burst_frames=args.late_burst_frames,
         ),
     )
+
+
+def _write_wearer(hub: SimulatedHub, args: argparse.Namespace) -> None:
+    """Write the simulated body to ``--wearer-out``.
+
+    Raises:
+        ConfigError: the file cannot be written.
+    """
+    seed = args.seed if args.wearer_seed is None else args.wearer_seed
+    try:
+        write_body(hub.body, args.wearer_out, header=(
+            f"The true body of a uwb-sim session: {hub.nominal_body.name} perturbed by "
+            f"{args.wearer_perturb or 'nothing'}, wearer seed {seed}.",))
+    except BodyError as exc:
+        raise ConfigError(f"--wearer-out: {exc}") from exc
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -289,6 +319,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         try:
             hub = SimulatedHub(config_from_args(args))
+            if args.wearer_out:
+                _write_wearer(hub, args)
             link = open_link(args.link, args.baudrate or 921_600)
         except SimError as exc:
             print(f"uwb-sim: error: {exc}", file=sys.stderr)

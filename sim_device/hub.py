@@ -63,6 +63,7 @@ from sim_device.faults import FaultConfig, FaultInjector
 from sim_device.motion import FileMotion, Motion, make_motion
 from sim_device.radio import Radio, RadioConfig
 from sim_device.shadowing import Shadowing, ShadowingConfig
+from sim_device.wearer import WearerPerturbation
 from solver.body import ANCHOR_CLOCK, BUILTIN_BODIES, CLOCK_CASES, Body, resolve_body
 from solver.errors import BodyError
 from solver.kinematics import positions
@@ -80,7 +81,9 @@ class SimConfig:
     ``body``: a Body, a built-in name or a TOML path. ``motion``: a built-in motion
     name or a :class:`Motion`; ``motion_file`` (CSV / JSON lines) overrides it.
     ``clock_case``: None keeps the body's grouping, else one of "synchronous",
-    "group", "partial" (= the body's own grouping), "asynchronous". ``rate_hz``: round
+    "group", "partial" (= the body's own grouping), "asynchronous". ``wearer``: a
+    wearer that differs from ``body`` (:mod:`sim_device.wearer`), drawn with
+    ``wearer_seed`` (None: ``seed``); the hub then simulates that body. ``rate_hz``: round
     rate. ``blink_spacing_s``: time between two agents' blinks (s); None = 1 ms, or less
     when the round would not fit the period (0.8 × period / n_agents).
 
@@ -99,6 +102,8 @@ class SimConfig:
     radio: RadioConfig = field(default_factory=RadioConfig)
     shadowing: ShadowingConfig = field(default_factory=ShadowingConfig)
     faults: FaultConfig = field(default_factory=FaultConfig)
+    wearer: WearerPerturbation | None = None
+    wearer_seed: int | None = None
     start_seq: int = 65_000
     hub_serial: int = 0x51D0_0001
     firmware_version: int = 0x0100
@@ -263,7 +268,11 @@ class SimulatedHub:
 
     def __init__(self, config: SimConfig) -> None:
         self.config = config
-        self.body = _resolve_body(config.body, config.clock_case)
+        #: the body file's body (what a gateway is configured with) ...
+        self.nominal_body = _resolve_body(config.body, config.clock_case)
+        #: ... and the one simulated: the wearer's, when it differs
+        self.body = self.nominal_body if config.wearer is None else config.wearer.apply(
+            self.nominal_body, config.seed if config.wearer_seed is None else config.wearer_seed)
         body = self.body
         # One generator per concern, so switching one on leaves the others' draws alone
         # (spawn(n)'s first children do not depend on n: older runs replay unchanged).
