@@ -20,6 +20,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "run": ("gateway.cli.run", "run the daemon on a hub"),
     "replay": ("gateway.cli.replay", "run the pipeline on a capture file"),
     "watch": ("gateway.cli.watch", "show live poses and health from Zenoh"),
+    "calibrate": ("gateway.cli.calibrate", "learn the wearer's body from recorded sessions"),
     "check-config": ("gateway.cli.check_config", "validate a configuration file"),
     "view": ("gateway.cli.view", "live view in the browser (HTTP on loopback)"),
     "demo": ("gateway.cli.demo", "simulated hub + daemon + watch, with a summary"),

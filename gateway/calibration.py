@@ -1,0 +1,209 @@
+"""``uwb-gateway calibrate``'s work: captures -> tracked rounds -> bundle adjustment.
+
+Each capture is replayed through the daemon's own pipeline (:func:`gateway.replay.replay`)
+with the configured (nominal) body; the rounds whose every agent is tracked and valid
+give the bundle adjustment (:func:`solver.calibrate.calibrate`) its ranges, quality
+bytes and starting directions. The calibrated body is then checked by tracking the same
+captures with it: a body whose median range residual is not below the nominal body's is
+not written (the nominal one is, with every verdict saying so).
+
+Units: SI; delays in ticks.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from drivers.protocol import M_PER_TICK
+from drivers.ranges import RoundRanges
+from gateway.config import GatewayConfig
+from gateway.errors import CaptureError, GatewayError
+from gateway.messages import Delivery
+from gateway.pipeline import Pipeline
+from gateway.recorder import read_capture
+from gateway.replay import replay
+from gateway.result import RoundResult
+from solver.api import Measurements
+from solver.body import Body
+from solver.calibrate import (
+    KEPT_UNOBSERVABLE,
+    CalibrationData,
+    CalibrationError,
+    CalibrationResult,
+    CalibrationSettings,
+    calibrate,
+)
+from solver.kinematics import unit_vectors
+
+
+class CalibrationFailed(GatewayError):
+    """A capture cannot be used for calibration, or the calibration failed; the message
+    names the capture or the reason."""
+
+
+@dataclass(frozen=True)
+class SessionTrack:
+    """A capture tracked with one body: the rounds usable for calibration and the fit.
+
+    ``median_residual_m``: median over the valid rounds of the single-round solve's
+    range residual RMS (mean over agents), m — what "tracks the session worse" means.
+    """
+
+    data: CalibrationData
+    rounds: int
+    median_residual_m: float
+
+
+class _RecordingPipeline(Pipeline):
+    """The daemon's pipeline that also keeps each round's measurements."""
+
+    def __init__(self, cfg: GatewayConfig) -> None:
+        super().__init__(cfg)
+        self.last: Measurements | None = None
+
+    def measurements(self, rr: RoundRanges) -> Measurements:
+        """The round's measurements, kept for the caller."""
+        self.last = super().measurements(rr)
+        return self.last
+
+
+def track_capture(cfg: GatewayConfig, capture: str | Path) -> SessionTrack:
+    """Replay ``capture`` with ``cfg`` (its body, solver and tracker) and collect the
+    rounds whose every agent is valid (and tracked, with the tracker on).
+
+    Raises:
+        CalibrationFailed: the capture cannot be read, or no round fits the body.
+    """
+    pipe = _RecordingPipeline(cfg)
+    ranges: list[np.ndarray] = []
+    quality: list[np.ndarray] = []
+    dirs: list[np.ndarray] = []
+    offsets: list[list[float]] = []
+    fit: list[float] = []
+    groups = cfg.body.groups
+
+    def on_round(result: RoundResult, delivery: Delivery) -> None:
+        meas = pipe.last
+        sol = result.solution
+        if meas is None or not bool(np.all(sol.valid)):
+            return
+        if result.track is not None:
+            if any(s != "tracking" for s in result.track.state):
+                return
+            res = result.track.raw_residual_m
+            if np.all(np.isfinite(res)):
+                fit.append(float(np.mean(res)))
+        ranges.append(meas.ranges_m)
+        quality.append(meas.quality if meas.quality is not None
+                       else np.full(meas.ranges_m.shape, 255, dtype=np.uint8))
+        dirs.append(unit_vectors(sol.angles.azimuth, sol.angles.polar))
+        offsets.append([sol.offsets_m.get(g, math.nan) for g in groups])
+
+    try:
+        stats = replay(cfg, read_capture(capture), on_round, pipeline=pipe)
+    except (CaptureError, OSError) as exc:
+        raise CalibrationFailed(f"{capture}: cannot read the capture: {exc}") from exc
+    if not ranges:
+        why = (f"none of its {stats.range_errors} ranging rounds fits the body"
+               if stats.rounds == 0 else
+               f"none of its {stats.rounds} rounds was tracked with every agent valid")
+        raise CalibrationFailed(f"{capture}: {why}")
+    ng = len(groups)
+    data = CalibrationData(
+        ranges_m=np.stack(ranges), quality=np.stack(quality), directions=np.stack(dirs),
+        offsets_m=np.array(offsets, dtype=np.float64).reshape(len(offsets), ng))
+    return SessionTrack(data=data, rounds=stats.rounds,
+                        median_residual_m=float(np.median(fit)) if fit else math.nan)
+
+
+@dataclass(frozen=True)
+class CalibrationOutcome:
+    """The result, whether it is written, and the fit of both bodies on the sessions.
+
+    ``body``: the body to write (the calibrated one, or the nominal one when it did not
+    track the sessions better); ``fit_nominal_m`` / ``fit_calibrated_m``: the median
+    range residual of tracking the sessions with each (m, mean over captures).
+    """
+
+    result: CalibrationResult
+    body: Body
+    accepted: bool
+    fit_nominal_m: float
+    fit_calibrated_m: float
+    rounds_total: int
+
+
+def run_calibration(cfg: GatewayConfig, captures: Sequence[str | Path],
+                    settings: CalibrationSettings | None = None,
+                    progress: Callable[[str], None] | None = None) -> CalibrationOutcome:
+    """Track every capture with the nominal body, calibrate, and check the result.
+
+    Raises:
+        CalibrationFailed: a capture is unusable, or the bundle adjustment cannot run.
+    """
+    say = progress or (lambda _line: None)
+    tracks = []
+    for cap in captures:
+        say(f"calibrate: tracking {cap} with the nominal body {cfg.body.name}")
+        tr = track_capture(cfg, cap)
+        say(f"calibrate: {cap}: {tr.data.n_rounds} of {tr.rounds} rounds usable, median "
+            f"residual {tr.median_residual_m * 1e3:.2f} mm")
+        tracks.append(tr)
+    try:
+        result = calibrate(cfg.body, [t.data for t in tracks], M_PER_TICK, settings, say)
+    except CalibrationError as exc:
+        raise CalibrationFailed(str(exc)) from exc
+    fit_nom = float(np.mean([t.median_residual_m for t in tracks]))
+    cal_cfg = replace(cfg, body=result.body)
+    fits = []
+    for cap in captures:
+        say(f"calibrate: checking {cap} with the calibrated body")
+        fits.append(track_capture(cal_cfg, cap).median_residual_m)
+    fit_cal = float(np.mean(fits))
+    accepted = fit_cal <= fit_nom or not math.isfinite(fit_nom)
+    say(f"calibrate: median residual {fit_nom * 1e3:.3f} mm nominal, "
+        f"{fit_cal * 1e3:.3f} mm calibrated: "
+        + ("the calibrated body is written" if accepted else
+           "the calibrated body tracks worse; the nominal one is written"))
+    if not accepted:
+        result = replace(result, body=cfg.body, parameters=tuple(
+            replace(p, value=p.nominal, verdict=p.verdict if p.verdict == KEPT_UNOBSERVABLE
+                    else "kept: fit not better") for p in result.parameters))
+    return CalibrationOutcome(result=result, body=result.body, accepted=accepted,
+                              fit_nominal_m=fit_nom, fit_calibrated_m=fit_cal,
+                              rounds_total=sum(t.rounds for t in tracks))
+
+
+def report_dict(outcome: CalibrationOutcome, captures: Sequence[str | Path]) -> dict[str, Any]:
+    """The ``--report`` JSON (see ``docs/calibration.md``)."""
+    r = outcome.result
+    return {
+        "captures": [str(c) for c in captures],
+        "body": r.body.name,
+        "rounds_used": r.rounds,
+        "rounds_total": outcome.rounds_total,
+        "iterations": r.iterations,
+        "converged": r.converged,
+        "accepted": outcome.accepted,
+        "gauge": r.gauge,
+        "parameters": [
+            {"name": p.name, "kind": p.kind, "unit": p.unit, "nominal": p.nominal,
+             "estimate": p.estimate, "sigma": p.sigma, "value": p.value,
+             "change": p.change, "verdict": p.verdict} for p in r.parameters],
+        "weak_combinations": [
+            {"loadings": w.loadings,
+             "sigma_resolution_units": w.sigma_units if math.isfinite(w.sigma_units) else None,
+             "advice": w.advice} for w in r.weak],
+        "correlations": [{"a": a, "b": b, "rho": rho} for a, b, rho in r.correlations],
+        "robust_weights": r.weights,
+        "residual_rms_m": {"before": r.residual_rms_before_m, "after": r.residual_rms_after_m},
+        "variance_factor": r.variance_factor,
+        "tracking_median_residual_m": {"nominal": outcome.fit_nominal_m,
+                                       "calibrated": outcome.fit_calibrated_m},
+    }
