@@ -48,6 +48,8 @@ from typing import Any
 import numpy as np
 from numba import njit
 from numpy.typing import NDArray
+from scipy.linalg import null_space
+from scipy.stats import chi2
 
 from solver.body import ANCHOR_CLOCK, Body
 from solver.errors import SolverError
@@ -76,7 +78,9 @@ class CalibrationSettings:
 
     Attributes:
         anneal: line-of-sight width of the robust weights as multiples of σ, one outer
-            (EM) iteration each; the last value is repeated until convergence.
+            (EM) iteration each, while only the delays move (stage 1).
+        geometry_anneal: the same for stage 2 (every parameter); its last value is
+            repeated until convergence.
         max_outer: outer iterations at the last annealing value, at most.
         inner: Gauss–Newton steps per outer iteration, at most.
         tol: convergence: relative decrease of the cost below this and no global
@@ -86,17 +90,21 @@ class CalibrationSettings:
         resolution: per kind, the σ above which a direction counts as not determined
             (m, m, ticks, ticks).
         change_sigmas: a parameter whose change is within this many σ is kept.
+        restart_width: from this robust width (multiples of σ) on, rounds with ranges
+            rejected against their quality byte are solved again from cold.
         tracker: the robust-weight model (NLOS prior from quality, excess mean).
         chunk: rounds per vectorised block (memory: chunk × ranges × parameters).
     """
 
     anneal: tuple[float, ...] = (30.0, 12.0, 5.0, 2.5, 1.0)
+    geometry_anneal: tuple[float, ...] = (5.0, 2.5, 1.0)
     max_outer: int = 8
     inner: int = 6
     tol: float = 1e-4
-    prior_sigma: tuple[float, float, float, float] = (0.1, 0.05, 200.0, 200.0)
+    prior_sigma: tuple[float, float, float, float] = (0.03, 0.02, 50.0, 50.0)
     resolution: tuple[float, float, float, float] = (0.01, 0.01, 10.0, 10.0)
     change_sigmas: float = 1.0
+    restart_width: float = 5.0
     tracker: TrackerSettings = field(default_factory=TrackerSettings)
     chunk: int = 1024
 
@@ -165,6 +173,8 @@ class CalibrationResult:
         parameters: every parameter, in θ order.
         weak: the combinations kept at nominal.
         gauge: what fixes the frame (text).
+        covariance: of the estimates (P × P, θ order, units of each parameter), 0 along
+            the weak and gauge directions.
         correlations: the strongest correlations, (name, name, ρ), strongest first.
         weights: robust-weight statistics (mean weight, share rejected, per anchor).
         residual_rms_before_m, residual_rms_after_m: RMS of the accepted ranges'
@@ -179,6 +189,7 @@ class CalibrationResult:
     parameters: tuple[Parameter, ...]
     weak: tuple[WeakDirection, ...]
     gauge: str
+    covariance: FloatArray
     correlations: tuple[tuple[str, str, float], ...]
     weights: dict[str, Any]
     residual_rms_before_m: float
@@ -326,6 +337,7 @@ class _State:
         t = self.rho.shape[0]
         self.finite = np.isfinite(self.rho)
         self.rho0 = np.where(self.finite, self.rho, 0.0)
+        self.quality = np.ascontiguousarray(data.quality, dtype=np.uint8)
         sig = model.body.sigma_matrix
         self.inv_var = np.broadcast_to(1.0 / sig ** 2, self.rho.shape).copy()
         self.var = np.broadcast_to(sig ** 2, self.rho.shape).copy()
@@ -497,7 +509,8 @@ def _rotation_generators(model: BundleModel, theta: FloatArray) -> FloatArray:
 
 def calibrate(body: Body, data: CalibrationData | Sequence[CalibrationData],
               m_per_tick: float, settings: CalibrationSettings | None = None,
-              progress: Callable[[str], None] | None = None) -> CalibrationResult:
+              progress: Callable[[str], None] | None = None,
+              start: Body | None = None) -> CalibrationResult:
     """Estimate the body from the rounds of one or more sessions (module docstring).
 
     Args:
@@ -507,6 +520,8 @@ def calibrate(body: Body, data: CalibrationData | Sequence[CalibrationData],
         m_per_tick: metres per tick of the delays.
         settings: method settings.
         progress: called with one line per outer iteration.
+        start: where the body's iterations start (same structure as ``body``; default
+            ``body``); the gauge and the kept values stay ``body``'s.
 
     Raises:
         CalibrationError: fewer rounds than body parameters, or inconsistent shapes.
@@ -537,7 +552,8 @@ def calibrate(body: Body, data: CalibrationData | Sequence[CalibrationData],
     res_scale = np.asarray(cs.resolution)[kidx]
     table = cs.tracker.nlos_prior_table()
     prior_nlos = table[np.asarray(joined.quality, dtype=np.int64)]
-    st = _State(model, joined, model.nominal)
+    st = _State(model, joined, model.nominal if start is None
+                else BundleModel(start, m_per_tick).nominal)
     # before: the nominal body with the locals refitted (body fixed)
     iterations = 0
     zero_space = np.zeros((model.n_global, 0))
@@ -549,16 +565,28 @@ def calibrate(body: Body, data: CalibrationData | Sequence[CalibrationData],
     rms_before = _accepted_rms(st, gamma)
     # then the body too, annealing the robust weights again from wide (the nominal
     # body's errors are not NLOS)
-    schedule = list(cs.anneal) + [cs.anneal[-1]] * (cs.max_outer - 1)
+    # stage 1: the delays alone (the largest, linear, errors of a nominal body: 25 ticks
+    # are 12 cm of range), annealing from wide; stage 2: everything, annealing again
+    delays_only = np.eye(model.n_global)[:, model.sl_rx.start:model.sl_tx.stop]
+    schedule = ([(s, delays_only) for s in cs.anneal]
+                + [(s, None) for s in cs.geometry_anneal]
+                + [(cs.geometry_anneal[-1], None)] * (cs.max_outer - 1))
     converged = False
     prev = math.inf
-    for k, scale in enumerate(schedule):
+    for k, (scale, space) in enumerate(schedule):
         w, gamma = _weights(st, cs, scale, prior_nlos)
-        n, cost = _gauss_newton(st, w, cs, prior_w, None, res_scale)
+        if space is None and scale <= cs.restart_width:
+            restarted = _restart_bad_rounds(st, cs, _weights(st, cs, 1.0, prior_nlos)[1])
+            if restarted:
+                w, gamma = _weights(st, cs, scale, prior_nlos)
+                say(f"calibrate: {restarted} rounds in a wrong basin solved again from cold")
+        n, cost = _gauss_newton(st, w, cs, prior_w, space, res_scale)
         iterations += n
-        say(f"calibrate: pass {k + 1}/{len(schedule)}: robust width {scale:g} σ, "
+        say(f"calibrate: pass {k + 1}/{len(schedule)}: "
+            f"{'delays' if space is not None else 'body'}, robust width {scale:g} σ, "
             f"{n} steps, cost {cost:.6g}, accepted {float(np.mean(gamma[st.finite] >= 0.5)):.1%}")
-        if k >= len(cs.anneal) - 1 and abs(prev - cost) <= cs.tol * max(cost, 1.0):
+        if k >= len(cs.anneal) + len(cs.geometry_anneal) - 1 and \
+                abs(prev - cost) <= cs.tol * max(cost, 1.0):
             converged = True
             break
         prev = cost
@@ -570,57 +598,58 @@ def calibrate(body: Body, data: CalibrationData | Sequence[CalibrationData],
     # rotation gauge first exactly (anchors and directions together), then the rest by
     # projection, with the locals refitted to it
     _align_rotation(st)
-    d = res_scale
-    delta = (st.theta - model.nominal) / d
-    st.theta = model.nominal + d * (good @ (good.T @ delta))
-    space = d[:, None] * good
-    for scale in (5.0, 2.5, 1.0):
-        w, gamma = _weights(st, cs, scale, prior_nlos)
-        iterations += _locals_only(st, w, cs, zero_space)[0]
-    for _ in range(3):
-        w, gamma = _weights(st, cs, 1.0, prior_nlos)
-        n, cost = _gauss_newton(st, w, cs, None, space, res_scale)
-        iterations += n
-        if n == 0:
-            break
-    say(f"calibrate: final solve in the {good.shape[1]}-dimensional determined subspace "
-        f"({weak.shape[1]} weak, {gauge_rot} rotation gauge), cost {cost:.6g}")
-    w, gamma = _weights(st, cs, 1.0, prior_nlos)
-    info, _, _ = _normal_equations(st, w, 0.0, cs.chunk)
-    res = st.residuals(st.theta, st.u, st.b)
-    n_used = float(np.sum(gamma))
-    dof = max(n_used - good.shape[1] - st.rho.shape[0] * model.n_local, 1.0)
-    vf = float(np.sum(w * res * res)) / dof
-    a = space.T @ info @ space
-    cov = space @ np.linalg.pinv(a) @ space.T * max(vf, 1.0)
-    if trade_gauge:
-        # the delays' convention: the transmit delays keep their nominal mean, the
-        # common part goes to the receive delays (ranges do not change)
-        shift = np.zeros(model.n_global)
-        shift[model.sl_tx] = 1.0 / model.na
-        st.theta = st.theta + _delay_trade(model) * float(
-            shift @ (st.theta - model.nominal))
-        mmat = np.eye(model.n_global) + np.outer(_delay_trade(model), shift)
-        cov = mmat @ cov @ mmat.T
-    sigma = np.sqrt(np.clip(np.diag(cov), 0.0, None))
-    weak_share = np.sum((weak * 1.0) ** 2, axis=1) if weak.size else np.zeros(model.n_global)
-    params: list[Parameter] = []
-    value = st.theta.copy()
-    for i, name in enumerate(model.names):
-        est = float(st.theta[i])
-        nom = float(model.nominal[i])
-        if weak_share[i] > 0.5 or sigma[i] == 0.0:
-            verdict = KEPT_UNOBSERVABLE
-        elif abs(est - nom) <= cs.change_sigmas * sigma[i]:
-            verdict = KEPT_NOISE
-        else:
-            verdict = CHANGED
-        if verdict != CHANGED:
-            value[i] = nom
-        kind = str(model.kinds[i])
-        params.append(Parameter(name, kind, UNITS[kind], nom, est, float(sigma[i]),
-                                float(value[i]), verdict))
     n_weak = weak.shape[1] - gauge_rot - int(trade_gauge)
+    n, cost = _solve_in(st, good, cs, prior_nlos)
+    iterations += n
+    say(f"calibrate: final solve in the {good.shape[1]}-dimensional determined subspace "
+        f"({n_weak} weak, {gauge_rot} rotation gauge"
+        f"{', delay trade gauge' if trade_gauge else ''}), cost {cost:.6g}")
+    sigma, cov, vf, info, gamma = _uncertainty(st, good, cs, prior_nlos, trade_gauge)
+    # per parameter: unobservable when it lies mostly in the weak (not gauge) directions;
+    # kept within noise when its change is within change_sigmas σ. Kept parameters are
+    # fixed at nominal and the others solved again without them.
+    weak_share = np.sum(weak[:, :n_weak] ** 2, axis=1)
+    shifted = _trade_shifted(model, st.theta) if trade_gauge else st.theta
+    verdicts = []
+    for i in range(model.n_global):
+        if weak_share[i] > 0.5 or sigma[i] == 0.0:
+            verdicts.append(KEPT_UNOBSERVABLE)
+        elif abs(shifted[i] - model.nominal[i]) <= cs.change_sigmas * sigma[i]:
+            verdicts.append(KEPT_NOISE)
+        else:
+            verdicts.append(CHANGED)
+    estimate = shifted.copy()
+    kept = np.array([v != CHANGED for v in verdicts])
+    noise = np.array([v == KEPT_NOISE for v in verdicts])
+    if noise.any():
+        # keeping them is a joint hypothesis: accepted when the fit gets worse by no more
+        # than χ²(0.95) of as many degrees of freedom (the variance factor applied);
+        # else none is kept for noise (the marginal σ hid a correlated change)
+        saved = (st.theta.copy(), st.u.copy(), st.b.copy())
+        w0, _ = _weights(st, cs, 1.0, prior_nlos)
+        c0 = _cost(st.residuals(st.theta, st.u, st.b), w0, st.theta, None, model.nominal)
+        free = good @ null_space(good[kept, :]) if not kept.all() else good[:, :0]
+        n, _ = _solve_in(st, free, cs, prior_nlos)
+        iterations += n
+        c1 = _cost(st.residuals(st.theta, st.u, st.b), w0, st.theta, None, model.nominal)
+        limit = float(chi2.ppf(0.95, int(noise.sum()))) * max(vf, 1.0)
+        if c1 - c0 <= limit:
+            say(f"calibrate: {int(noise.sum())} changes within noise kept at nominal "
+                f"(fit worse by {c1 - c0:.1f} ≤ {limit:.1f})")
+        else:
+            say(f"calibrate: keeping the {int(noise.sum())} changes within noise at nominal "
+                f"would worsen the fit by {c1 - c0:.1f} > {limit:.1f}: all are changed")
+            st.theta, st.u, st.b = saved
+            verdicts = [CHANGED if v == KEPT_NOISE else v for v in verdicts]
+            kept = np.array([v != CHANGED for v in verdicts])
+    value = _trade_shifted(model, st.theta) if trade_gauge else st.theta.copy()
+    value[kept] = model.nominal[kept]
+    params: list[Parameter] = []
+    for i, name in enumerate(model.names):
+        kind = str(model.kinds[i])
+        params.append(Parameter(name, kind, UNITS[kind], float(model.nominal[i]),
+                                float(estimate[i]), float(sigma[i]), float(value[i]),
+                                verdicts[i]))
     weak_dirs = tuple(_describe_weak(model, weak, info, res_scale, body, n_weak))
     rms_after = _accepted_rms(st, gamma)
     rejected = (gamma < 0.5) & st.finite
@@ -639,10 +668,115 @@ def calibrate(body: Body, data: CalibrationData | Sequence[CalibrationData],
                f"from the estimate); {gauge_rot} rotation direction(s) unobservable"
                + ("; a common receive delay trades against a common transmit delay: the "
                   "transmit delays keep their nominal mean" if trade_gauge else "")),
-        correlations=_strongest_correlations(model, cov),
+        covariance=cov, correlations=_strongest_correlations(model, cov),
         weights=weights, residual_rms_before_m=rms_before, residual_rms_after_m=rms_after,
         variance_factor=vf, rounds=joined.n_rounds, iterations=iterations,
         converged=converged)
+
+
+def _solve_in(st: _State, basis: FloatArray, cs: CalibrationSettings,
+              prior_nlos: FloatArray) -> tuple[int, float]:
+    """Solve with θ − nominal restricted to the span of ``basis`` (orthonormal columns in
+    resolution units): project, refit the locals (annealing from 5 σ), then Gauss–Newton
+    in the subspace. Returns (steps, cost)."""
+    m = st.model
+    d = np.asarray(cs.resolution)[_kind_index(m)]
+    delta = (st.theta - m.nominal) / d
+    st.theta = m.nominal + d * (basis @ (basis.T @ delta))
+    zero_space = np.zeros((m.n_global, 0))
+    steps = 0
+    for scale in (5.0, 2.5, 1.0):
+        w, _ = _weights(st, cs, scale, prior_nlos)
+        steps += _locals_only(st, w, cs, zero_space)[0]
+    space = d[:, None] * basis
+    cost = math.nan
+    for _ in range(3):
+        w, _ = _weights(st, cs, 1.0, prior_nlos)
+        n, cost = _gauss_newton(st, w, cs, None, space, d)
+        steps += n
+        if n == 0:
+            break
+    return steps, cost
+
+
+def _uncertainty(st: _State, basis: FloatArray, cs: CalibrationSettings,
+                 prior_nlos: FloatArray, trade_gauge: bool
+                 ) -> tuple[FloatArray, FloatArray, float, FloatArray, FloatArray]:
+    """(σ per parameter, covariance, variance factor, information, γ) of the estimate
+    restricted to ``basis``: the inverse Fisher information in the subspace, scaled by
+    the variance factor when above 1, with the delay convention applied."""
+    m = st.model
+    d = np.asarray(cs.resolution)[_kind_index(m)]
+    w, gamma = _weights(st, cs, 1.0, prior_nlos)
+    info, _, _ = _normal_equations(st, w, 0.0, cs.chunk)
+    res = st.residuals(st.theta, st.u, st.b)
+    dof = max(float(np.sum(gamma)) - basis.shape[1] - st.rho.shape[0] * m.n_local, 1.0)
+    vf = float(np.sum(w * res * res)) / dof
+    space = d[:, None] * basis
+    cov = space @ np.linalg.pinv(space.T @ info @ space) @ space.T * max(vf, 1.0)
+    if trade_gauge:
+        mmat = np.eye(m.n_global) + np.outer(_delay_trade(m), _tx_mean(m))
+        cov = mmat @ cov @ mmat.T
+    return np.sqrt(np.clip(np.diag(cov), 0.0, None)), cov, vf, info, gamma
+
+
+def _tx_mean(m: BundleModel) -> FloatArray:
+    a = np.zeros(m.n_global)
+    a[m.sl_tx] = 1.0 / m.na
+    return a
+
+
+def _trade_shifted(m: BundleModel, theta: FloatArray) -> FloatArray:
+    """θ moved along the delay trade so that the transmit delays keep their nominal mean
+    (the common part goes to the receive delays; no range changes)."""
+    return theta + _delay_trade(m) * float(_tx_mean(m) @ (theta - m.nominal))
+
+
+def _kind_index(m: BundleModel) -> IntArray:
+    index = {k: i for i, k in enumerate(KINDS)}
+    return np.array([index[str(k)] for k in m.kinds], dtype=np.int64)
+
+
+def _restart_bad_rounds(st: _State, cs: CalibrationSettings, gamma: FloatArray) -> int:
+    """Solve again, cold, the rounds whose locals sit in a wrong basin (a mirror image, a
+    track that was lost with the nominal body): those with more than one range rejected
+    as NLOS although its quality byte looked like line of sight. The single-round solver
+    (``production``, its global initialiser) runs on the current body with the delays
+    removed from the ranges; a round takes its solution when that fits it better.
+    Returns the rounds restarted."""
+    from solver.api import Measurements
+    from solver.kinematics import unit_vectors
+    from solver.registry import make_solver
+
+    m = st.model
+    suspect = (gamma < 0.5) & st.finite & (st.quality >= cs.tracker.quality_mid)
+    bad = np.flatnonzero(suspect.sum(axis=(1, 2)) > 1)
+    if bad.size == 0:
+        return 0
+    body = m.body_of(st.theta)
+    solver = make_solver("production", body)
+    _, _, rx, tx = m.unpack(st.theta)
+    delay = m.m_per_tick * ((rx - m.nominal[m.sl_rx])[None, :]
+                            + (tx - m.nominal[m.sl_tx])[:, None])
+    sig2 = m.body.sigma_matrix ** 2
+    restarted = 0
+    for t in bad.tolist():
+        old = st.residuals(st.theta, st.u[t:t + 1], st.b[t:t + 1], slice(t, t + 1))[0]
+        r = solver.solve(Measurements(ranges_m=st.rho[t] - delay, quality=st.quality[t]), None)
+        if not bool(np.all(r.valid)):
+            continue
+        u = unit_vectors(r.angles.azimuth, r.angles.polar)[None]
+        b = np.array([[r.offsets_m.get(g, 0.0) for g in body.groups]]).reshape(1, m.ng)
+        new = st.residuals(st.theta, u, b, slice(t, t + 1))[0]
+        # compare robustly: the sum of the smaller squared normalised residuals
+        if _robust_sum(new ** 2 / sig2) < _robust_sum(old ** 2 / sig2):
+            st.u[t], st.b[t] = u[0], b[0]
+            restarted += 1
+    return restarted
+
+
+def _robust_sum(z2: FloatArray) -> float:
+    return float(np.sum(np.minimum(z2, 25.0)))
 
 
 def _align_rotation(st: _State) -> None:
