@@ -182,6 +182,7 @@ class Daemon:
             "deadline_s": self.pipeline.deadline_budget_s(period),
             "predictor_resets": dict(self.pipeline.resets),
             "tracker": self.pipeline.tracker_status(),
+            "model_fit": self.pipeline.model_fit.status(),
             "latency_us": lp.latency_us.summary(),
             "solve_us": lp.solve_us.summary(),
             "iterations": lp.iterations.summary(),

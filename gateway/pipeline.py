@@ -62,6 +62,10 @@ class Pipeline:
 
         geometry = body_geometry(cfg.body)
         self._mirror = MirrorCheck(cfg.body, geometry) if geometry.has_mirror else None
+        from gateway.model_fit import ModelFit
+
+        #: the windowed χ² of the residuals: does the body still fit (docs/zenoh-api.md)
+        self.model_fit = ModelFit(cfg.body, cfg.tracker.settings().nlos_prior_table())
         self._row = {rid: k for k, rid in enumerate(self.body.radio_ids)}
         self._names = self.body.agent_names
         self._ids = self.body.radio_ids
@@ -207,6 +211,7 @@ class Pipeline:
         else:
             self._invalid_run += 1
         self._last_t = t
+        self.model_fit.update(t, meas, track.raw if track is not None else result)
         twin = None
         if self._mirror is not None:
             fresh = None if track is None else np.array([s == "init" for s in track.state])
