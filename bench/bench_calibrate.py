@@ -31,7 +31,10 @@ body's, ≥ 95 % within 3σ over 20 seeds (``--seeds``; the default runs fewer t
 time and says so).
 
 Usage: ``python bench/bench_calibrate.py [--cases synchronous,asynchronous] [--seeds 3]
-[--rounds 6000] [--json bench/out/calibrate.json]``
+[--rounds 6000] [--json bench/out/calibrate.json] [--plot docs/img/calibration-residuals.png]``
+
+The plot: the second session's per-round range residual with the nominal and the
+calibrated body (first synchronous wearer).
 """
 
 from __future__ import annotations
@@ -79,12 +82,17 @@ def _session(case: str, seed: int, wearer_seed: int, rounds: int,
     return data, truths, hub.body
 
 
-def _track(cfg: GatewayConfig, data: bytes) -> dict[int, np.ndarray]:
+def _track(cfg: GatewayConfig, data: bytes,
+           residuals: list[tuple[float, float]] | None = None) -> dict[int, np.ndarray]:
+    """Tracked positions by seq (rounds with every agent valid); with ``residuals``, also
+    (hub time, mean over agents of the single-round solve's range residual RMS)."""
     out: dict[int, np.ndarray] = {}
 
     def on_round(r: RoundResult, d: Delivery) -> None:
         if bool(np.all(r.solution.valid)):
             out[r.seq] = np.array(r.solution.positions_m)
+            if residuals is not None and r.track is not None:
+                residuals.append((r.hub_time_s, float(np.mean(r.track.raw_residual_m))))
 
     replay(cfg, [data], on_round)
     return out
@@ -149,8 +157,10 @@ def _invariant_sigmas(body: Body, theta: np.ndarray, cov: np.ndarray,
     return np.sqrt(np.clip(np.einsum("ip,pq,iq->i", jac, cov, jac), 0.0, None))
 
 
-def run_case(case: str, seed: int, rounds: int) -> dict[str, Any]:
-    """One wearer: calibrate on session 1, track session 2; the figures as a dict."""
+def run_case(case: str, seed: int, rounds: int, plot: Path | None = None) -> dict[str, Any]:
+    """One wearer: calibrate on session 1, track session 2; the figures as a dict. With
+    ``plot``, the second session's residuals with the nominal and the calibrated body
+    are drawn there."""
     delays_tx = 25.0 if case != "synchronous" else 0.0
     pert = WearerPerturbation(limbs=0.02, anchors=0.01, rx_delays=25.0, tx_delays=delays_tx)
     nominal = builtin_body("paper_arm").with_clock_case(case)
@@ -178,11 +188,15 @@ def run_case(case: str, seed: int, rounds: int) -> dict[str, Any]:
     err_est = estimate - truth
     within3 = np.abs(err_est) <= 3 * sig
     rot = _kabsch(res.body.anchor_positions, true_body.anchor_positions)
+    res_nom: list[tuple[float, float]] = []
+    res_cal: list[tuple[float, float]] = []
     rmse = {
-        "nominal": _rmse(_track(cfg, d2), truths2),
+        "nominal": _rmse(_track(cfg, d2, res_nom), truths2),
         "true": _rmse(_track(replace(cfg, body=true_body), d2), truths2),
     }
-    cal_track = _track(replace(cfg, body=res.body), d2)
+    cal_track = _track(replace(cfg, body=res.body), d2, res_cal)
+    if plot is not None:
+        _plot(plot, res_nom, res_cal, case, nominal.range_sigma_m)
     rmse["calibrated"] = _rmse(cal_track, truths2)
     rmse["calibrated_aligned"] = _rmse(cal_track, truths2, rot)
     kinds = {"length": [i for i, n in enumerate(names) if n.endswith(".length")],
@@ -202,6 +216,40 @@ def run_case(case: str, seed: int, rounds: int) -> dict[str, Any]:
     }
 
 
+def _plot(path: Path, nominal: list[tuple[float, float]], calibrated: list[tuple[float, float]],
+          case: str, sigma_m: float) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, (ax, axh) = plt.subplots(1, 2, figsize=(11, 3.8), width_ratios=(2.2, 1))
+    t0 = min(t for t, _ in nominal + calibrated)
+    bins = np.logspace(-4, -0.7, 60)
+    for data, label, color in ((nominal, "nominal body", "tab:red"),
+                               (calibrated, "calibrated body", "tab:blue")):
+        t = np.array([x[0] for x in data]) - t0
+        r = np.array([x[1] for x in data])
+        ax.plot(t, r * 1e3, ".", ms=1.5, color=color, label=f"{label} (median "
+                f"{np.median(r) * 1e3:.1f} mm)")
+        axh.hist(r, bins=bins, histtype="step", color=color, label=label)
+    for a in (ax,):
+        a.axhline(sigma_m * 1e3, color="k", lw=0.8, ls="--", label="ranging σ")
+        a.set_yscale("log")
+        a.set_xlabel("time in the second session (s)")
+        a.set_ylabel("range residual RMS per round (mm)")
+        a.legend(loc="upper right", fontsize=8, markerscale=6)
+    axh.set_xscale("log")
+    axh.set_xlabel("range residual RMS per round (m)")
+    axh.set_ylabel("rounds")
+    fig.suptitle(f"Tracking a new session of a simulated wearer ({case} clocks): before "
+                 "and after uwb-gateway calibrate", fontsize=10)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
 def main(argv: list[str] | None = None) -> int:
     """Run the benchmark; 0 when every target is met, 1 otherwise."""
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
@@ -210,13 +258,17 @@ def main(argv: list[str] | None = None) -> int:
                     help="wearers per case (the issue's σ-honesty target asks 20)")
     ap.add_argument("--rounds", type=int, default=6000)
     ap.add_argument("--json", default=str(ROOT / "bench" / "out" / "calibrate.json"))
+    ap.add_argument("--plot", default=str(ROOT / "docs" / "img" / "calibration-residuals.png"),
+                    help="residual plot of the first synchronous wearer ('' for none)")
     args = ap.parse_args(argv)
     runs = []
     ok = True
     for case in args.cases.split(","):
         case_runs = []
         for seed in range(1, args.seeds + 1):
-            r = run_case(case, seed, args.rounds)
+            plot = Path(args.plot) if (args.plot and seed == 1
+                                       and case == "synchronous") else None
+            r = run_case(case, seed, args.rounds, plot)
             case_runs.append(r)
             rm = r["rmse_m"]
             print(f"{case:12s} seed {seed}: max error length {r['max_error']['length_mm']:.2f} "

@@ -25,9 +25,9 @@ from typing import Any
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
+from gateway.calibration import model_fit_checks  # noqa: E402
 from gateway.config import default_config  # noqa: E402
 from gateway.pipeline import Pipeline  # noqa: E402
-from gateway.replay import replay  # noqa: E402
 from sim_device.hub import SimConfig, SimulatedHub  # noqa: E402
 from solver.body import Body, builtin_body  # noqa: E402
 
@@ -47,7 +47,7 @@ def _session(nominal: Body, simulated: Body, seconds: float, seed: int,
     """Status checks once per simulated second, and the seconds spent in
     ``ModelFit.update`` and in ``Pipeline.process`` altogether."""
     hub = SimulatedHub(SimConfig(body=simulated, motion=motion, seed=seed))
-    data, truths = hub.stream(int(seconds * 100))
+    data, _ = hub.stream(int(seconds * 100))
     cfg = replace(default_config(), body=nominal)
     pipe = Pipeline(cfg)
     spent = {"fit": 0.0, "all": 0.0}
@@ -67,16 +67,8 @@ def _session(nominal: Body, simulated: Body, seconds: float, seed: int,
 
     pipe.model_fit.update = timed_update  # type: ignore[method-assign]
     pipe.process = timed_process  # type: ignore[method-assign]
-    t0 = truths[0].hub_time_s
-    checks: list[tuple[float, dict[str, Any]]] = []
-
-    def on_round(r: Any, d: Any) -> None:
-        t = r.hub_time_s - t0
-        if not checks or t >= checks[-1][0] + 1.0:
-            checks.append((t, pipe.model_fit.status()))
-
-    replay(cfg, [data], on_round, pipeline=pipe)
-    return checks[1:], spent["fit"], spent["all"]
+    checks = model_fit_checks(cfg, [data], pipeline=pipe)
+    return checks, spent["fit"], spent["all"]
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -13,7 +13,7 @@ Units: SI; delays in ticks.
 from __future__ import annotations
 
 import math
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
@@ -178,6 +178,30 @@ def run_calibration(cfg: GatewayConfig, captures: Sequence[str | Path],
     return CalibrationOutcome(result=result, body=result.body, accepted=accepted,
                               fit_nominal_m=fit_nom, fit_calibrated_m=fit_cal,
                               rounds_total=sum(t.rounds for t in tracks))
+
+
+def model_fit_checks(cfg: GatewayConfig, chunks: Iterable[bytes], every_s: float = 1.0,
+                     pipeline: Pipeline | None = None) -> list[tuple[float, dict[str, Any]]]:
+    """Replay a capture and read ``model_fit`` as the daemon publishes it: once per
+    ``every_s`` of hub time (s since the first round, the status), the first check left
+    out (a window of one round).
+
+    Raises:
+        CaptureError: a file of the capture cannot be read.
+    """
+    pipe = pipeline or Pipeline(cfg)
+    out: list[tuple[float, dict[str, Any]]] = []
+    start: list[float] = []
+
+    def on_round(r: RoundResult, d: Delivery) -> None:
+        if not start:
+            start.append(r.hub_time_s)
+        t = r.hub_time_s - start[0]
+        if not out or t >= out[-1][0] + every_s:
+            out.append((t, pipe.model_fit.status()))
+
+    replay(cfg, chunks, on_round, pipeline=pipe)
+    return out[1:]
 
 
 def report_dict(outcome: CalibrationOutcome, captures: Sequence[str | Path]) -> dict[str, Any]:

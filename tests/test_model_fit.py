@@ -10,10 +10,9 @@ from typing import Any
 import numpy as np
 import pytest
 
+from gateway.calibration import model_fit_checks
 from gateway.config import default_config
 from gateway.model_fit import ModelFit
-from gateway.pipeline import Pipeline
-from gateway.replay import replay
 from sim_device.hub import SimConfig, SimulatedHub
 from solver.api import Measurements
 from solver.body import Body, builtin_body
@@ -35,19 +34,8 @@ def _checks(nominal: Body, simulated: Body, seconds: float, seed: int,
     """Replay a capture of ``simulated`` tracked with ``nominal``; the ``model_fit``
     status once per second of hub time, as the daemon publishes it."""
     hub = SimulatedHub(SimConfig(body=simulated, motion=motion, seed=seed))
-    data, truths = hub.stream(int(seconds * 100))
-    cfg = replace(default_config(), body=nominal)
-    pipe = Pipeline(cfg)
-    t0 = truths[0].hub_time_s
-    out: list[tuple[float, dict[str, Any]]] = []
-
-    def on_round(r: Any, d: Any) -> None:
-        t = r.hub_time_s - t0
-        if not out or t >= out[-1][0] + 1.0:
-            out.append((t, pipe.model_fit.status()))
-
-    replay(cfg, [data], on_round, pipeline=pipe)
-    return out[1:]
+    data, _ = hub.stream(int(seconds * 100))
+    return model_fit_checks(replace(default_config(), body=nominal), [data])
 
 
 @pytest.mark.parametrize("case", ["asynchronous", "synchronous"])
