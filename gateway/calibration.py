@@ -41,6 +41,10 @@ from solver.calibrate import (
 )
 from solver.kinematics import unit_vectors
 
+#: Refinements from the calibrated body (each: one more tracking of the captures and
+#: one more bundle adjustment), kept while they fit better.
+REFINE_PASSES = 1
+
 
 class CalibrationFailed(GatewayError):
     """A capture cannot be used for calibration, or the calibration failed; the message
@@ -148,24 +152,40 @@ def run_calibration(cfg: GatewayConfig, captures: Sequence[str | Path],
         CalibrationFailed: a capture is unusable, or the bundle adjustment cannot run.
     """
     say = progress or (lambda _line: None)
-    tracks = []
-    for cap in captures:
-        say(f"calibrate: tracking {cap} with the nominal body {cfg.body.name}")
-        tr = track_capture(cfg, cap)
-        say(f"calibrate: {cap}: {tr.data.n_rounds} of {tr.rounds} rounds usable, median "
-            f"residual {tr.median_residual_m * 1e3:.2f} mm")
-        tracks.append(tr)
+    tracks = _track_all(cfg, captures, say, f"the nominal body {cfg.body.name}")
     try:
         result = calibrate(cfg.body, [t.data for t in tracks], M_PER_TICK, settings, say)
     except CalibrationError as exc:
         raise CalibrationFailed(str(exc)) from exc
     fit_nom = float(np.mean([t.median_residual_m for t in tracks]))
-    cal_cfg = replace(cfg, body=result.body)
-    fits = []
-    for cap in captures:
-        say(f"calibrate: checking {cap} with the calibrated body")
-        fits.append(track_capture(cal_cfg, cap).median_residual_m)
-    fit_cal = float(np.mean(fits))
+    # A nominal body far off leaves many rounds untracked and others poorly started: track
+    # again with the calibrated body and refine from it, with every round it tracks
+    # (ranges back in the nominal delays' convention; the nominal body stays the
+    # reference of priors, gauge and verdicts), while that fits the sessions better.
+    best, fit_cal = result, math.inf
+    for k in range(REFINE_PASSES + 1):
+        try:
+            again = _track_all(replace(cfg, body=result.body), captures, say,
+                               "the calibrated body")
+        except CalibrationFailed as exc:
+            say(f"calibrate: {exc}")
+            break
+        fit = float(np.mean([t.median_residual_m for t in again]))
+        if not fit < fit_cal:
+            say("calibrate: the refinement does not fit better; the previous body is kept")
+            break
+        best, fit_cal = result, fit
+        if k == REFINE_PASSES:
+            break
+        say("calibrate: refining from the calibrated body")
+        try:
+            result = calibrate(cfg.body, [_to_nominal(t.data, result.body, cfg.body)
+                                          for t in again], M_PER_TICK, settings, say,
+                               start=result.body)
+        except CalibrationError as exc:
+            say(f"calibrate: the refinement failed: {exc}")
+            break
+    result = best
     accepted = fit_cal <= fit_nom or not math.isfinite(fit_nom)
     say(f"calibrate: median residual {fit_nom * 1e3:.3f} mm nominal, "
         f"{fit_cal * 1e3:.3f} mm calibrated: "
@@ -178,6 +198,30 @@ def run_calibration(cfg: GatewayConfig, captures: Sequence[str | Path],
     return CalibrationOutcome(result=result, body=result.body, accepted=accepted,
                               fit_nominal_m=fit_nom, fit_calibrated_m=fit_cal,
                               rounds_total=sum(t.rounds for t in tracks))
+
+
+def _track_all(cfg: GatewayConfig, captures: Sequence[str | Path],
+               say: Callable[[str], None], which: str) -> list[SessionTrack]:
+    out = []
+    for cap in captures:
+        say(f"calibrate: tracking {cap} with {which}")
+        tr = track_capture(cfg, cap)
+        say(f"calibrate: {cap}: {tr.data.n_rounds} of {tr.rounds} rounds usable, median "
+            f"residual {tr.median_residual_m * 1e3:.2f} mm")
+        out.append(tr)
+    return out
+
+
+def _to_nominal(data: CalibrationData, used: Body, nominal: Body) -> CalibrationData:
+    """Ranges the driver converted with ``used``'s delays, as it would have with
+    ``nominal``'s (a group's coarse reference moves with them, which its per-round offset
+    absorbs: the offsets are left to be refitted)."""
+    rx = np.array([a.rx_delay_ticks - b.rx_delay_ticks
+                   for a, b in zip(used.anchors, nominal.anchors, strict=True)])
+    tx = np.array([a.tx_delay_ticks - b.tx_delay_ticks
+                   for a, b in zip(used.agents, nominal.agents, strict=True)])
+    shift = M_PER_TICK * (rx[None, :] + tx[:, None])
+    return replace(data, ranges_m=data.ranges_m + shift[None], offsets_m=None)
 
 
 def model_fit_checks(cfg: GatewayConfig, chunks: Iterable[bytes], every_s: float = 1.0,
