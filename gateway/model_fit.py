@@ -17,7 +17,8 @@ alarm alone (their share is small for a body that fits: a few per cent, each add
 most ``CAP``); the expectation is capped the same way.
 
 Alarm: χ²_i above the (1 − ``alpha``) quantile of χ²(E_i) and χ²_i / E_i above
-``min_ratio``, with at least ``min_expected`` degrees of freedom in the window. Checked
+``min_ratio``, with at least ``min_expected`` degrees of freedom in the window; the
+suspects are listed worst fit (highest ratio) first. Checked
 when :meth:`ModelFit.status` is called (the daemon's status, once a second): with the
 defaults a correct body raised no alarm over 10 simulated minutes, and a 1 cm anchor
 displacement was flagged within 10 s (``tests/test_model_fit.py``).
@@ -38,12 +39,16 @@ from scipy.stats import chi2
 
 from solver.api import Measurements, SolveResult
 from solver.body import Body
-from solver.kinematics import group_matrix, range_jacobian
+from solver.calibrate import BundleModel, tangent_bases
+from solver.kinematics import unit_vectors
 
 FloatArray = NDArray[np.float64]
 
 #: Cap on one squared normalised residual (σ²): a 5 σ range counts as 5 σ.
 CAP = 25.0
+#: Rounds evaluated together (numpy's per-call cost shared; at 100 Hz a quarter second,
+#: and every status evaluates what is pending).
+BATCH = 25
 
 _log = logging.getLogger(__name__)
 
@@ -76,64 +81,104 @@ class ModelFit:
         self.body = body
         self.settings = settings or ModelFitSettings()
         self._nlos_ok = np.asarray(nlos_prior) <= self.settings.nlos_prior_max
-        self._g = group_matrix(body)
+        # the range model and its Jacobians, vectorised over rounds (the nominal body's
+        # own delays: the driver removed them, so the model adds none)
+        self._model = BundleModel(body, 1.0)
         self._sigma = body.sigma_matrix
         self._groups = body.groups
         nr = body.n_anchors
         self._rounds: deque[tuple[float, FloatArray, FloatArray]] = deque()
+        self._pending: list[tuple[float, FloatArray, NDArray[np.bool_], FloatArray,
+                                  FloatArray, FloatArray]] = []
         self._chi2 = np.zeros(nr)
         self._expected = np.zeros(nr)
         self._last_log_t: float | None = None
         self.alarms = 0
 
     def update(self, t_s: float, meas: Measurements, raw: SolveResult) -> None:
-        """Add one round: its hub time (s), ranges and single-round solve."""
-        z2, ex = self.round_terms(meas, raw)
-        self._rounds.append((t_s, z2, ex))
-        self._chi2 += z2
-        self._expected += ex
-        horizon = t_s - self.settings.window_s
-        while self._rounds and self._rounds[0][0] < horizon:
-            _, a, b = self._rounds.popleft()
-            self._chi2 -= a
-            self._expected -= b
+        """Add one round: its hub time (s), ranges and single-round solve. Rounds are
+        evaluated in batches of :data:`BATCH` (and before every :meth:`status`)."""
+        item = self._item(t_s, meas, raw)
+        if item is not None:
+            self._pending.append(item)
+        if len(self._pending) >= BATCH:
+            self._flush()
 
     def round_terms(self, meas: Measurements, raw: SolveResult) -> tuple[FloatArray,
                                                                          FloatArray]:
-        """Per anchor, the round's capped squared normalised residuals and their
+        """Per anchor, one round's capped squared normalised residuals and their
         expectations (both zero where nothing counts)."""
-        body = self.body
-        na, nr = body.n_agents, body.n_anchors
-        zero = np.zeros(nr)
+        item = self._item(0.0, meas, raw)
+        if item is None:
+            zero = np.zeros(self.body.n_anchors)
+            return zero, zero
+        z2, ex = self._terms([item])
+        return z2[0], ex[0]
+
+    def _item(self, t_s: float, meas: Measurements, raw: SolveResult
+              ) -> tuple[float, FloatArray, NDArray[np.bool_], FloatArray, FloatArray,
+                         FloatArray] | None:
+        """What a round contributes, or None when nothing of it counts."""
         rho = np.asarray(meas.ranges_m, dtype=np.float64)
         use = np.isfinite(rho) & np.asarray(raw.valid, dtype=bool)[:, None]
         if meas.quality is not None:
             use &= self._nlos_ok[np.asarray(meas.quality, dtype=np.int64)]
-        if not use.any() or raw.status == "lost":
-            return zero, zero
-        pos = np.asarray(raw.positions_m, dtype=np.float64)
-        if not np.all(np.isfinite(pos[raw.valid])):
-            return zero, zero
-        d = np.linalg.norm(pos[:, None, :] - body.anchor_positions[None], axis=-1)
-        off = np.array([raw.offsets_m.get(g, 0.0) for g in self._groups])
-        b = self._g @ off if off.size else np.zeros(na * nr)
-        sigma = (self._sigma if meas.sigma_m is None else np.asarray(meas.sigma_m))
-        z = ((rho - d).ravel() - b) / sigma.ravel()
-        rows = np.flatnonzero(use.ravel())
-        x = np.concatenate([range_jacobian(body, raw.angles.azimuth, raw.angles.polar),
-                            self._g], axis=1)[rows] / sigma.ravel()[rows, None]
-        # unknowns seen by no used range (an agent left out, a group without ranges)
-        x = x[:, np.any(x != 0.0, axis=0)]
-        h = np.einsum("ij,ij->i", x, np.linalg.pinv(x).T)  # diag of X X⁺
-        z2 = np.minimum(z[rows] ** 2, CAP)
-        ex = np.clip(1.0 - h, 0.0, 1.0)
-        anchor = rows % nr
-        return (np.bincount(anchor, weights=z2, minlength=nr).astype(np.float64),
-                np.bincount(anchor, weights=ex, minlength=nr).astype(np.float64))
+        if raw.status == "lost" or not use.any():
+            return None
+        u = unit_vectors(np.asarray(raw.angles.azimuth), np.asarray(raw.angles.polar))
+        if not np.all(np.isfinite(u[raw.valid])):
+            return None
+        u = np.where(np.isfinite(u), u, np.array([0.0, 0.0, 1.0]))
+        off = np.array([raw.offsets_m.get(g, 0.0) for g in self._groups], dtype=np.float64)
+        sigma = self._sigma if meas.sigma_m is None else np.asarray(meas.sigma_m, np.float64)
+        return (t_s, np.where(use, rho, 0.0), use, u, np.nan_to_num(off), sigma)
+
+    def _terms(self, items: list[tuple[float, FloatArray, NDArray[np.bool_], FloatArray,
+                                       FloatArray, FloatArray]]
+               ) -> tuple[FloatArray, FloatArray]:
+        """Per round and anchor (T, nr): capped squared normalised residuals and their
+        expectations 1 − h (h: the leverage of the round's weighted least-squares fit of
+        angles and offsets)."""
+        m = self._model
+        rho = np.stack([it[1] for it in items])
+        use = np.stack([it[2] for it in items])
+        u = np.stack([it[3] for it in items])
+        b = np.stack([it[4] for it in items]).reshape(len(items), m.ng)
+        sigma = np.stack([it[5] for it in items])
+        z = np.where(use, (rho - m.predict(m.nominal, u, b)) / sigma, 0.0)
+        jl, _ = m.jacobians(m.nominal, u, tangent_bases(u))
+        t = len(items)
+        w = (use / sigma).reshape(t, -1)
+        x = jl * w[:, :, None]
+        a = np.einsum("tmi,tmj->tij", x, x)
+        # unknowns no used range sees (an agent left out): a ridge keeps them out of h
+        ridge = 1e-12 * np.maximum(np.einsum("tii->ti", a).max(axis=1), 1.0)
+        a[:, np.arange(m.n_local), np.arange(m.n_local)] += ridge[:, None]
+        h = np.einsum("tmi,tmi->tm", x, np.linalg.solve(a, np.swapaxes(x, 1, 2)).swapaxes(1, 2))
+        ex = np.where(use.reshape(t, -1), np.clip(1.0 - h, 0.0, 1.0), 0.0)
+        z2 = np.minimum(z.reshape(t, -1) ** 2, CAP)
+        nr = self.body.n_anchors
+        return (z2.reshape(t, -1, nr).sum(axis=1), ex.reshape(t, -1, nr).sum(axis=1))
+
+    def _flush(self) -> None:
+        if not self._pending:
+            return
+        items, self._pending = self._pending, []
+        z2, ex = self._terms(items)
+        for k, it in enumerate(items):
+            self._rounds.append((it[0], z2[k], ex[k]))
+        self._chi2 += z2.sum(axis=0)
+        self._expected += ex.sum(axis=0)
+        horizon = items[-1][0] - self.settings.window_s
+        while self._rounds and self._rounds[0][0] < horizon:
+            _, c, e = self._rounds.popleft()
+            self._chi2 -= c
+            self._expected -= e
 
     def status(self, now_t_s: float | None = None) -> dict[str, Any]:
         """``model_fit`` of the status (``docs/zenoh-api.md``); logs a warning, at most
         every ``log_every_s`` of hub time, when an anchor's ranges do not fit."""
+        self._flush()
         s = self.settings
         names = [a.name for a in self.body.anchors]
         per = {}
@@ -145,6 +190,7 @@ class ModelFit:
                          "ratio": round(c / e, 3) if e > 0 else None, "alarm": alarm}
             if alarm:
                 suspects.append(name)
+        suspects.sort(key=lambda n: -(per[n]["ratio"] or 0.0))  # the worst fit first
         c_all, e_all = float(self._chi2.sum()), float(self._expected.sum())
         ok = not suspects and not self._alarm(c_all, e_all)
         t = self._rounds[-1][0] if self._rounds else now_t_s

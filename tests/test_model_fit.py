@@ -83,4 +83,4 @@ def test_expectation_is_the_fit_degrees_of_freedom() -> None:
     q[1, 3] = 20
     z2, ex = fit.round_terms(Measurements(ranges_m=d2, quality=q), raw)
     assert ex.sum() == pytest.approx(6 - 6, abs=1e-6)
-    assert np.all(np.abs(ex) < 1e-9)  # each agent: 3 ranges for 3 unknowns
+    assert np.all(np.abs(ex) < 1e-6)  # each agent: 3 ranges for 3 unknowns
