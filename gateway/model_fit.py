@@ -1,0 +1,225 @@
+"""Does the body still fit? A windowed χ² of the normalised range residuals, per anchor.
+
+Every round, the single-round solve's residuals (the round's ranges minus the body's
+distances at the solved pose minus the solved clock offsets) are normalised by the
+ranging σ. For a body that fits, a residual's expected square is 1 − h, h its leverage
+(the diagonal of the weighted least-squares hat matrix of the round, angles and offsets
+together), so over a window the sum of squares of the ranges to anchor i, χ²_i, is
+χ²-distributed with E_i = Σ (1 − h) degrees of freedom. A displaced anchor, a wrong limb
+length or a receive delay that changed makes χ²_i grow; :class:`ModelFit` reports it
+for the whole body and per anchor (so a displaced anchor is named) and says so in a
+rate-limited log line that suggests recalibration (``uwb-gateway calibrate``).
+
+What it leaves out: ranges whose quality byte gives a prior probability of NLOS above
+one half (the tracker's table), and each squared normalised residual is capped at
+:data:`CAP` so that the NLOS receptions a quality byte does not announce cannot raise an
+alarm alone (their share is small for a body that fits: a few per cent, each adding at
+most ``CAP``); the expectation is capped the same way.
+
+Alarm: χ²_i above the (1 − ``alpha``) quantile of χ²(E_i) and χ²_i / E_i above
+``min_ratio``, with at least ``min_expected`` degrees of freedom in the window; the
+suspects are listed worst fit (highest ratio) first. Checked
+when :meth:`ModelFit.status` is called (the daemon's status, once a second): with the
+defaults a correct body raised no alarm over 10 simulated minutes, and a 1 cm anchor
+displacement was flagged within 10 s (``tests/test_model_fit.py``).
+
+Units: SI (m, s); residuals in units of σ.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections import deque
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy.stats import chi2
+
+from solver.api import Measurements, SolveResult
+from solver.body import Body
+from solver.calibrate import BundleModel, tangent_bases
+from solver.kinematics import unit_vectors
+
+FloatArray = NDArray[np.float64]
+
+#: Cap on one squared normalised residual (σ²): a 5 σ range counts as 5 σ.
+CAP = 25.0
+#: Rounds evaluated together (numpy's per-call cost shared; at 100 Hz a quarter second,
+#: and every status evaluates what is pending).
+BATCH = 25
+
+_log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class ModelFitSettings:
+    """Window (s of hub time), false-alarm probability per check, least ratio and degrees
+    of freedom for an alarm, and the least time between two log lines (s)."""
+
+    window_s: float = 10.0
+    alpha: float = 1e-6
+    min_ratio: float = 1.3
+    min_expected: float = 50.0
+    log_every_s: float = 300.0
+    nlos_prior_max: float = 0.5
+
+
+class ModelFit:
+    """The windowed χ² of one body (see the module docstring).
+
+    Args:
+        body: the body the gateway tracks with.
+        nlos_prior: prior probability of NLOS per quality byte (256 values, e.g.
+            :meth:`solver.track.TrackerSettings.nlos_prior_table`).
+        settings: window and alarm settings.
+    """
+
+    def __init__(self, body: Body, nlos_prior: FloatArray,
+                 settings: ModelFitSettings | None = None) -> None:
+        self.body = body
+        self.settings = settings or ModelFitSettings()
+        self._nlos_ok = np.asarray(nlos_prior) <= self.settings.nlos_prior_max
+        # the range model and its Jacobians, vectorised over rounds (the nominal body's
+        # own delays: the driver removed them, so the model adds none)
+        self._model = BundleModel(body, 1.0)
+        self._sigma = body.sigma_matrix
+        self._groups = body.groups
+        nr = body.n_anchors
+        self._rounds: deque[tuple[float, FloatArray, FloatArray]] = deque()
+        self._pending: list[tuple[float, FloatArray, NDArray[np.bool_], FloatArray,
+                                  FloatArray, FloatArray]] = []
+        self._chi2 = np.zeros(nr)
+        self._expected = np.zeros(nr)
+        self._last_log_t: float | None = None
+        self.alarms = 0
+
+    def update(self, t_s: float, meas: Measurements, raw: SolveResult) -> None:
+        """Add one round: its hub time (s), ranges and single-round solve. Rounds are
+        evaluated in batches of :data:`BATCH` (and before every :meth:`status`)."""
+        item = self._item(t_s, meas, raw)
+        if item is not None:
+            self._pending.append(item)
+        if len(self._pending) >= BATCH:
+            self._flush()
+
+    def round_terms(self, meas: Measurements, raw: SolveResult) -> tuple[FloatArray,
+                                                                         FloatArray]:
+        """Per anchor, one round's capped squared normalised residuals and their
+        expectations (both zero where nothing counts)."""
+        item = self._item(0.0, meas, raw)
+        if item is None:
+            zero = np.zeros(self.body.n_anchors)
+            return zero, zero
+        z2, ex = self._terms([item])
+        return z2[0], ex[0]
+
+    def _item(self, t_s: float, meas: Measurements, raw: SolveResult
+              ) -> tuple[float, FloatArray, NDArray[np.bool_], FloatArray, FloatArray,
+                         FloatArray] | None:
+        """What a round contributes, or None when nothing of it counts."""
+        rho = np.asarray(meas.ranges_m, dtype=np.float64)
+        use = np.isfinite(rho) & np.asarray(raw.valid, dtype=bool)[:, None]
+        if meas.quality is not None:
+            use &= self._nlos_ok[np.asarray(meas.quality, dtype=np.int64)]
+        if raw.status == "lost" or not use.any():
+            return None
+        u = unit_vectors(np.asarray(raw.angles.azimuth), np.asarray(raw.angles.polar))
+        if not np.all(np.isfinite(u[raw.valid])):
+            return None
+        u = np.where(np.isfinite(u), u, np.array([0.0, 0.0, 1.0]))
+        off = np.array([raw.offsets_m.get(g, 0.0) for g in self._groups], dtype=np.float64)
+        sigma = self._sigma if meas.sigma_m is None else np.asarray(meas.sigma_m, np.float64)
+        return (t_s, np.where(use, rho, 0.0), use, u, np.nan_to_num(off), sigma)
+
+    def _terms(self, items: list[tuple[float, FloatArray, NDArray[np.bool_], FloatArray,
+                                       FloatArray, FloatArray]]
+               ) -> tuple[FloatArray, FloatArray]:
+        """Per round and anchor (T, nr): capped squared normalised residuals and their
+        expectations 1 − h (h: the leverage of the round's weighted least-squares fit of
+        angles and offsets)."""
+        m = self._model
+        rho = np.stack([it[1] for it in items])
+        use = np.stack([it[2] for it in items])
+        u = np.stack([it[3] for it in items])
+        b = np.stack([it[4] for it in items]).reshape(len(items), m.ng)
+        sigma = np.stack([it[5] for it in items])
+        z = np.where(use, (rho - m.predict(m.nominal, u, b)) / sigma, 0.0)
+        jl, _ = m.jacobians(m.nominal, u, tangent_bases(u))
+        t = len(items)
+        w = (use / sigma).reshape(t, -1)
+        x = jl * w[:, :, None]
+        a = np.einsum("tmi,tmj->tij", x, x)
+        # unknowns no used range sees (an agent left out): a ridge keeps them out of h
+        ridge = 1e-12 * np.maximum(np.einsum("tii->ti", a).max(axis=1), 1.0)
+        a[:, np.arange(m.n_local), np.arange(m.n_local)] += ridge[:, None]
+        h = np.einsum("tmi,tmi->tm", x, np.linalg.solve(a, np.swapaxes(x, 1, 2)).swapaxes(1, 2))
+        ex = np.where(use.reshape(t, -1), np.clip(1.0 - h, 0.0, 1.0), 0.0)
+        z2 = np.minimum(z.reshape(t, -1) ** 2, CAP)
+        nr = self.body.n_anchors
+        return (z2.reshape(t, -1, nr).sum(axis=1), ex.reshape(t, -1, nr).sum(axis=1))
+
+    def _flush(self) -> None:
+        if not self._pending:
+            return
+        items, self._pending = self._pending, []
+        z2, ex = self._terms(items)
+        for k, it in enumerate(items):
+            self._rounds.append((it[0], z2[k], ex[k]))
+        self._chi2 += z2.sum(axis=0)
+        self._expected += ex.sum(axis=0)
+        horizon = items[-1][0] - self.settings.window_s
+        while self._rounds and self._rounds[0][0] < horizon:
+            _, c, e = self._rounds.popleft()
+            self._chi2 -= c
+            self._expected -= e
+
+    def status(self, now_t_s: float | None = None) -> dict[str, Any]:
+        """``model_fit`` of the status (``docs/zenoh-api.md``); logs a warning, at most
+        every ``log_every_s`` of hub time, when an anchor's ranges do not fit."""
+        self._flush()
+        s = self.settings
+        names = [a.name for a in self.body.anchors]
+        per = {}
+        suspects = []
+        for i, name in enumerate(names):
+            c, e = float(self._chi2[i]), float(self._expected[i])
+            alarm = self._alarm(c, e)
+            per[name] = {"chi2": round(c, 2), "expected": round(e, 2),
+                         "ratio": round(c / e, 3) if e > 0 else None, "alarm": alarm}
+            if alarm:
+                suspects.append(name)
+        suspects.sort(key=lambda n: -(per[n]["ratio"] or 0.0))  # the worst fit first
+        c_all, e_all = float(self._chi2.sum()), float(self._expected.sum())
+        ok = not suspects and not self._alarm(c_all, e_all)
+        t = self._rounds[-1][0] if self._rounds else now_t_s
+        if not ok:
+            self.alarms += 1
+            if t is not None and (self._last_log_t is None
+                                  or t - self._last_log_t >= s.log_every_s):
+                self._last_log_t = t
+                worst = ", ".join(f"{n} (χ² {per[n]['chi2']:.0f} for "
+                                  f"{per[n]['expected']:.0f} expected)" for n in suspects)
+                _log.warning("model_fit: the ranges fit the body worse than their noise "
+                             "over the last %.0f s%s; the harness may have moved or the "
+                             "body is not this wearer's: recalibrate (uwb-gateway "
+                             "calibrate, docs/calibration.md)", s.window_s,
+                             f" at {worst}" if worst else "")
+        return {
+            "window_s": s.window_s,
+            "rounds": len(self._rounds),
+            "chi2": round(c_all, 2),
+            "expected": round(e_all, 2),
+            "ratio": round(c_all / e_all, 3) if e_all > 0 else None,
+            "ok": ok,
+            "suspect_anchors": suspects,
+            "per_anchor": per,
+        }
+
+    def _alarm(self, c: float, e: float) -> bool:
+        s = self.settings
+        if e < s.min_expected:
+            return False
+        return c > e * s.min_ratio and c > float(chi2.isf(s.alpha, e))
+
