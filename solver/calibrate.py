@@ -16,7 +16,7 @@ A sparse bundle adjustment over every round of one or more captures:
   O(rounds) and the reduced system has only the body's size.
 * **Robust weights**: each range's weight is σ⁻² times its posterior probability of line
   of sight under the tracker's mixture (the exponentially modified Gaussian,
-  ``solver.track_kernel._los_gamma``; prior from the quality byte,
+  ``solver.kernels.track._los_gamma``; prior from the quality byte,
   :meth:`solver.track.TrackerSettings.nlos_prior_table`), re-computed every outer
   iteration (EM). The nominal body may be centimetres off, which that mixture would read
   as NLOS; the line-of-sight width therefore starts wide and is annealed down to σ
@@ -46,15 +46,14 @@ from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
-from numba import njit
 from numpy.typing import NDArray
 from scipy.linalg import null_space
 from scipy.stats import chi2
 
 from solver.body import ANCHOR_CLOCK, Body
 from solver.errors import SolverError
+from solver.kernels.track import los_weights as _los_weights
 from solver.track import TrackerSettings
-from solver.track_kernel import _los_gamma
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
@@ -198,14 +197,6 @@ class CalibrationResult:
     rounds: int
     iterations: int
     converged: bool
-
-
-@njit(cache=True, nogil=True)
-def _los_weights(e: FloatArray, v: FloatArray, prior: FloatArray, mu: float,
-                 out: FloatArray) -> None:  # pragma: no cover - compiled
-    """Line-of-sight responsibilities of residuals e (m) with variances v (m²)."""
-    for k in range(e.size):
-        out.flat[k] = _los_gamma(e.flat[k], v.flat[k], prior.flat[k], mu)
 
 
 class BundleModel:

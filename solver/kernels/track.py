@@ -236,6 +236,15 @@ def _los_gamma(e: float, v: float, prior_nlos: float, mu: float) -> float:
 
 
 @kernel
+def los_weights(e: Arr, v: Arr, prior: Arr, mu: float, out: Arr) -> None:
+    """:func:`_los_gamma` of every residual ``e`` (m) with variance ``v`` (m²) and prior
+    probability of NLOS ``prior``, into ``out`` (same shape; for the calibration's
+    bundle adjustment, :mod:`solver.calibrate`)."""
+    for k in range(e.size):
+        out.flat[k] = _los_gamma(e.flat[k], v.flat[k], prior.flat[k], mu)
+
+
+@kernel
 def _forward(c: int, comp_ptr: Arr, comp_agents: Arr, loc: Arr, parent: Arr, base: Arr,
         lengths: Arr, Up: Arr, Ep: Arr, dpos: Arr, u_it: Arr, pos: Arr, ju: Arr) -> None:
     """Directions, positions and direction Jacobians of component c at error state
