@@ -6,14 +6,18 @@ Setups:
   * full: 8 anchors × 16 agents in 4 clock groups plus synchronised agents.
 
 For each it prints rounds/s and MB/s of the decoder alone and of decoder + range
-conversion, and compares them, as ratios, with two baselines measured or computed in
-the same run:
+conversion, for the Python driver (``StreamDecoder`` + ``RangeConverter``) and the
+compiled one (``drivers.compiled.CompiledDriver``, which must give the same output:
+checked here on the benchmark's stream), and compares them, as ratios, with baselines
+measured or computed in the same run:
+  * "python": the Python driver, the baseline of the compiled one;
   * "link": what a 921,600 baud 8N1 line can carry (bytes/s ÷ 10 bits per byte ÷ wire
     bytes per round);
   * "naive": a straightforward per-byte Python decoder (the usual first implementation:
     a byte loop doing COBS, then the same CRC check and parser).
 
-Goal: ≥ 20,000 rounds/s for the paper setup (≈ 17× the link's ≈ 1,150 rounds/s).
+Goals (issue 13): compiled decode + ranges ≥ 200,000 rounds/s for the paper setup and
+≥ 30,000 for the full body; the Python driver's old goal was ≥ 20,000 (paper).
 
 Usage: .venv/bin/python bench/bench_decoder.py [--rounds N] [--repeat K] [--quick]
 """
@@ -32,12 +36,15 @@ sys.path[:0] = [str(ROOT), str(ROOT / "tests")]
 from drivers_helpers import HubModel, SimClock, paper_distances, random_distances  # noqa: E402
 
 from drivers import cobs  # noqa: E402
+from drivers.compiled import CompiledDriver  # noqa: E402
 from drivers.decoder import StreamDecoder  # noqa: E402
 from drivers.protocol import RangingRound, encode_frame, parse  # noqa: E402
-from drivers.ranges import RangeConverter  # noqa: E402
+from drivers.ranges import RangeConfig, RangeConverter  # noqa: E402
 
 BAUD = 921_600
-GOAL_ROUNDS_S = 20_000.0
+GOAL_ROUNDS_S = 20_000.0  # the Python driver, paper setup
+#: the compiled driver (issue 13, item 4), decode + ranges, rounds/s
+COMPILED_GOALS = {"paper": 200_000.0, "full": 30_000.0}
 CHUNK = 4096  # bytes per feed(): what a serial read at this rate typically returns
 
 
@@ -148,8 +155,26 @@ def bench(name: str, hub: HubModel, n_rounds: int, repeat: int) -> dict[str, flo
                     n += 1
         return n
 
+    def compiled(convert: bool) -> Callable[[], int]:
+        def run() -> int:
+            drv = CompiledDriver(config, convert=convert)
+            n = 0
+            for c in chunks:
+                n += drv.feed(c).frames.shape[0]
+            return n
+        return run
+
+    # the first call compiles or loads the kernels from numba's cache
+    t0 = time.process_time()
+    CompiledDriver(config).feed(chunks[0])
+    first_call_cpu_s = time.process_time() - t0
+    _check_same(config, chunks[:50])
+
     t_dec, n_dec = timed(decode_only, repeat, "decode")
     t_all, n_all = timed(decode_and_range, repeat, "decode+ranges")
+    t_cdec, n_cdec = timed(compiled(False), repeat, "compiled decode")
+    t_call, n_call = timed(compiled(True), repeat, "compiled decode+ranges")
+    assert n_cdec == n_call == n_dec
     n_naive = max(200, n_rounds // 10)
     naive_stream = stream[: int(n_naive * bytes_per_round)]
     t_naive, n_naive_frames = timed(lambda: naive_decode(naive_stream), repeat, "naive baseline")
@@ -170,6 +195,10 @@ def bench(name: str, hub: HubModel, n_rounds: int, repeat: int) -> dict[str, flo
         "us_per_round": t_all / n_rounds * 1e6,
         "framing_mb_s": len(stream) / t_frame / 1e6,
         "naive_framing_mb_s": len(naive_stream) / t_nframe / 1e6,
+        "c_decode_rounds_s": n_rounds / t_cdec,
+        "c_total_rounds_s": n_rounds / t_call,
+        "c_total_mb_s": len(stream) / t_call / 1e6,
+        "c_us_per_round": t_call / n_rounds * 1e6,
     }
     print(f"\n{name}: {hub.n_anchors} anchors x {len(hub.agent_ids)} agents, "
           f"{bytes_per_round:.1f} wire bytes per round, {n_rounds} rounds")
@@ -184,7 +213,34 @@ def bench(name: str, hub: HubModel, n_rounds: int, repeat: int) -> dict[str, flo
     print(f"  framing only (split + block COBS) {res['framing_mb_s']:>6.1f} MB/s vs naive per-byte "
           f"{res['naive_framing_mb_s']:.1f} MB/s -> "
           f"{res['framing_mb_s'] / res['naive_framing_mb_s']:.1f}x")
+    print(f"  compiled decoder only  {res['c_decode_rounds_s']:>10,.0f} rounds/s  -> "
+          f"{res['c_decode_rounds_s'] / res['decode_rounds_s']:.1f}x the Python decoder")
+    print(f"  compiled dec. + ranges {res['c_total_rounds_s']:>10,.0f} rounds/s "
+          f"{res['c_total_mb_s']:>7.2f} MB/s  ({res['c_us_per_round']:.2f} µs per round) -> "
+          f"{res['c_total_rounds_s'] / res['total_rounds_s']:.1f}x the Python driver, "
+          f"{res['c_total_rounds_s'] / link_rounds_s:.0f}x the link")
+    print(f"  compiled first call (compile or cache load) {first_call_cpu_s:.2f} s CPU")
+    goal = COMPILED_GOALS[name]
+    print(f"  goal: compiled decode + ranges >= {goal:,.0f} rounds/s: "
+          f"{'met' if res['c_total_rounds_s'] >= goal else 'NOT met'} "
+          f"({res['c_total_rounds_s'] / goal:.2f}x the goal)")
     return res
+
+
+def _check_same(config: RangeConfig, chunks: list[bytes]) -> None:
+    """The compiled driver's rounds are the Python driver's, bit for bit."""
+    dec = StreamDecoder()
+    conv = RangeConverter(config)
+    drv = CompiledDriver(config)
+    for c in chunks:
+        want = [conv.convert(d.frame) for d in dec.feed(c) if isinstance(d.frame, RangingRound)]
+        res = drv.feed(c)
+        have = [res.round_ranges(k) for k in range(res.frames.shape[0])
+                if res.frames[k, 0] == 1]
+        assert len(have) == len(want)
+        for a, b in zip(have, want, strict=True):
+            assert a.ranges_m.tobytes() == b.ranges_m.tobytes() and a.clocks == b.clocks
+    assert drv.counters() == dec.counters()
 
 
 def main() -> int:

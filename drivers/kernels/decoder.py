@@ -121,8 +121,13 @@ def _same(store: NDArray[np.uint8], slen: NDArray[np.int64], row: int,
 @kernel
 def _put(store: NDArray[np.uint8], slen: NDArray[np.int64], row: int,
          enc: NDArray[np.uint8], n: int) -> None:
-    """Copy ``enc[:n]`` into ``store[row]``."""
-    store[row, :n] = enc[:n]
+    """Copy ``enc[:n]`` into ``store[row]``.
+
+    An element loop, not a slice assignment: numba's array-to-array assignment carries
+    a shape check whose error message (string formatting) costs seconds of compile.
+    """
+    for k in range(n):
+        store[row, k] = enc[k]
     slen[row] = n
 
 
@@ -199,7 +204,8 @@ def _drop_candidate(dec: tuple, c: int) -> None:
     n = ist[NCAND]
     for k in range(c, n - 1):
         _put(store, slen, ROW_CAND + k, store[ROW_CAND + k + 1], slen[ROW_CAND + k + 1])
-        cmeta[k, :] = cmeta[k + 1, :]
+        for col in range(cmeta.shape[1]):
+            cmeta[k, col] = cmeta[k + 1, col]
     ist[NCAND] = n - 1
 
 
@@ -264,11 +270,18 @@ def _confirm(enc: NDArray[np.uint8], elen: int, seq: int, beat: int, dec: tuple)
             ist[C_DUPLICATES] += 1  # a repeat of a held frame: it stays held
             return True
         if 1 <= d <= SEQ_WINDOW + 1 and d < beat:
-            _push(dec, enc, elen, PLACE)
-            for o in range(n - 1, -1, -1):
-                if o != c:
-                    _push(dec, store[ROW_CAND + o], slen[ROW_CAND + o], PLACE)
-            _push(dec, store[ROW_CAND + c], slen[ROW_CAND + c], JUMP)
+            # queued: this frame, the other held ones, then c, so c is taken first and
+            # the others follow in their order (one _push call site: it is inlined)
+            for step in range(n + 1):
+                src, size, mode = enc, elen, PLACE
+                if step == n:
+                    src, size, mode = store[ROW_CAND + c], slen[ROW_CAND + c], JUMP
+                elif step:
+                    o = n - step  # the others, last first, c skipped
+                    if o <= c:
+                        o -= 1
+                    src, size = store[ROW_CAND + o], slen[ROW_CAND + o]
+                _push(dec, src, size, mode)
             ist[NCAND] = 0
             return True
     return False
@@ -319,67 +332,78 @@ def _seq(enc: NDArray[np.uint8], elen: int, dec: tuple) -> tuple[bool, int, bool
     ftype = info[I_TYPE]
     hub = info[I_HUB]
     last = ist[LASTSEQ]
+    # one call site of each inlined kernel: the branches only say what happens
+    lost, reboot, late, conflict = 0, False, False, False
+    advance = -1  # how far the newest seq moves (see _advance); -1: it stays
     if last < 0:
         # the first frame: nothing to compare it with, so it is taken as it is
-        _advance(enc, elen, seq, hub, 1, dec)
-        return True, 0, False, False, False
-    ahead = (seq - last) % SEQ_MOD
-    far = SEQ_WINDOW + 1 < ahead < SEQ_MOD - SEQ_WINDOW
-    if ist[NCAND]:
-        if far or not ist[CONFIRMED]:
-            beat = SEQ_MOD
-        elif ahead <= SEQ_WINDOW + 1:
-            beat = ahead
-        else:
-            beat = 0  # a repeat or late frame of the accepted stream
-        if beat and _confirm(enc, elen, seq, beat, dec):
-            return False, 0, False, False, False
-    if far:
-        _hold(enc, elen, seq, ftype, hub, dec)
-        return False, 0, False, False, False
-    is_hello = ftype == 3
-    if ahead > SEQ_WINDOW + 1 or ahead == 0:
-        # the newest seq again or a few behind it: a repeat, a late frame or a conflict
-        behind = (SEQ_MOD - ahead) % SEQ_MOD
-        bit = np.int64(1) << behind
-        was_seen = (ist[SEEN] & bit) != 0
-        if is_hello:
-            if was_seen and _same(store, slen, ROW_HELLO, enc, elen):
-                ist[C_DUPLICATES] += 1
+        advance = 1
+    else:
+        ahead = (seq - last) % SEQ_MOD
+        far = SEQ_WINDOW + 1 < ahead < SEQ_MOD - SEQ_WINDOW
+        if ist[NCAND]:
+            if far or not ist[CONFIRMED]:
+                beat = SEQ_MOD
+            elif ahead <= SEQ_WINDOW + 1:
+                beat = ahead
+            else:
+                beat = 0  # a repeat or late frame of the accepted stream
+            if beat and _confirm(enc, elen, seq, beat, dec):
                 return False, 0, False, False, False
-        else:
-            slot = seq % RING
-            base = ROW_RING + slot * RING_VERSIONS
-            if not was_seen:
-                # behind a newer frame and not seen before: returned once, out of order
-                ist[SEEN] |= bit
-                _put(store, slen, base, enc, elen)
-                ringn[slot] = 1
-                ist[C_LATE] += 1
-                _continued(dec)
-                return True, 0, False, True, False
-            for v in range(ringn[slot]):
-                if _same(store, slen, base + v, enc, elen):
+        if far:
+            _hold(enc, elen, seq, ftype, hub, dec)
+            return False, 0, False, False, False
+        is_hello = ftype == 3
+        if ahead > SEQ_WINDOW + 1 or ahead == 0:
+            # the newest seq again or a few behind it: a repeat, a late frame or a conflict
+            behind = (SEQ_MOD - ahead) % SEQ_MOD
+            bit = np.int64(1) << behind
+            was_seen = (ist[SEEN] & bit) != 0
+            if is_hello:
+                if was_seen and _same(store, slen, ROW_HELLO, enc, elen):
                     ist[C_DUPLICATES] += 1
                     return False, 0, False, False, False
-            # same seq, other bytes: one of the two is not the hub's; both are returned
-            if ringn[slot] < RING_VERSIONS:
-                _put(store, slen, base + ringn[slot], enc, elen)
-                ringn[slot] += 1
             else:
-                for v in range(1, RING_VERSIONS - 1):
-                    _put(store, slen, base + v, store[base + v + 1], slen[base + v + 1])
-                _put(store, slen, base + RING_VERSIONS - 1, enc, elen)
-            ist[C_CONFLICTS] += 1
-            _continued(dec)
-            return True, 0, False, True, True
-    _continued(dec)
-    if is_hello and ahead != 1 and not _hello_continues(hub, ahead, ist):
-        # the hub restarted: seq starts afresh, nothing was lost
-        _advance(enc, elen, seq, hub, 0, dec)
-        return True, 0, True, False, False
-    _advance(enc, elen, seq, hub, ahead, dec)
-    return True, ahead - 1, False, False, False
+                slot = seq % RING
+                base = ROW_RING + slot * RING_VERSIONS
+                if not was_seen:
+                    # behind a newer frame and not seen before: returned once, out of
+                    # order, the newest seq stays
+                    ist[SEEN] |= bit
+                    row = base
+                    ringn[slot] = 1
+                    ist[C_LATE] += 1
+                else:
+                    for v in range(ringn[slot]):
+                        if _same(store, slen, base + v, enc, elen):
+                            ist[C_DUPLICATES] += 1
+                            return False, 0, False, False, False
+                    # same seq, other bytes: one of the two is not the hub's; both are
+                    # returned, flagged late (off the consumers' time base)
+                    if ringn[slot] < RING_VERSIONS:
+                        row = base + ringn[slot]
+                        ringn[slot] += 1
+                    else:  # keep the accepted one and the newest others
+                        for v in range(1, RING_VERSIONS - 1):
+                            _put(store, slen, base + v, store[base + v + 1],
+                                 slen[base + v + 1])
+                        row = base + RING_VERSIONS - 1
+                    ist[C_CONFLICTS] += 1
+                    conflict = True
+                late = True
+                _put(store, slen, row, enc, elen)
+        _continued(dec)
+        if not late:
+            if is_hello and ahead != 1 and not _hello_continues(hub, ahead, ist):
+                # the hub restarted: seq starts afresh, nothing was lost
+                reboot = True
+                advance = 0
+            else:
+                lost = ahead - 1
+                advance = ahead
+    if advance >= 0:
+        _advance(enc, elen, seq, hub, advance, dec)
+    return True, lost, reboot, late, conflict
 
 
 @kernel
@@ -412,7 +436,8 @@ def _frame_end(part: NDArray[np.uint8], plen: int, dec: tuple, res: tuple, cfg: 
         if n > MAX_ENCODED:
             _oversize(n, dec, res)  # a junk run that ends at this 0x00, counted once
             return
-        store[ROW_BUF, b:n] = part[:plen]
+        for k in range(plen):
+            store[ROW_BUF, b + k] = part[k]
         enc = store[ROW_BUF]
     else:
         if n > MAX_ENCODED:
@@ -491,7 +516,8 @@ def feed(chunk: NDArray[np.uint8], dec: tuple, res: tuple, cfg: tuple, clk: tupl
                 ist[DISCARD] = 1  # the rest of the run goes up to the next 0x00
                 _oversize(total, dec, res)
             else:
-                store[ROW_BUF, b:total] = chunk[i:n]
+                for k in range(i, n):
+                    store[ROW_BUF, b + k - i] = chunk[k]
                 ist[BUFLEN] = total
             break
         _frame_end(chunk[i:j], j - i, dec, res, cfg, clk, scr, out)

@@ -32,20 +32,25 @@ def kernel(fn: Callable[..., Any]) -> Any:
 
     Why: a separately compiled kernel is compiled once per combination of argument
     types it is called with (a literal ``0`` and an ``int64`` count as two) and each is
-    finalised with everything it calls linked in (≈ 1 s of CPU each here; all the
-    driver's kernels compiled separately cost ≈ 80 s cold). Inlining is no cure for
-    big ones: numba deep-copies the callee's IR, with everything inlined into it, at
-    every call site (inlining everything cost more still). So small leaves are
-    inlined and a few big ones (:func:`entry`) compiled on their own, each called
-    from one place with one set of types. Called from Python a kernel compiles alone.
+    finalised with everything it calls linked in; all the driver's kernels compiled
+    separately cost ≈ 80 s of CPU cold. Inlining is no cure for big ones: numba
+    deep-copies the callee's IR, with everything already inlined into it, at every
+    call site (everything inlined into :func:`entry` points cost ≈ 30 s, nested
+    decoder stages inlined into one another ≈ 45 s). So small kernels are inlined,
+    each called from as few places as the code allows, and the six stages of
+    :func:`entry` are compiled on their own (≈ 26 s of CPU cold in all, measured with
+    an empty cache on the shared 2-core machine). Called from Python a kernel compiles
+    on its own (the tests do that).
     """
     return _stamped(njit(**KERNEL_OPTIONS, inline="always")(fn))
 
 
 def entry(fn: Callable[..., Any]) -> Any:
-    """A big kernel, compiled on its own (lazily on its first call, cached on disk keyed
-    on :data:`SOURCE_STAMP`): the entry point :func:`drivers.kernels.decoder.feed` and
-    the few stages it calls, each from one place (see :func:`kernel`)."""
+    """A stage compiled on its own, lazily on its first call and cached on disk keyed
+    on :data:`SOURCE_STAMP`: the entry point :func:`drivers.kernels.decoder.feed` and the
+    stages below it (``_frame_end``, ``_seq``, ``_emit``,
+    :func:`drivers.kernels.ranges.convert`, :func:`drivers.kernels.parse.parse`), each
+    called from one place with one set of argument types."""
     return _stamped(njit(**KERNEL_OPTIONS)(fn))
 
 

@@ -26,6 +26,7 @@ Tuples the kernels take:
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -118,6 +119,22 @@ def fsum(values: NDArray[np.float64], n: int, partials: NDArray[np.float64]) -> 
 
 
 @kernel
+def sort(v: NDArray[Any], n: int) -> None:
+    """Sort ``v[:n]`` in place (insertion sort: n is the pairs of one group, tens).
+
+    Why not ``ndarray.sort``: numba compiles its quicksort apart for each dtype, ≈ 4 s
+    of CPU each, more than the whole range conversion.
+    """
+    for k in range(1, n):
+        x = v[k]
+        j = k - 1
+        while j >= 0 and v[j] > x:
+            v[j + 1] = v[j]
+            j -= 1
+        v[j + 1] = x
+
+
+@kernel
 def _median_sorted(v: NDArray[np.float64], n: int) -> float:
     h = n // 2
     return v[h] if n % 2 else 0.5 * (v[h - 1] + v[h])
@@ -129,12 +146,12 @@ def robust_mean(slopes: NDArray[np.float64], n: int, mads: float, floor: float,
     """Mean of ``slopes[:n]`` within ``max(mads × 1.4826 × MAD, floor)`` of their median
     (sorts ``slopes[:n]`` in place)."""
     s = slopes[:n]
-    s.sort()
+    sort(s, n)
     med = _median_sorted(s, n)
     for k in range(n):
         devs[k] = abs(s[k] - med)
     d = devs[:n]
-    d.sort()
+    sort(d, n)
     mad = _median_sorted(d, n)
     tol = max(mads * 1.4826 * mad, floor)
     lo, hi = med - tol, med + tol
@@ -163,7 +180,7 @@ def coarse_reference(ds: NDArray[np.int64], m: int, devs: NDArray[np.int64]) -> 
             devs[n] = ((v - piv + _HALF40) & _MASK40) - _HALF40
             n += 1
     d = devs[:n]
-    d.sort()
+    sort(d, n)
     return (piv + d[(n - 1) // 2]) & _MASK40
 
 
@@ -190,7 +207,7 @@ def follows(clk: tuple, params: NDArray[np.float64], g: int, a: int, tau: int,
     return -1
 
 
-@entry
+@kernel
 def update(clk: tuple, params: NDArray[np.float64], g: int, scr: tuple, n_blinks: int,
            agent_group: NDArray[np.int64], m: int) -> None:
     """Add one round to group ``g``'s rate tracker (``GroupClock.update``): its blinks
@@ -359,13 +376,14 @@ def convert(p: NDArray[np.uint8], hub_raw: int, reboot: bool, late: bool, r: int
         blinks[nb, B_TAU] = tau
         nb += 1
         if not refs[g, 0] and follows(clk, params, g, a, tau, sds[row], m) != 0:
-            refs[g, 0] = 1
-            refs[g, 1] = coarse_reference(sds[row], m, idevs)
-            refs[g, 2] = first_rx
+            refs[g, 0] = nb  # the group's reference blink, + 1
     for b in range(nb):
         g = agent_group[blinks[b, B_AGENT]]
         if not refs[g, 0]:  # no member followed its previous blink: take the first
-            refs[g, 0] = 1
+            refs[g, 0] = b + 1
+    for g in range(refs.shape[0]):
+        if refs[g, 0]:
+            b = refs[g, 0] - 1
             refs[g, 1] = coarse_reference(sds[blinks[b, B_ROW]], m, idevs)
             refs[g, 2] = blinks[b, B_FIRST_RX]
 
