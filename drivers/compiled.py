@@ -62,6 +62,7 @@ from drivers.protocol import (
 )
 from drivers.ranges import (
     RANGE_COUNTER_KEYS,
+    AgentClock,
     ClockEstimate,
     ClockTrackerConfig,
     RangeConfig,
@@ -170,14 +171,18 @@ class FeedResult:
         ids = tuple(int(v) for v in self.agent_ids[r, :n])
         d = self.driver
         ranges = self.ranges_m[r, :n].copy()
+        quality = self.quality[r, :n].copy()
+        # read-only as RangeConverter's (numba compiles a read-only array apart: a
+        # writable one would make the solver compile at the first live round)
         ranges.flags.writeable = False
+        quality.flags.writeable = False
         lock = d.tracker.lock_observations
         clocks = {g: ClockEstimate(float(self.rate_ppm[r, i]), int(self.observations[r, i])
                                    >= lock, int(self.observations[r, i]))
                   for i, g in enumerate(d.config.groups)}
         return RoundRanges(
             seq=int(ev[L.EV_SEQ]), hub_time_s=float(self.hub_time_s[r]), agent_ids=ids,
-            ranges_m=ranges, quality=self.quality[r, :n].copy(),
+            ranges_m=ranges, quality=quality,
             groups=tuple(d.config.agents[i].group for i in ids), clocks=clocks,
             unknown_agents=tuple(int(v) for v in self.unknown[r, : self.n_unknown[r]]),
             reboot=bool(ev[L.EV_REBOOT]), late=bool(ev[L.EV_LATE]))
@@ -411,3 +416,23 @@ class CompiledDriver:
     def buffered(self) -> int:
         """Bytes of the unfinished frame currently held (≤ MAX_ENCODED)."""
         return int(self._ist[L.BUFLEN])
+
+
+def warm_up() -> float:
+    """Compile (first start) or load from numba's cache the driver's kernels, so the
+    first chunk a reader feeds does not wait for the compiler (≈ 26 s of CPU with an
+    empty cache, ≈ 0.6 s from it). One specialisation serves every configuration.
+
+    Returns:
+        the seconds it took.
+    """
+    import time
+
+    from drivers.protocol import AgentBlock, RangingRound, encode_frame
+
+    t0 = time.perf_counter()
+    config = RangeConfig((0.0,), {1: AgentClock(), 2: AgentClock("g")})
+    frame = RangingRound(0, 1000, 1, (AgentBlock(1, 1, 900, (1000,), (200,)),
+                                      AgentBlock(2, 1, 5, (1001,), (200,))))
+    CompiledDriver(config).feed(encode_frame(frame))
+    return time.perf_counter() - t0

@@ -28,6 +28,7 @@ import time
 from types import FrameType
 from typing import TYPE_CHECKING, Any
 
+from drivers.compiled import warm_up as warm_up_driver
 from gateway import __version__
 from gateway.config import GatewayConfig
 from gateway.errors import RecordError
@@ -117,7 +118,7 @@ class Daemon:
         """The status message as plain data (see docs/zenoh-api.md)."""
         r = self.reader
         lp = self.loop
-        dec = r.decoder.counters() if r else {}
+        dec = r.driver.counters() if r else {}
         frames = {k: dec.get(k, 0) for k in ("ranging_round", "hub_status", "hello",
                                               "unknown_type")}
         errors = {k: dec.get(k, 0) for k in ("cobs_error", "crc_error", "bad_length",
@@ -161,7 +162,7 @@ class Daemon:
             "decoder": dec,
             "seq_gaps": dec.get("seq_gaps", 0),
             "hub_reboots": dec.get("hub_reboots", 0),
-            "ranges": r.converter.counters() if r else {},
+            "ranges": r.driver.range_counters() if r else {},
             "range_errors": r.range_errors if r else 0,
             "feed_errors": r.feed_errors if r else 0,
             "rounds": {
@@ -283,9 +284,10 @@ class Daemon:
         try:
             self._starting = True
             if not self.stop_event.is_set():
+                # (and the driver's decoder, compiled too: drivers.compiled.warm_up)
                 with StartupExtension(self.notifier, "compiling the solver (first start; "
                                                      "cached for the next ones)"):
-                    warm_s = self.pipeline.warm_up()
+                    warm_s = self.pipeline.warm_up() + warm_up_driver()
         except _StopDuringStartup:
             pass  # the stop event is set: handled just below
         except Exception:

@@ -5,6 +5,11 @@ records the raw bytes (before decoding, so a record holds everything received), 
 converts to pseudo-ranges, estimates the update period and puts each round, as a
 :class:`RoundItem`, into the hand-off. It never waits for the solver. ``replay`` drives
 the same :meth:`Reader.feed` with a capture's bytes, so both paths decode alike.
+
+Decoding and range conversion are one compiled call per chunk
+(:class:`drivers.compiled.CompiledDriver`, the Python ``StreamDecoder`` and
+``RangeConverter`` in compiled kernels, same counters); the daemon compiles it at
+start-up with the solver (:func:`drivers.compiled.warm_up`).
 """
 
 from __future__ import annotations
@@ -19,10 +24,12 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Protocol
 
-from drivers.decoder import RateLimitedLog, StreamDecoder
-from drivers.errors import DriverError, PortSettingsError, RangeError, TransportError
-from drivers.protocol import Hello, HubStatus, RangingRound
-from drivers.ranges import RangeConfig, RangeConverter, RoundRanges
+from drivers.compiled import CompiledDriver
+from drivers.decoder import RateLimitedLog
+from drivers.errors import DriverError, PortSettingsError, TransportError
+from drivers.kernels.layout import EV_REBOOT, EV_ROUND, EV_TYPE, NOT_CONVERTED, REFUSED
+from drivers.protocol import FrameType, Hello, HubStatus
+from drivers.ranges import RangeConfig, RoundRanges
 from drivers.transport import Transport
 from gateway.config import GatewayConfig
 from gateway.handoff import handoff_limits
@@ -124,8 +131,10 @@ class Reader:
         self.handoff = handoff
         self.recorder = recorder
         self.stop = stop
-        self.decoder = StreamDecoder()
-        self.converter = RangeConverter(RangeConfig.from_body(cfg.body))
+        # a conflicting round (a second frame with a solved seq) is not converted: one
+        # of the two is not the hub's, and that seq was solved already (counted in the
+        # decoder's seq_conflicts)
+        self.driver = CompiledDriver(RangeConfig.from_body(cfg.body), skip_conflicts=True)
         self.period = PeriodEstimator(max_step_s=max(cfg.predictor.reset_gap_s, 0.05))
         self._limits_period: float | None = None  # the period the hand-off limits are for
         self.epoch = 0
@@ -152,7 +161,7 @@ class Reader:
             self.state_changes += 1
             if state == "connected":
                 # A partial frame from before the outage would only be junk.
-                self.decoder.resync()
+                self.driver.resync()
 
     def _open(self) -> Transport | None:
         factory = self._factory
@@ -235,7 +244,7 @@ class Reader:
                     # A bug triggered by some bytes must cost only those bytes.
                     self.feed_errors += 1
                     _log.exception("processing %d received bytes failed", len(chunk))
-                    self.decoder.resync()
+                    self.driver.resync()
 
     def feed(self, chunk: bytes, received_ns: int, received_unix_s: float) -> int:
         """Record, decode and convert one chunk; rounds go to the hand-off. Returns the
@@ -243,34 +252,29 @@ class Reader:
         handed = 0
         if self.recorder is not None:
             self.recorder.write(chunk)
-        for d in self.decoder.feed(chunk):
-            frame = d.frame
-            if isinstance(frame, RangingRound):
-                if d.conflict:
-                    # a second frame with an accepted round's seq and other bytes: one of
-                    # the two is not the hub's, and that seq has been solved already
-                    # (counted in the decoder's seq_conflicts)
-                    continue
-                try:
-                    rr = self.converter.feed(d)
-                except RangeError as exc:
+        res = self.driver.feed(chunk)
+        for k, ev in enumerate(res.frames.tolist()):
+            ftype = ev[EV_TYPE]
+            if ftype == FrameType.RANGING_ROUND:
+                row = ev[EV_ROUND]
+                if row == NOT_CONVERTED:
+                    continue  # a conflict (see __init__)
+                if row == REFUSED:
+                    exc = res.range_error(k)
                     self.range_errors += 1
                     self.last_error = str(exc)
                     self._range_log("refused rounds", f"{exc}; the round is dropped")
                     continue
-                if rr is None:
-                    continue
-                self._hand_off(rr, received_ns, received_unix_s)
+                self._hand_off(res.round_ranges(k), received_ns, received_unix_s)
                 handed += 1
             else:
-                if d.reboot:
+                if ev[EV_REBOOT]:
                     self.epoch += 1
-                self.converter.feed(d)
-                if isinstance(frame, HubStatus):
-                    self.hub_status = frame
+                if ftype == FrameType.HUB_STATUS:
+                    self.hub_status = res.hub_status(k)
                     self.hub_status_unix_s = received_unix_s
-                elif isinstance(frame, Hello):
-                    self.hello = frame
+                elif ftype == FrameType.HELLO:
+                    self.hello = res.hello(k)
         return handed
 
     def _hand_off(self, rr: RoundRanges, received_ns: int, received_unix_s: float) -> None:

@@ -91,7 +91,7 @@ def replay(cfg: GatewayConfig, chunks: Iterable[bytes],
         stats.bytes += len(chunk)
         now = time.perf_counter_ns()
         reader.feed(chunk, now, time.time())
-    stats.decoder = reader.decoder.counters()
+    stats.decoder = reader.driver.counters()
     stats.range_errors = reader.range_errors
     stats.wall_s = time.perf_counter() - t0_wall
     return stats

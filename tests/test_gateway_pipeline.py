@@ -3,6 +3,7 @@ pose messages; and the daemon's reader on real bytes from the simulator."""
 
 from __future__ import annotations
 
+import contextlib
 import threading
 from dataclasses import replace
 from typing import Any
@@ -294,4 +295,71 @@ def test_a_round_conflicting_with_an_accepted_seq_is_not_solved_twice() -> None:
     reader.feed(rogue + b"".join(wires[4:]), 0, 0.0)
     later = [item.ranges.seq for item in iter(lambda: h.get(0.0), None)]
     assert rr.seq in seqs and rr.seq not in later and len(later) >= 1
-    assert reader.decoder.counters()["seq_conflicts"] == 1
+    assert reader.driver.counters()["seq_conflicts"] == 1
+
+
+def test_the_reader_hands_off_what_the_python_driver_gives() -> None:
+    """The reader's compiled driver (drivers.compiled) hands off, round for round, the
+    RoundRanges the Python StreamDecoder + RangeConverter give on a damaged stream
+    (losses, repeats, reorders, rogue frames, reboots), and counts what they count."""
+    from drivers.decoder import StreamDecoder
+    from drivers.errors import RangeError
+    from drivers.protocol import HubStatus, RangingRound, encode_frame
+    from drivers.ranges import RangeConfig, RangeConverter
+
+    hub = SimulatedHub(SimConfig(seed=5, rate_hz=100))
+    wires = [w for w, _ in hub.rounds(300)]
+    rng = np.random.default_rng(5)
+    stream = bytearray()
+    for k, w in enumerate(wires):
+        fault = rng.integers(0, 12)
+        if fault == 0:
+            continue  # lost
+        stream += w
+        if fault == 1:
+            stream += w  # repeated
+        elif fault == 2:
+            bad = bytearray(w)
+            bad[rng.integers(0, len(w) - 1)] ^= 0x10
+            stream += bad
+        elif fault == 3:
+            stream += encode_frame(HubStatus((k * 7919) % 65536, 1000, 4, 15, 0, 0))
+    class Keep:
+        """A sink that keeps every round (a hand-off drops the oldest when full)."""
+
+        capacity = 1
+
+        def __init__(self) -> None:
+            self.items: list[RoundItem] = []
+
+        def put(self, item: RoundItem, t_ns: int | None = None) -> bool:
+            self.items.append(item)
+            return False
+
+    cfg = default_config()
+    sink = Keep()
+    reader = Reader(cfg, sink, None, threading.Event())
+    for a in range(0, len(stream), 1000):
+        reader.feed(bytes(stream[a : a + 1000]), 0, 0.0)
+    got = [item.ranges for item in sink.items]
+
+    dec = StreamDecoder()
+    conv = RangeConverter(RangeConfig.from_body(cfg.body))
+    want: list[RoundRanges] = []
+    for a in range(0, len(stream), 1000):
+        for d in dec.feed(bytes(stream[a : a + 1000])):
+            if isinstance(d.frame, RangingRound):
+                if not d.conflict:
+                    with contextlib.suppress(RangeError):
+                        want.append(conv.convert(d.frame, d.reboot, late=d.late))
+            else:
+                conv.feed(d)
+    assert len(got) == len(want) > 200
+    for a, b in zip(got, want, strict=True):
+        assert (a.seq, a.hub_time_s, a.agent_ids, a.groups, a.clocks, a.late) == \
+            (b.seq, b.hub_time_s, b.agent_ids, b.groups, b.clocks, b.late)
+        assert a.ranges_m.tobytes() == b.ranges_m.tobytes()
+        assert a.quality.tobytes() == b.quality.tobytes()
+    assert reader.driver.counters() == dec.counters()
+    assert reader.driver.range_counters() == conv.counters()
+    assert reader.rounds == len(got)
