@@ -81,37 +81,30 @@ _ERRORS: dict[int, type[FrameError]] = {
 }
 
 
+#: The text of each kind of dropped frame (``ER_KIND``), worded as the Python parser's
+#: errors; ``a``, ``b``, ``c`` are the values of its ``err`` row.
+_MESSAGES: dict[int, str] = {
+    L.K_COBS: "COBS code byte {a} at offset {b} runs past the end of the {c}-byte frame",
+    L.K_SHORT: "frame of {a} bytes is shorter than header plus CRC (13)",
+    L.K_LONG: "frame of {a} bytes exceeds the " f"{MAX_FRAME}-byte maximum",
+    L.K_CRC: "CRC mismatch: frame says 0x{a:08x}, payload gives 0x{b:08x}",
+    L.K_VERSION: "protocol version {a}, expected " f"{VERSION}",
+    L.K_ROUND_HEAD: "RANGING_ROUND payload is {a} bytes, shorter than its 11-byte head",
+    L.K_N_ANCHORS: "n_anchors {a} outside 1.." f"{MAX_ANCHORS}",
+    L.K_N_AGENTS: "n_agents {a} outside 1.." f"{MAX_AGENTS}",
+    L.K_ROUND_LEN: "RANGING_ROUND with {a} anchors and {b} agents must be {want} bytes, is {c}",
+    L.K_AGENT_255: "agent_id 255 is outside 0..254",
+    L.K_AGENT_TWICE: "agent_id {a} appears twice in one round",
+    L.K_STATUS_LEN: "HUB_STATUS payload is {a} bytes, must be 18",
+    L.K_HELLO_LEN: "HELLO payload is {a} bytes, must be 16",
+    L.K_OVERSIZE: "run of more than " f"{MAX_ENCODED}" " non-zero bytes (at least {a}): junk, "
+                  "dropped up to the next 0x00",
+}
+
+
 def _message(kind: int, a: int, b: int, c: int) -> str:
     """The text of a dropped frame's error (as the Python parser words it)."""
-    if kind == L.K_COBS:
-        return f"COBS code byte {a} at offset {b} runs past the end of the {c}-byte frame"
-    if kind == L.K_SHORT:
-        return f"frame of {a} bytes is shorter than header plus CRC (13)"
-    if kind == L.K_LONG:
-        return f"frame of {a} bytes exceeds the {MAX_FRAME}-byte maximum"
-    if kind == L.K_CRC:
-        return f"CRC mismatch: frame says 0x{a:08x}, payload gives 0x{b:08x}"
-    if kind == L.K_VERSION:
-        return f"protocol version {a}, expected {VERSION}"
-    if kind == L.K_ROUND_HEAD:
-        return f"RANGING_ROUND payload is {a} bytes, shorter than its 11-byte head"
-    if kind == L.K_N_ANCHORS:
-        return f"n_anchors {a} outside 1..{MAX_ANCHORS}"
-    if kind == L.K_N_AGENTS:
-        return f"n_agents {a} outside 1..{MAX_AGENTS}"
-    if kind == L.K_ROUND_LEN:
-        return (f"RANGING_ROUND with {a} anchors and {b} agents must be "
-                f"{11 + b * (7 + 6 * a)} bytes, is {c}")
-    if kind == L.K_AGENT_255:
-        return "agent_id 255 is outside 0..254"
-    if kind == L.K_AGENT_TWICE:
-        return f"agent_id {a} appears twice in one round"
-    if kind == L.K_STATUS_LEN:
-        return f"HUB_STATUS payload is {a} bytes, must be 18"
-    if kind == L.K_HELLO_LEN:
-        return f"HELLO payload is {a} bytes, must be 16"
-    return (f"run of more than {MAX_ENCODED} non-zero bytes (at least {a}): "
-            "junk, dropped up to the next 0x00")
+    return _MESSAGES[kind].format(a=a, b=b, c=c, want=11 + b * (7 + 6 * a))
 
 
 @dataclass(frozen=True, slots=True)
