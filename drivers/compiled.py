@@ -44,6 +44,7 @@ from drivers.kernels.ranges import (
     P_GATE_PPM,
     P_LOCK_OBSERVATIONS,
     P_MAX_RATE_PPM,
+    P_MAX_STEP_TICKS,
     P_MAX_TICKS,
     P_OUTLIER_FLOOR_TICKS,
     P_OUTLIER_MADS,
@@ -61,6 +62,7 @@ from drivers.protocol import (
     HubStatus,
 )
 from drivers.ranges import (
+    MAX_STEP_GAP_S,
     RANGE_COUNTER_KEYS,
     AgentClock,
     ClockEstimate,
@@ -126,6 +128,8 @@ class FeedResult:
         quality: (n_rounds, K, n_anchors) quality bytes as received.
         rate_ppm: (n_rounds, n_groups) each group's rate estimate after the round.
         observations: (n_rounds, n_groups) observations behind each estimate.
+        offset_steps_m: (n_rounds, n_groups) each group's offset step, m (NaN: none;
+            :attr:`RoundRanges.offset_steps_m <drivers.ranges.RoundRanges.offset_steps_m>`).
         n_unknown, unknown: radio ids of each round the configuration does not know.
         errors: the frames dropped, as :class:`~drivers.errors.FrameError`, in order.
     """
@@ -138,6 +142,7 @@ class FeedResult:
     quality: NDArray[np.uint8]
     rate_ppm: NDArray[np.float64]
     observations: NDArray[np.int64]
+    offset_steps_m: NDArray[np.float64]
     n_unknown: NDArray[np.int64]
     unknown: NDArray[np.int64]
     errors: tuple[FrameError, ...]
@@ -177,6 +182,8 @@ class FeedResult:
             seq=int(ev[L.EV_SEQ]), hub_time_s=float(self.hub_time_s[r]), agent_ids=ids,
             ranges_m=ranges, quality=quality,
             groups=tuple(d.config.agents[i].group for i in ids), clocks=clocks,
+            offset_steps_m=dict(zip(d.config.groups, self.offset_steps_m[r].tolist(),
+                                    strict=True)),
             unknown_agents=tuple(int(v) for v in self.unknown[r, : self.n_unknown[r]]),
             reboot=bool(ev[L.EV_REBOOT]), late=bool(ev[L.EV_LATE]))
 
@@ -269,12 +276,14 @@ class CompiledDriver:
         params[P_LOCK_OBSERVATIONS] = t.lock_observations
         params[P_OUTLIER_MADS] = t.outlier_mads
         params[P_OUTLIER_FLOOR_TICKS] = t.outlier_floor_ticks
+        params[P_MAX_STEP_TICKS] = MAX_STEP_GAP_S / TICK_S
         self._cfg = (lut, agent_group, agent_txd,
                      np.array(config.rx_delay_ticks, np.float64), params)
         a = agent_group.shape[0]
         g = len(groups)
         self._clk = (np.zeros(g), np.zeros((g, 3), np.int64), np.zeros(a, np.int64),
-                     np.zeros(a, np.int64), np.zeros((a, m), np.int64))
+                     np.zeros(a, np.int64), np.zeros((a, m), np.int64),
+                     np.zeros((g, 2), np.int64), np.zeros(g, np.int64))
         self._scr = (np.zeros((MAX_AGENTS, m), np.int64), np.zeros((MAX_AGENTS, 4), np.int64),
                      np.zeros((g, 3), np.int64), np.zeros(MAX_AGENTS * MAX_ANCHORS),
                      np.zeros(MAX_AGENTS * MAX_ANCHORS),
@@ -303,7 +312,7 @@ class CompiledDriver:
                      np.zeros((n_rounds, k), np.int64), np.zeros((n_rounds, k, m)),
                      np.zeros((n_rounds, k, m), np.uint8), np.zeros(n_rounds, np.int64),
                      np.zeros((n_rounds, MAX_AGENTS), np.int64), np.zeros((n_rounds, g)),
-                     np.zeros((n_rounds, g), np.int64))
+                     np.zeros((n_rounds, g), np.int64), np.zeros((n_rounds, g)))
         self._capacity = cap
 
     # --- public ----------------------------------------------------------------------
@@ -325,11 +334,12 @@ class CompiledDriver:
         if n_err:
             errors = tuple(self._report(row) for row in err_all[:n_err].tolist())
         k = int(ist[L.N_ROUNDS])
-        hub_s, n_rows, ids, rng, q, n_unk, unk, rate, obs = self._out
+        hub_s, n_rows, ids, rng, q, n_unk, unk, rate, obs, steps = self._out
         if k and n_unk[:k].any():
             self._warn_unknown(unk[:k], n_unk[:k], ev_all[: ist[L.N_EV]])
         return FeedResult(ev_all[: ist[L.N_EV]], hub_s[:k], n_rows[:k], ids[:k], rng[:k],
-                          q[:k], rate[:k], obs[:k], n_unk[:k], unk[:k], errors, self)
+                          q[:k], rate[:k], obs[:k], steps[:k], n_unk[:k], unk[:k], errors,
+                          self)
 
     def _report(self, row: list[int]) -> FrameError:
         err = _ERRORS[row[L.ER_COUNTER]](_message(*row[L.ER_KIND: L.ER_C + 1]))

@@ -43,8 +43,10 @@ Record = tuple[Any, ...]
 
 # --- the two drivers side by side --------------------------------------------------
 def _ranges_record(rr: RoundRanges) -> Record:
+    steps = sorted(rr.offset_steps_m.items())  # as bytes: NaN == NaN
     return (rr.seq, rr.hub_time_s, rr.agent_ids, rr.ranges_m.tobytes(), rr.quality.tobytes(),
-            rr.groups, tuple(sorted(rr.clocks.items())), rr.unknown_agents, rr.reboot, rr.late)
+            rr.groups, tuple(sorted(rr.clocks.items())), tuple(g for g, _ in steps),
+            np.array([v for _, v in steps]).tobytes(), rr.unknown_agents, rr.reboot, rr.late)
 
 
 class Oracle:

@@ -13,14 +13,17 @@ Tuples the kernels take:
 
 * ``cfg`` = (lut int64[256]: radio id → configured agent or -1, agent_group int64[A]:
   clock group or -1 for synchronised, agent_tx_delay float64[A] ticks, rx_delay
-  float64[M] ticks, params float64[8]: see ``P_*``);
+  float64[M] ticks, params float64[9]: see ``P_*``);
 * ``clk`` = (rate float64[G], ints int64[G, 3]: observations, rejects, relocks,
-  prev_has int64[A], prev_tau int64[A] ticks, prev_ds int64[A, M] ticks, -1 unheard);
+  prev_has int64[A], prev_tau int64[A] ticks, prev_ds int64[A, M] ticks, -1 unheard,
+  last_ref int64[G, 2]: the previous round's coarse reference and its blink's tau,
+  ticks, has_ref int64[G]: 1 where ``last_ref`` holds one);
 * ``scr`` = scratch (ds int64[32, M], blinks int64[32, 4], refs int64[G, 3],
   slopes float64[512], devs float64[512], partials float64[513], idevs int64[16]);
 * ``out`` = (hub_s float64[R], n_rows int64[R], ids int64[R, K], ranges float64[R, K, M]
   metres, quality uint8[R, K, M], n_unknown int64[R], unknown int64[R, 32],
-  rate_ppm float64[R, G], observations int64[R, G]).
+  rate_ppm float64[R, G], observations int64[R, G], steps float64[R, G]: offset steps,
+  metres, NaN where the link is broken or the group has no blink).
 """
 
 from __future__ import annotations
@@ -60,7 +63,8 @@ P_RELOCK_AFTER = 4
 P_LOCK_OBSERVATIONS = 5
 P_OUTLIER_MADS = 6
 P_OUTLIER_FLOOR_TICKS = 7
-N_PARAMS = 8
+P_MAX_STEP_TICKS = 8  # drivers.ranges.MAX_STEP_GAP_S in ticks
+N_PARAMS = 9
 # ``blinks`` columns
 B_ROW, B_AGENT, B_FIRST_RX, B_TAU = 0, 1, 2, 3
 # ``clk`` ints columns
@@ -190,7 +194,7 @@ def follows(clk: tuple, params: NDArray[np.float64], g: int, a: int, tau: int,
     """Whether agent ``a``'s blink continues its previous one at group ``g``'s rate
     (``GroupClock.follows``): 1 yes, 0 no, -1 cannot tell (not locked, no previous
     blink, no common anchor, time not increasing)."""
-    rate, ints, prev_has, prev_tau, prev_ds = clk
+    rate, ints, prev_has, prev_tau, prev_ds, _last_ref, _has_ref = clk
     if ints[g, K_OBS] < params[P_LOCK_OBSERVATIONS]:
         return -1
     if not prev_has[a]:
@@ -212,7 +216,7 @@ def update(clk: tuple, params: NDArray[np.float64], g: int, scr: tuple, n_blinks
            agent_group: NDArray[np.int64], m: int) -> None:
     """Add one round to group ``g``'s rate tracker (``GroupClock.update``): its blinks
     are the rows of ``scr``'s blinks table whose agent is in ``g``."""
-    rate, ints, prev_has, prev_tau, prev_ds = clk
+    rate, ints, prev_has, prev_tau, prev_ds, _last_ref, _has_ref = clk
     sds, blinks, _refs, slopes, devs, partials, _idevs = scr
     lim = params[P_MAX_RATE_PPM] * 1e-6
     n = 0
@@ -268,7 +272,7 @@ def update(clk: tuple, params: NDArray[np.float64], g: int, scr: tuple, n_blinks
 
 @kernel
 def frame_ticks(ist: NDArray[np.int64], hub_time: int, reboot: bool, late: bool,
-                prev_has: NDArray[np.int64]) -> tuple[int, bool]:
+                clk: tuple) -> tuple[int, bool]:
     """Continuous ticks of a frame and whether it is a late frame behind the time base
     (``RangeConverter._frame_ticks``; the time base moves unless it is)."""
     last = ist[LASTRAW]
@@ -281,7 +285,8 @@ def frame_ticks(ist: NDArray[np.int64], hub_time: int, reboot: bool, late: bool,
     elif reboot:
         ist[TOTAL] += hub_time
         ist[R_REBOOTS] += 1
-        prev_has[:] = 0  # the anchors' clock restarted: forget the pairs, keep the rates
+        clk[2][:] = 0  # the anchors' clock restarted: forget the pairs, keep the rates,
+        clk[6][:] = 0  # and the references the offset steps start from
     else:
         ist[TOTAL] += (hub_time - last) % WRAP40
     ist[LASTRAW] = hub_time
@@ -293,7 +298,7 @@ def note_hub_time(ist: NDArray[np.int64], hub_time: int, reboot: bool, late: boo
                   clk: tuple) -> float:
     """Advance the continuous time base with a frame's hub_time; returns it in seconds
     (``RangeConverter.note_hub_time``)."""
-    return frame_ticks(ist, hub_time, reboot, late, clk[2])[0] * TICK_S
+    return frame_ticks(ist, hub_time, reboot, late, clk)[0] * TICK_S
 
 
 @entry
@@ -307,14 +312,15 @@ def convert(p: NDArray[np.uint8], hub_raw: int, reboot: bool, late: bool, r: int
         configuration's (``RangeConverter.convert`` raises ``RangeError`` there).
     """
     lut, agent_group, agent_txd, rx_delay, params = cfg
-    rate, ints, prev_has, _prev_tau, _prev_ds = clk
+    rate, ints, _prev_has, _prev_tau, _prev_ds, last_ref, has_ref = clk
     sds, blinks, refs, _slopes, _devs, _partials, idevs = scr
-    hub_s, n_rows, ids, ranges, quality, n_unknown, unknown, rate_ppm, observations = out
+    (hub_s, n_rows, ids, ranges, quality, n_unknown, unknown, rate_ppm, observations,
+     steps) = out
     m = rx_delay.shape[0]
     if np.int64(p[9]) != m:
         return False
     ist[R_ROUNDS] += 1
-    hub_total, behind = frame_ticks(ist, hub_raw, reboot, late, prev_has)
+    hub_total, behind = frame_ticks(ist, hub_raw, reboot, late, clk)
     hub_s[r] = hub_total * TICK_S
     max_ticks = params[P_MAX_TICKS]
     k_agents = np.int64(p[10])
@@ -387,6 +393,8 @@ def convert(p: NDArray[np.uint8], hub_raw: int, reboot: bool, late: bool, r: int
             refs[g, 1] = coarse_reference(sds[blinks[b, B_ROW]], m, idevs)
             refs[g, 2] = blinks[b, B_FIRST_RX]
 
+    for g in range(rate.shape[0]):
+        steps[r, g] = math.nan
     if not behind:  # an older round than the trackers' last leaves their pairs alone
         for g in range(rate.shape[0]):
             if refs[g, 0]:  # the groups with a blink in this round
@@ -396,6 +404,17 @@ def convert(p: NDArray[np.uint8], hub_raw: int, reboot: bool, late: bool, r: int
                     ist[R_REJECTS] += 1
                 if ints[g, K_RELOCKS] > relocks:
                     ist[R_RELOCKS] += 1
+                # the offset step from the previous round's reference (RangeConverter)
+                tau_ref = blinks[refs[g, 0] - 1, B_TAU]
+                dtau = tau_ref - last_ref[g, 1]
+                if (has_ref[g] and ints[g, K_RELOCKS] == relocks
+                        and ints[g, K_OBS] >= params[P_LOCK_OBSERVATIONS]
+                        and 0 < dtau <= params[P_MAX_STEP_TICKS]):
+                    dc = ((refs[g, 1] - last_ref[g, 0] + _HALF40) & _MASK40) - _HALF40
+                    steps[r, g] = (rate[g] * dtau - dc) * M_PER_TICK
+                last_ref[g, 0] = refs[g, 1]
+                last_ref[g, 1] = tau_ref
+                has_ref[g] = 1
 
     for b in range(nb):
         a = blinks[b, B_AGENT]
