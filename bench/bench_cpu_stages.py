@@ -3,11 +3,13 @@
 The stages are the daemon's own code, run in this process on the simulated hub's rounds
 (paper arm, 100 Hz, asynchronous wrist), in the daemon's order:
 
-  decode   ``StreamDecoder.feed`` on one round's bytes (COBS, CRC, parse)
-  ranges   ``RangeConverter.feed`` (timestamps → pseudo-ranges, clock tracking)
-  pipeline ``Pipeline.process``: measurements, predictor, production solve -> RoundResult
-  (solve) the production solver's share of it (``solve_us`` is wall time: preempted or
-           not, this is what the loop waited for)
+  driver   ``CompiledDriver.feed`` on one round's bytes (COBS, CRC, parse, timestamps →
+           pseudo-ranges, clock tracking: one compiled call) and the round's
+           ``RoundRanges``, as the reader does
+  pipeline ``Pipeline.process``: measurements, tracker prediction, production solve,
+           tracker update -> RoundResult
+  (solve)  the solve and the tracker's share of it (``solve_us`` is wall time: preempted
+           or not, this is what the loop waited for)
   encode   ``PoseEncoder.encode``: the pose message from the result, then orjson
   publish  ``GatewayZenoh.publish_pose`` on a real session (loopback, one subscriber in
            this process, so the sample really goes out)
@@ -41,9 +43,9 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO))
 
-from drivers.decoder import StreamDecoder  # noqa: E402
-from drivers.protocol import RangingRound  # noqa: E402
-from drivers.ranges import RangeConfig, RangeConverter  # noqa: E402
+from drivers.compiled import CompiledDriver  # noqa: E402
+from drivers.kernels.layout import EV_ROUND  # noqa: E402
+from drivers.ranges import RangeConfig  # noqa: E402
 from gateway.config import GatewayConfig, default_config  # noqa: E402
 from gateway.messages import Delivery, PoseEncoder  # noqa: E402
 from gateway.pipeline import Pipeline  # noqa: E402
@@ -51,7 +53,7 @@ from gateway.zenoh_io import GatewayZenoh, client_config  # noqa: E402
 from gateway.zenoh_io import free_loopback_port as free_port  # noqa: E402
 from sim_device.hub import SimConfig, SimulatedHub  # noqa: E402
 
-STAGES = ("decode", "ranges", "pipeline", "(solve)", "encode", "publish")
+STAGES = ("driver", "pipeline", "(solve)", "encode", "publish")
 BUDGET_US = 500.0  # 5 % of a core at 100 Hz
 PACE_S = 0.01
 
@@ -59,10 +61,9 @@ PACE_S = 0.01
 
 def run(wires: list[bytes], cfg: GatewayConfig, gz: GatewayZenoh, pace_s: float,
         label: str) -> dict[str, float]:
-    """Median CPU µs per round of every stage over ``wires`` (fresh decoder, converter
-    and pipeline, so both regimes see the same work)."""
-    dec = StreamDecoder()
-    conv = RangeConverter(RangeConfig.from_body(cfg.body))
+    """Median CPU µs per round of every stage over ``wires`` (fresh driver and
+    pipeline, so both regimes see the same work)."""
+    drv = CompiledDriver(RangeConfig.from_body(cfg.body), skip_conflicts=True)
     pipe = Pipeline(cfg)
     pipe.warm_up()
     encoder = PoseEncoder(cfg.body, cfg.gateway_id)
@@ -77,13 +78,9 @@ def run(wires: list[bytes], cfg: GatewayConfig, gz: GatewayZenoh, pace_s: float,
             if delay > 0:
                 time.sleep(delay)
         t0 = tt()
-        frames = dec.feed(wire)
-        t1 = tt()
-        rounds = []
-        for d in frames:
-            rr = conv.feed(d)
-            if isinstance(d.frame, RangingRound) and rr is not None:
-                rounds.append(rr)
+        res = drv.feed(wire)
+        rounds = [res.round_ranges(i) for i, ev in enumerate(res.frames.tolist())
+                  if ev[EV_ROUND] >= 0]
         t2 = tt()
         for rr in rounds:
             out = pipe.process(rr, epoch=0)
@@ -93,7 +90,7 @@ def run(wires: list[bytes], cfg: GatewayConfig, gz: GatewayZenoh, pace_s: float,
             gz.publish_pose(text, {})
             t5 = tt()
             if k >= 20:  # the first rounds start the predictor and fill the caches
-                for s, v in (("decode", t1 - t0), ("ranges", t2 - t1), ("pipeline", t3 - t2),
+                for s, v in (("driver", t2 - t0), ("pipeline", t3 - t2),
                              ("(solve)", out.solve_s * 1e9), ("encode", t4 - t3),
                              ("publish", t5 - t4)):
                     per[s].append(v / 1e3)
