@@ -43,12 +43,16 @@ from solver.calibrate import BundleModel, tangent_bases
 from solver.kinematics import unit_vectors
 
 FloatArray = NDArray[np.float64]
+#: One round as :class:`ModelFit` keeps it until evaluated: hub time (s), measurements,
+#: agents valid, azimuths, polar angles (rad), offsets per group (m).
+_Item = tuple[float, Measurements, NDArray[np.bool_], FloatArray, FloatArray, list[float]]
 
 #: Cap on one squared normalised residual (σ²): a 5 σ range counts as 5 σ.
 CAP = 25.0
-#: Rounds evaluated together (numpy's per-call cost shared; at 100 Hz a quarter second,
-#: and every status evaluates what is pending).
-BATCH = 25
+#: Rounds evaluated together (numpy's per-call cost shared; at 100 Hz one second, and
+#: every status evaluates what is pending). Measured (paper arm, asynchronous, two busy
+#: cores): 50-66 µs a round, against 110-120 µs with 25 and ~300 µs one by one.
+BATCH = 100
 
 _log = logging.getLogger(__name__)
 
@@ -88,8 +92,8 @@ class ModelFit:
         self._groups = body.groups
         nr = body.n_anchors
         self._rounds: deque[tuple[float, FloatArray, FloatArray]] = deque()
-        self._pending: list[tuple[float, FloatArray, NDArray[np.bool_], FloatArray,
-                                  FloatArray, FloatArray]] = []
+        self._pending: list[_Item] = []
+        self._none_valid = np.zeros(body.n_agents, dtype=bool)
         self._chi2 = np.zeros(nr)
         self._expected = np.zeros(nr)
         self._last_log_t: float | None = None
@@ -98,9 +102,7 @@ class ModelFit:
     def update(self, t_s: float, meas: Measurements, raw: SolveResult) -> None:
         """Add one round: its hub time (s), ranges and single-round solve. Rounds are
         evaluated in batches of :data:`BATCH` (and before every :meth:`status`)."""
-        item = self._item(t_s, meas, raw)
-        if item is not None:
-            self._pending.append(item)
+        self._pending.append(self._item(t_s, meas, raw))
         if len(self._pending) >= BATCH:
             self._flush()
 
@@ -108,46 +110,38 @@ class ModelFit:
                                                                          FloatArray]:
         """Per anchor, one round's capped squared normalised residuals and their
         expectations (both zero where nothing counts)."""
-        item = self._item(0.0, meas, raw)
-        if item is None:
-            zero = np.zeros(self.body.n_anchors)
-            return zero, zero
-        z2, ex = self._terms([item])
+        z2, ex = self._terms([self._item(0.0, meas, raw)])
         return z2[0], ex[0]
 
-    def _item(self, t_s: float, meas: Measurements, raw: SolveResult
-              ) -> tuple[float, FloatArray, NDArray[np.bool_], FloatArray, FloatArray,
-                         FloatArray] | None:
-        """What a round contributes, or None when nothing of it counts."""
-        rho = np.asarray(meas.ranges_m, dtype=np.float64)
-        use = np.isfinite(rho) & np.asarray(raw.valid, dtype=bool)[:, None]
-        if meas.quality is not None:
-            use &= self._nlos_ok[np.asarray(meas.quality, dtype=np.int64)]
-        if raw.status == "lost" or not use.any():
-            return None
-        u = unit_vectors(np.asarray(raw.angles.azimuth), np.asarray(raw.angles.polar))
-        if not np.all(np.isfinite(u[raw.valid])):
-            return None
-        u = np.where(np.isfinite(u), u, np.array([0.0, 0.0, 1.0]))
-        off = np.array([raw.offsets_m.get(g, 0.0) for g in self._groups], dtype=np.float64)
-        sigma = self._sigma if meas.sigma_m is None else np.asarray(meas.sigma_m, np.float64)
-        return (t_s, np.where(use, rho, 0.0), use, u, np.nan_to_num(off), sigma)
+    def _item(self, t_s: float, meas: Measurements, raw: SolveResult) -> _Item:
+        """What :meth:`_terms` needs of a round (references: the pipeline makes fresh
+        arrays every round)."""
+        return (t_s, meas, raw.valid if raw.status != "lost" else self._none_valid,
+                raw.angles.azimuth, raw.angles.polar,
+                [raw.offsets_m.get(g, 0.0) for g in self._groups])
 
-    def _terms(self, items: list[tuple[float, FloatArray, NDArray[np.bool_], FloatArray,
-                                       FloatArray, FloatArray]]
-               ) -> tuple[FloatArray, FloatArray]:
+    def _terms(self, items: list[_Item]) -> tuple[FloatArray, FloatArray]:
         """Per round and anchor (T, nr): capped squared normalised residuals and their
         expectations 1 − h (h: the leverage of the round's weighted least-squares fit of
         angles and offsets)."""
         m = self._model
-        rho = np.stack([it[1] for it in items])
-        use = np.stack([it[2] for it in items])
-        u = np.stack([it[3] for it in items])
-        b = np.stack([it[4] for it in items]).reshape(len(items), m.ng)
-        sigma = np.stack([it[5] for it in items])
-        z = np.where(use, (rho - m.predict(m.nominal, u, b)) / sigma, 0.0)
-        jl, _ = m.jacobians(m.nominal, u, tangent_bases(u))
         t = len(items)
+        rho = np.stack([it[1].ranges_m for it in items]).astype(np.float64, copy=False)
+        use = np.isfinite(rho) & np.stack([it[2] for it in items])[:, :, None]
+        q = [it[1].quality for it in items]
+        if all(x is not None for x in q):
+            use &= self._nlos_ok[np.stack(q).astype(np.int64)]  # type: ignore[arg-type]
+        sig = [it[1].sigma_m for it in items]
+        sigma = (np.broadcast_to(self._sigma, rho.shape) if all(x is None for x in sig)
+                 else np.stack([self._sigma if x is None else x for x in sig]))
+        u = unit_vectors(np.stack([it[3] for it in items]), np.stack([it[4] for it in items]))
+        ok: NDArray[np.bool_] = np.asarray(np.isfinite(u).all(axis=-1))
+        use &= ok[:, :, None]
+        u = np.where(ok[..., None], u, np.array([0.0, 0.0, 1.0]))
+        b = np.nan_to_num(np.array([it[5] for it in items], dtype=np.float64)).reshape(t, m.ng)
+        rho = np.where(use, rho, 0.0)
+        z = np.where(use, (rho - m.predict(m.nominal, u, b)) / sigma, 0.0)
+        jl, _ = m.jacobians(m.nominal, u, tangent_bases(u), with_global=False)
         w = (use / sigma).reshape(t, -1)
         x = jl * w[:, :, None]
         a = np.einsum("tmi,tmj->tij", x, x)

@@ -285,9 +285,10 @@ class BundleModel:
                                    + (tx - self.nominal[self.sl_tx])[:, None])
         return np.asarray(d + delay[None] + (b @ self.group_matrix.T)[:, :, None])
 
-    def jacobians(self, theta: FloatArray, u: FloatArray,
-                  basis: FloatArray) -> tuple[FloatArray, FloatArray]:
-        """∂ranges/∂locals (T, m, L) and ∂ranges/∂θ (T, m, P), rows agent-major.
+    def jacobians(self, theta: FloatArray, u: FloatArray, basis: FloatArray,
+                  with_global: bool = True) -> tuple[FloatArray, FloatArray]:
+        """∂ranges/∂locals (T, m, L) and ∂ranges/∂θ (T, m, P), rows agent-major (the
+        second an empty (T, m, 0) array unless ``with_global``).
 
         Locals: per agent two tangent coordinates along ``basis`` (T, na, 2, 3) (the
         direction moves as u + δ₀ e₀ + δ₁ e₁, renormalised), then the offsets.
@@ -303,6 +304,9 @@ class BundleModel:
         ja = np.einsum("tjix,tkcx->tjikc", e, le) * self.anc[None, :, None, :, None]
         jl[..., :2 * na] = ja.reshape(t, na, nr, 2 * na)
         jl[..., 2 * na:] = self.group_matrix[None, :, None, :]
+        m = na * nr
+        if not with_global:
+            return jl.reshape(t, m, self.n_local), np.zeros((t, m, 0))
         jg = np.zeros((t, na, nr, self.n_global))
         jg[..., self.sl_len] = np.einsum("tjix,tkx->tjik", e, u) * self.anc[None, :, None, :]
         janc = jg[..., self.sl_anc].reshape(t, na, nr, nr, 3)
@@ -313,7 +317,6 @@ class BundleModel:
         tx0 = self.sl_tx.start
         jg[:, :, idx, rx0 + idx] = self.m_per_tick
         jg[:, np.arange(na), :, tx0 + np.arange(na)] = self.m_per_tick
-        m = na * nr
         return jl.reshape(t, m, self.n_local), jg.reshape(t, m, self.n_global)
 
 
