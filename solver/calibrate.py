@@ -607,7 +607,8 @@ def calibrate(body: Body, data: CalibrationData | Sequence[CalibrationData],
     say(f"calibrate: final solve in the {good.shape[1]}-dimensional determined subspace "
         f"({n_weak} weak, {gauge_rot} rotation gauge"
         f"{', delay trade gauge' if trade_gauge else ''}), cost {cost:.6g}")
-    sigma, cov, vf, info, gamma = _uncertainty(st, good, cs, prior_nlos, trade_gauge)
+    sigma, sigma_all, cov, vf, info, gamma = _uncertainty(st, good, cs, prior_nlos,
+                                                          trade_gauge, weak[:, :n_weak])
     # per parameter: unobservable when it lies mostly in the weak (not gauge) directions;
     # kept within noise when its change is within change_sigmas σ. Kept parameters are
     # fixed at nominal and the others solved again without them.
@@ -651,7 +652,7 @@ def calibrate(body: Body, data: CalibrationData | Sequence[CalibrationData],
     for i, name in enumerate(model.names):
         kind = str(model.kinds[i])
         params.append(Parameter(name, kind, UNITS[kind], float(model.nominal[i]),
-                                float(estimate[i]), float(sigma[i]), float(value[i]),
+                                float(estimate[i]), float(sigma_all[i]), float(value[i]),
                                 verdicts[i]))
     weak_dirs = tuple(_describe_weak(model, weak, info, res_scale, body, n_weak))
     rms_after = _accepted_rms(st, gamma)
@@ -703,11 +704,18 @@ def _solve_in(st: _State, basis: FloatArray, cs: CalibrationSettings,
 
 
 def _uncertainty(st: _State, basis: FloatArray, cs: CalibrationSettings,
-                 prior_nlos: FloatArray, trade_gauge: bool
-                 ) -> tuple[FloatArray, FloatArray, float, FloatArray, FloatArray]:
-    """(σ per parameter, covariance, variance factor, information, γ) of the estimate
+                 prior_nlos: FloatArray, trade_gauge: bool,
+                 weak: FloatArray
+                 ) -> tuple[FloatArray, FloatArray, FloatArray, float, FloatArray,
+                            FloatArray]:
+    """(σ per parameter from the data, σ and covariance with the weak directions' prior,
+    variance factor, information, γ) of the estimate
     restricted to ``basis``: the inverse Fisher information in the subspace, scaled by
-    the variance factor when above 1, with the delay convention applied."""
+    the variance factor when above 1, with the delay convention applied. Along ``weak``
+    (orthonormal columns in resolution units: the directions kept at nominal) the
+    prior's covariance projected onto them is added for the second σ and the
+    covariance: there the estimate is the nominal value, as uncertain as a wearer's
+    difference from it."""
     m = st.model
     d = np.asarray(cs.resolution)[_kind_index(m)]
     w, gamma = _weights(st, cs, 1.0, prior_nlos)
@@ -717,10 +725,15 @@ def _uncertainty(st: _State, basis: FloatArray, cs: CalibrationSettings,
     vf = float(np.sum(w * res * res)) / dof
     space = d[:, None] * basis
     cov = space @ np.linalg.pinv(space.T @ info @ space) @ space.T * max(vf, 1.0)
+    prior_s = np.asarray(cs.prior_sigma)[_kind_index(m)] / d
+    proj = weak @ weak.T
+    total = cov + d[:, None] * (proj @ np.diag(prior_s ** 2) @ proj) * d[None, :]
     if trade_gauge:
         mmat = np.eye(m.n_global) + np.outer(_delay_trade(m), _tx_mean(m))
         cov = mmat @ cov @ mmat.T
-    return np.sqrt(np.clip(np.diag(cov), 0.0, None)), cov, vf, info, gamma
+        total = mmat @ total @ mmat.T
+    return (np.sqrt(np.clip(np.diag(cov), 0.0, None)),
+            np.sqrt(np.clip(np.diag(total), 0.0, None)), total, vf, info, gamma)
 
 
 def _tx_mean(m: BundleModel) -> FloatArray:
