@@ -1,11 +1,11 @@
 """``uwb-gateway calibrate``'s work: captures -> tracked rounds -> bundle adjustment.
 
 Each capture is replayed through the daemon's own pipeline (:func:`gateway.replay.replay`)
-with the configured (nominal) body; the rounds whose every agent is tracked and valid
-give the bundle adjustment (:func:`solver.calibrate.calibrate`) its ranges, quality
-bytes and starting directions. The calibrated body is then checked by tracking the same
-captures with it: a body whose median range residual is not below the nominal body's is
-not written (the nominal one is, with every verdict saying so).
+with the configured (nominal) body; the agents tracked and valid (with every agent up
+their chain) give the bundle adjustment (:func:`solver.calibrate.calibrate`) their
+ranges, quality bytes and starting directions. The calibrated body is then checked by
+tracking the same captures with it: a body whose median range residual is not below
+the nominal body's is not written (the nominal one is, with every verdict saying so).
 
 Units: SI; delays in ticks.
 """
@@ -55,8 +55,9 @@ class CalibrationFailed(GatewayError):
 class SessionTrack:
     """A capture tracked with one body: the rounds usable for calibration and the fit.
 
-    ``median_residual_m``: median over the valid rounds of the single-round solve's
-    range residual RMS (mean over agents), m — what "tracks the session worse" means.
+    ``median_residual_m``: median over the used rounds of the single-round solve's
+    range residual RMS (mean over the used agents), m — what "tracks the session worse"
+    means.
     """
 
     data: CalibrationData
@@ -79,7 +80,9 @@ class _RecordingPipeline(Pipeline):
 
 def track_capture(cfg: GatewayConfig, capture: str | Path) -> SessionTrack:
     """Replay ``capture`` with ``cfg`` (its body, solver and tracker) and collect the
-    rounds whose every agent is valid (and tracked, with the tracker on).
+    rounds with an agent valid (tracked, with the tracker on, or else valid in the
+    round's single solve) together with every agent up its chain; the other agents'
+    ranges of the round are left out.
 
     Raises:
         CalibrationFailed: the capture cannot be read, or no round fits the body.
@@ -92,22 +95,38 @@ def track_capture(cfg: GatewayConfig, capture: str | Path) -> SessionTrack:
     fit: list[float] = []
     groups = cfg.body.groups
 
+    anc = cfg.body.ancestors
+
     def on_round(result: RoundResult, delivery: Delivery) -> None:
         meas = pipe.last
         sol = result.solution
-        if meas is None or not bool(np.all(sol.valid)):
+        if meas is None:
+            return
+        ok = np.asarray(sol.valid, dtype=bool)
+        u = unit_vectors(sol.angles.azimuth, sol.angles.polar)
+        if result.track is not None:
+            ok = ok & np.array([s == "tracking" for s in result.track.state])
+            # an agent the tracker does not hold (a nominal body far off keeps tracks from
+            # starting) starts from the round's own solve
+            raw = result.track.raw
+            alt = ~ok & np.asarray(raw.valid, dtype=bool)
+            if alt.any():
+                u = np.where(alt[:, None], unit_vectors(raw.angles.azimuth,
+                                                        raw.angles.polar), u)
+                ok = ok | alt
+        # an agent's ranges count when it and every agent up its chain do
+        ok = np.array([bool(np.all(ok[anc[j]])) for j in range(len(ok))])
+        if not ok.any():
             return
         if result.track is not None:
-            if any(s != "tracking" for s in result.track.state):
-                return
-            res = result.track.raw_residual_m
+            res = result.track.raw_residual_m[ok]
             if np.all(np.isfinite(res)):
                 fit.append(float(np.mean(res)))
-        ranges.append(meas.ranges_m)
+        ranges.append(np.where(ok[:, None], meas.ranges_m, np.nan))
         quality.append(meas.quality if meas.quality is not None
                        else np.full(meas.ranges_m.shape, 255, dtype=np.uint8))
-        dirs.append(unit_vectors(sol.angles.azimuth, sol.angles.polar))
-        offsets.append([sol.offsets_m.get(g, math.nan) for g in groups])
+        dirs.append(np.where(np.isfinite(u), u, np.array([0.0, 0.0, 1.0])))
+        offsets.append([sol.offsets_m.get(g, math.nan) for g in groups])  # refitted anyway
 
     try:
         stats = replay(cfg, read_capture(capture), on_round, pipeline=pipe)
@@ -116,7 +135,7 @@ def track_capture(cfg: GatewayConfig, capture: str | Path) -> SessionTrack:
     if not ranges:
         why = (f"none of its {stats.range_errors} ranging rounds fits the body"
                if stats.rounds == 0 else
-               f"none of its {stats.rounds} rounds was tracked with every agent valid")
+               f"none of its {stats.rounds} rounds had an agent tracked")
         raise CalibrationFailed(f"{capture}: {why}")
     ng = len(groups)
     data = CalibrationData(
