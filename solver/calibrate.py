@@ -276,9 +276,10 @@ class BundleModel:
                                    + (tx - self.nominal[self.sl_tx])[:, None])
         return np.asarray(d + delay[None] + (b @ self.group_matrix.T)[:, :, None])
 
-    def jacobians(self, theta: FloatArray, u: FloatArray,
-                  basis: FloatArray) -> tuple[FloatArray, FloatArray]:
-        """∂ranges/∂locals (T, m, L) and ∂ranges/∂θ (T, m, P), rows agent-major.
+    def jacobians(self, theta: FloatArray, u: FloatArray, basis: FloatArray,
+                  with_global: bool = True) -> tuple[FloatArray, FloatArray]:
+        """∂ranges/∂locals (T, m, L) and ∂ranges/∂θ (T, m, P), rows agent-major (the
+        second an empty (T, m, 0) array unless ``with_global``).
 
         Locals: per agent two tangent coordinates along ``basis`` (T, na, 2, 3) (the
         direction moves as u + δ₀ e₀ + δ₁ e₁, renormalised), then the offsets.
@@ -294,6 +295,9 @@ class BundleModel:
         ja = np.einsum("tjix,tkcx->tjikc", e, le) * self.anc[None, :, None, :, None]
         jl[..., :2 * na] = ja.reshape(t, na, nr, 2 * na)
         jl[..., 2 * na:] = self.group_matrix[None, :, None, :]
+        m = na * nr
+        if not with_global:
+            return jl.reshape(t, m, self.n_local), np.zeros((t, m, 0))
         jg = np.zeros((t, na, nr, self.n_global))
         jg[..., self.sl_len] = np.einsum("tjix,tkx->tjik", e, u) * self.anc[None, :, None, :]
         janc = jg[..., self.sl_anc].reshape(t, na, nr, nr, 3)
@@ -304,7 +308,6 @@ class BundleModel:
         tx0 = self.sl_tx.start
         jg[:, :, idx, rx0 + idx] = self.m_per_tick
         jg[:, np.arange(na), :, tx0 + np.arange(na)] = self.m_per_tick
-        m = na * nr
         return jl.reshape(t, m, self.n_local), jg.reshape(t, m, self.n_global)
 
 
@@ -595,7 +598,8 @@ def calibrate(body: Body, data: CalibrationData | Sequence[CalibrationData],
     say(f"calibrate: final solve in the {good.shape[1]}-dimensional determined subspace "
         f"({n_weak} weak, {gauge_rot} rotation gauge"
         f"{', delay trade gauge' if trade_gauge else ''}), cost {cost:.6g}")
-    sigma, cov, vf, info, gamma = _uncertainty(st, good, cs, prior_nlos, trade_gauge)
+    sigma, sigma_all, cov, vf, info, gamma = _uncertainty(st, good, cs, prior_nlos,
+                                                          trade_gauge, weak[:, :n_weak])
     # per parameter: unobservable when it lies mostly in the weak (not gauge) directions;
     # kept within noise when its change is within change_sigmas σ. Kept parameters are
     # fixed at nominal and the others solved again without them.
@@ -639,7 +643,7 @@ def calibrate(body: Body, data: CalibrationData | Sequence[CalibrationData],
     for i, name in enumerate(model.names):
         kind = str(model.kinds[i])
         params.append(Parameter(name, kind, UNITS[kind], float(model.nominal[i]),
-                                float(estimate[i]), float(sigma[i]), float(value[i]),
+                                float(estimate[i]), float(sigma_all[i]), float(value[i]),
                                 verdicts[i]))
     weak_dirs = tuple(_describe_weak(model, weak, info, res_scale, body, n_weak))
     rms_after = _accepted_rms(st, gamma)
@@ -691,11 +695,18 @@ def _solve_in(st: _State, basis: FloatArray, cs: CalibrationSettings,
 
 
 def _uncertainty(st: _State, basis: FloatArray, cs: CalibrationSettings,
-                 prior_nlos: FloatArray, trade_gauge: bool
-                 ) -> tuple[FloatArray, FloatArray, float, FloatArray, FloatArray]:
-    """(σ per parameter, covariance, variance factor, information, γ) of the estimate
+                 prior_nlos: FloatArray, trade_gauge: bool,
+                 weak: FloatArray
+                 ) -> tuple[FloatArray, FloatArray, FloatArray, float, FloatArray,
+                            FloatArray]:
+    """(σ per parameter from the data, σ and covariance with the weak directions' prior,
+    variance factor, information, γ) of the estimate
     restricted to ``basis``: the inverse Fisher information in the subspace, scaled by
-    the variance factor when above 1, with the delay convention applied."""
+    the variance factor when above 1, with the delay convention applied. Along ``weak``
+    (orthonormal columns in resolution units: the directions kept at nominal) the
+    prior's covariance projected onto them is added for the second σ and the
+    covariance: there the estimate is the nominal value, as uncertain as a wearer's
+    difference from it."""
     m = st.model
     d = np.asarray(cs.resolution)[_kind_index(m)]
     w, gamma = _weights(st, cs, 1.0, prior_nlos)
@@ -705,10 +716,15 @@ def _uncertainty(st: _State, basis: FloatArray, cs: CalibrationSettings,
     vf = float(np.sum(w * res * res)) / dof
     space = d[:, None] * basis
     cov = space @ np.linalg.pinv(space.T @ info @ space) @ space.T * max(vf, 1.0)
+    prior_s = np.asarray(cs.prior_sigma)[_kind_index(m)] / d
+    proj = weak @ weak.T
+    total = cov + d[:, None] * (proj @ np.diag(prior_s ** 2) @ proj) * d[None, :]
     if trade_gauge:
         mmat = np.eye(m.n_global) + np.outer(_delay_trade(m), _tx_mean(m))
         cov = mmat @ cov @ mmat.T
-    return np.sqrt(np.clip(np.diag(cov), 0.0, None)), cov, vf, info, gamma
+        total = mmat @ total @ mmat.T
+    return (np.sqrt(np.clip(np.diag(cov), 0.0, None)),
+            np.sqrt(np.clip(np.diag(total), 0.0, None)), total, vf, info, gamma)
 
 
 def _tx_mean(m: BundleModel) -> FloatArray:
