@@ -413,7 +413,7 @@ class CompiledDriver:
 
 def warm_up() -> float:
     """Compile (first start) or load from numba's cache the driver's kernels, so the
-    first chunk a reader feeds does not wait for the compiler (≈ 26 s of CPU with an
+    first chunk a reader feeds does not wait for the compiler (≈ 19 s of CPU with an
     empty cache, ≈ 0.6 s from it). One specialisation serves every configuration.
 
     Returns:

@@ -131,7 +131,7 @@ def _put(store: NDArray[np.uint8], slen: NDArray[np.int64], row: int,
     slen[row] = n
 
 
-@entry
+@kernel
 def _emit(enc: NDArray[np.uint8], elen: int, lost: int, reboot: bool, late: bool,
           conflict: bool, dec: tuple, res: tuple, cfg: tuple, clk: tuple, scr: tuple,
           out: tuple) -> None:

@@ -38,9 +38,9 @@ def kernel(fn: Callable[..., Any]) -> Any:
     call site (everything inlined into :func:`entry` points cost ≈ 30 s, nested
     decoder stages inlined into one another ≈ 45 s). So small kernels are inlined,
     each called from as few places as the code allows, and the six stages of
-    :func:`entry` are compiled on their own (≈ 26 s of CPU cold in all, measured with
-    an empty cache on the shared 2-core machine). Called from Python a kernel compiles
-    on its own (the tests do that).
+    :func:`entry` are compiled on their own (≈ 19 s of CPU cold in all, measured with
+    an empty cache and numba's compile events on the shared 2-core machine). Called
+    from Python a kernel compiles on its own (the tests do that).
     """
     return _stamped(njit(**KERNEL_OPTIONS, inline="always")(fn))
 
@@ -48,9 +48,10 @@ def kernel(fn: Callable[..., Any]) -> Any:
 def entry(fn: Callable[..., Any]) -> Any:
     """A stage compiled on its own, lazily on its first call and cached on disk keyed
     on :data:`SOURCE_STAMP`: the entry point :func:`drivers.kernels.decoder.feed` and the
-    stages below it (``_frame_end``, ``_seq``, ``_emit``,
-    :func:`drivers.kernels.ranges.convert`, :func:`drivers.kernels.parse.parse`), each
-    called from one place with one set of argument types."""
+    stages below it (``_frame_end``, ``_seq``, :func:`drivers.kernels.ranges.convert`,
+    :func:`drivers.kernels.ranges.update`, :func:`drivers.kernels.parse.parse`), each
+    called from one place with one set of argument types (no literal argument: a
+    literal ``0`` would compile a second specialisation)."""
     return _stamped(njit(**KERNEL_OPTIONS)(fn))
 
 

@@ -207,7 +207,7 @@ def follows(clk: tuple, params: NDArray[np.float64], g: int, a: int, tau: int,
     return -1
 
 
-@kernel
+@entry
 def update(clk: tuple, params: NDArray[np.float64], g: int, scr: tuple, n_blinks: int,
            agent_group: NDArray[np.int64], m: int) -> None:
     """Add one round to group ``g``'s rate tracker (``GroupClock.update``): its blinks
@@ -322,7 +322,7 @@ def convert(p: NDArray[np.uint8], hub_raw: int, reboot: bool, late: bool, r: int
     refs[:, 0] = 0
     rows = 0
     n_unk = 0
-    nb = 0
+    nb = np.int64(0)  # not a literal 0: update() would compile for both
     missing = 0
     implausible = 0
     for j in range(k_agents):
