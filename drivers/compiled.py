@@ -156,12 +156,13 @@ class FeedResult:
         Raises:
             ValueError: frame ``k`` is not a converted round.
         """
-        ev = self.frames[k]
-        r = int(ev[L.EV_ROUND])
+        # plain Python values first: numpy scalar indexing costs more than the rest
+        ev = self.frames[k].tolist()
+        r = ev[L.EV_ROUND]
         if ev[L.EV_TYPE] != 1 or r < 0:
             raise ValueError(f"frame {k} of this feed is not a converted round")
         n = int(self.n_rows[r])
-        ids = tuple(int(v) for v in self.agent_ids[r, :n])
+        ids = tuple(self.agent_ids[r, :n].tolist())
         d = self.driver
         ranges = self.ranges_m[r, :n].copy()
         quality = self.quality[r, :n].copy()
@@ -170,14 +171,15 @@ class FeedResult:
         ranges.flags.writeable = False
         quality.flags.writeable = False
         lock = d.tracker.lock_observations
-        clocks = {g: ClockEstimate(float(self.rate_ppm[r, i]), int(self.observations[r, i])
-                                   >= lock, int(self.observations[r, i]))
-                  for i, g in enumerate(d.config.groups)}
+        clocks = {g: ClockEstimate(rate, obs >= lock, obs) for g, rate, obs in
+                  zip(d.groups, self.rate_ppm[r].tolist(), self.observations[r].tolist(),
+                      strict=True)}
+        group_of = d.group_of
         return RoundRanges(
-            seq=int(ev[L.EV_SEQ]), hub_time_s=float(self.hub_time_s[r]), agent_ids=ids,
-            ranges_m=ranges, quality=quality,
-            groups=tuple(d.config.agents[i].group for i in ids), clocks=clocks,
-            unknown_agents=tuple(int(v) for v in self.unknown[r, : self.n_unknown[r]]),
+            seq=ev[L.EV_SEQ], hub_time_s=float(self.hub_time_s[r]), agent_ids=ids,
+            ranges_m=ranges, quality=quality, groups=tuple(group_of[i] for i in ids),
+            clocks=clocks,
+            unknown_agents=tuple(self.unknown[r, : self.n_unknown[r]].tolist()),
             reboot=bool(ev[L.EV_REBOOT]), late=bool(ev[L.EV_LATE]))
 
     def hub_status(self, k: int) -> HubStatus:
@@ -235,8 +237,13 @@ class CompiledDriver:
                  log_interval_s: float = 5.0) -> None:
         self.config = config
         self.tracker = tracker or ClockTrackerConfig()
+        #: the configuration's clock groups (the columns of ``rate_ppm``) and each
+        #: radio id's group, looked up once
+        self.groups = config.groups
+        self.group_of = {rid: c.group for rid, c in config.agents.items()}
         self._log = RateLimitedLog(logger or _log, log_interval_s)
         self._warned_unknown: set[int] = set()
+        self._unknown_seen = 0  # the unknown_agents counter when last looked at
         m = config.n_anchors
         ids = list(config.agents)
         groups = config.groups
@@ -326,7 +333,9 @@ class CompiledDriver:
             errors = tuple(self._report(row) for row in err_all[:n_err].tolist())
         k = int(ist[L.N_ROUNDS])
         hub_s, n_rows, ids, rng, q, n_unk, unk, rate, obs = self._out
-        if k and n_unk[:k].any():
+        unknown = int(ist[L.R_UNKNOWN])
+        if unknown != self._unknown_seen:  # rare: not looked for in every round
+            self._unknown_seen = unknown
             self._warn_unknown(unk[:k], n_unk[:k], ev_all[: ist[L.N_EV]])
         return FeedResult(ev_all[: ist[L.N_EV]], hub_s[:k], n_rows[:k], ids[:k], rng[:k],
                           q[:k], rate[:k], obs[:k], n_unk[:k], unk[:k], errors, self)
