@@ -170,10 +170,39 @@ def bench(name: str, hub: HubModel, n_rounds: int, repeat: int) -> dict[str, flo
     first_call_cpu_s = time.process_time() - t0
     _check_same(config, chunks[:50])
 
+    # one round per feed, as at the daemon's rate, each round made a RoundRanges
+    frames = [f for f in stream.split(b"\x00") if f][: max(500, n_rounds // 20)]
+    frames = [f + b"\x00" for f in frames]
+
+    def paced_python() -> int:
+        dec = StreamDecoder()
+        conv = RangeConverter(config)
+        n = 0
+        for f in frames:
+            for df in dec.feed(f):
+                if isinstance(df.frame, RangingRound):
+                    conv.convert(df.frame, df.reboot)
+                    n += 1
+        return n
+
+    def paced_compiled() -> int:
+        drv = CompiledDriver(config)
+        n = 0
+        for f in frames:
+            res = drv.feed(f)
+            for k in range(res.frames.shape[0]):
+                if res.frames[k, 0] == 1:
+                    res.round_ranges(k)
+                    n += 1
+        return n
+
     t_dec, n_dec = timed(decode_only, repeat, "decode")
     t_all, n_all = timed(decode_and_range, repeat, "decode+ranges")
     t_cdec, n_cdec = timed(compiled(False), repeat, "compiled decode")
     t_call, n_call = timed(compiled(True), repeat, "compiled decode+ranges")
+    t_ppy, n_ppy = timed(paced_python, repeat, "one round per feed, python")
+    t_pc, n_pc = timed(paced_compiled, repeat, "one round per feed, compiled")
+    assert n_ppy == n_pc
     assert n_cdec == n_call == n_dec
     n_naive = max(200, n_rounds // 10)
     naive_stream = stream[: int(n_naive * bytes_per_round)]
@@ -219,6 +248,9 @@ def bench(name: str, hub: HubModel, n_rounds: int, repeat: int) -> dict[str, flo
           f"{res['c_total_mb_s']:>7.2f} MB/s  ({res['c_us_per_round']:.2f} µs per round) -> "
           f"{res['c_total_rounds_s'] / res['total_rounds_s']:.1f}x the Python driver, "
           f"{res['c_total_rounds_s'] / link_rounds_s:.0f}x the link")
+    py_us, c_us = t_ppy / n_ppy * 1e6, t_pc / n_pc * 1e6
+    print(f"  one round per feed (the daemon's case), with its RoundRanges: Python "
+          f"{py_us:.1f} µs, compiled {c_us:.1f} µs per round -> {py_us / c_us:.1f}x")
     print(f"  compiled first call (compile or cache load) {first_call_cpu_s:.2f} s CPU")
     goal = COMPILED_GOALS[name]
     print(f"  goal: compiled decode + ranges >= {goal:,.0f} rounds/s: "
