@@ -129,11 +129,11 @@ def bench(name: str, hub: HubModel, n_rounds: int, repeat: int) -> dict[str, flo
             n += len(dec.feed(c))
         return n
 
-    def decode_and_range() -> int:
+    def decode_and_range(pieces: list[bytes]) -> int:
         dec = StreamDecoder()
         conv = RangeConverter(config)
         n = 0
-        for c in chunks:
+        for c in pieces:
             for df in dec.feed(c):
                 if isinstance(df.frame, RangingRound):
                     conv.convert(df.frame, df.reboot)
@@ -174,17 +174,6 @@ def bench(name: str, hub: HubModel, n_rounds: int, repeat: int) -> dict[str, flo
     frames = [f for f in stream.split(b"\x00") if f][: max(500, n_rounds // 20)]
     frames = [f + b"\x00" for f in frames]
 
-    def paced_python() -> int:
-        dec = StreamDecoder()
-        conv = RangeConverter(config)
-        n = 0
-        for f in frames:
-            for df in dec.feed(f):
-                if isinstance(df.frame, RangingRound):
-                    conv.convert(df.frame, df.reboot)
-                    n += 1
-        return n
-
     def paced_compiled() -> int:
         drv = CompiledDriver(config)
         n = 0
@@ -197,10 +186,11 @@ def bench(name: str, hub: HubModel, n_rounds: int, repeat: int) -> dict[str, flo
         return n
 
     t_dec, n_dec = timed(decode_only, repeat, "decode")
-    t_all, n_all = timed(decode_and_range, repeat, "decode+ranges")
+    t_all, n_all = timed(lambda: decode_and_range(chunks), repeat, "decode+ranges")
     t_cdec, n_cdec = timed(compiled(False), repeat, "compiled decode")
     t_call, n_call = timed(compiled(True), repeat, "compiled decode+ranges")
-    t_ppy, n_ppy = timed(paced_python, repeat, "one round per feed, python")
+    t_ppy, n_ppy = timed(lambda: decode_and_range(frames), repeat,
+                         "one round per feed, python")
     t_pc, n_pc = timed(paced_compiled, repeat, "one round per feed, compiled")
     assert n_ppy == n_pc
     assert n_cdec == n_call == n_dec
