@@ -218,6 +218,12 @@ def main(args: argparse.Namespace) -> int:
                     f"{n} {b * 100:.2f} cm" for n, b in bound.items()))
         except (OSError, ValueError) as exc:
             print(f"  (no CRLB reference: {exc})")
+        if args.shadowing == "on" and not args.no_tracker:
+            # what the numbers above mean: heavy shadowing is where the tracker stops
+            print("  note: with body shadowing the torso blocks most links to the front "
+                  "anchors; there the tracked pose is known to be worse than the "
+                  "single-round solve and most rounds are marked not valid (docs/"
+                  "tracking.md, 'Where it stops'); --shadowing off shows clear links")
         print(f"  processes: gateway exit {gw_rc}, simulator exit {sim_rc}")
         if view is None:
             print("  (the same in the browser: uwb-gateway demo --view, or make demo-view)")
