@@ -284,10 +284,10 @@ def _release_jumped_offsets(c: int, ranges: Arr, sigma: Arr, comp_ptr: Arr, comp
     """Free each offset of component c whose ranges, at the predicted pose, all move
     together beyond what its prior allows (median residual over ``JUMP_GATE`` σ).
 
-    The driver's coarse reference is the median range of the group's reference blink,
-    which jumps by centimetres when that blink's set of anchors or one of its ranges
-    changes (a miss, an NLOS reception): the offset then starts afresh for the round
-    instead of dragging every range of the group into rejection.
+    The driver's offset steps (:func:`predict`) carry the offset across the jumps of its
+    coarse reference; what is left to jump is the clock itself (a glitch the rate
+    tracker has not yet seen, a step the driver could not give): the offset then starts
+    afresh for the round instead of dragging every range of the group into rejection.
     """
     _forward(c, comp_ptr, comp_agents, loc, parent, base, lengths, Up, Ep, dpos,
              u_it, pos, ju)
