@@ -27,8 +27,8 @@ update: the exponential bias matched by its moments (mean μ, variance μ²), i.
 range less μ with variance σ² + μ². That is little per range (1/600 of a line-of-sight
 range's weight at the defaults) but what is left when the body blocks most links:
 measured on ``uwb-sim --shadowing on`` (62 % of the paper arm's links blocked,
-asynchronous), 15.4 / 16.7 × the bound against 22.4 / 24.0 without it; the other
-scenarios of ``bench/bench_robust.py`` are unchanged or better.
+asynchronous, 3000 rounds), 15.8 / 16.7 × the bound against 22.4 / 24.0 without it;
+the other scenarios of ``bench/bench_robust.py`` are unchanged or better.
 
 Every function takes plain arrays and scalars: numba references every array of a
 named tuple each time a function binds one (see ``solver/kernels/lm.py``).
