@@ -641,11 +641,9 @@ def _mahalanobis3(d: Arr, c: Arr) -> float:
         for j in range(3):
             a[i, j] = c[i, j]
     b = np.empty(3)
-    for i in range(3):
-        b[i] = d[i]
     if not cholesky_factor(a, 3, 0.0, False):
         return math.inf
-    cholesky_resolve(a, 3, b, b)
+    cholesky_resolve(a, 3, d, b)
     return d[0] * b[0] + d[1] * b[1] + d[2] * b[2]
 
 
