@@ -214,13 +214,11 @@ class Pipeline:
         self._last_t = t
         self.model_fit.update(t, meas, track.raw if track is not None else result)
         twin = None
-        if self._mirror is not None:
-            fresh = None if track is None else np.array([s == "init" for s in track.state])
-            if fresh is None or fresh.any():
-                twin = self._mirror.extra_mse_m2(meas, result.angles.azimuth,
-                                                 result.angles.polar)
-                if fresh is not None:
-                    twin = np.where(fresh, twin, 0.0)
+        # ("init" in a tuple first: most rounds have no new track, and this is per round)
+        if self._mirror is not None and (track is None or "init" in track.state):
+            twin = self._mirror.extra_mse_m2(meas, result.angles.azimuth, result.angles.polar)
+            if track is not None:
+                twin = np.where(np.array([s == "init" for s in track.state]), twin, 0.0)
         return RoundResult(
             seq=int(rr.seq), hub_time_s=float(t),
             received_unix_s=time.time() if received_unix_s is None else received_unix_s,

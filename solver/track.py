@@ -183,18 +183,17 @@ class Tracker:
         na, ng, nr = pb.n_agents, pb.n_groups, pb.n_anchors
         nc = len(pb.comp_ptr) - 1
         self._nc = nc
-        self._comp_of = np.empty(na, dtype=np.int64)
+        comp_of = np.empty(na, dtype=np.int64)
         glocal = np.full(na, -1, dtype=np.int64)
         npos_max = 1
         for c in range(nc):
             agents = pb.comp_agents[pb.comp_ptr[c]:pb.comp_ptr[c + 1]]
             groups = list(pb.comp_groups[pb.comp_gptr[c]:pb.comp_gptr[c + 1]])
-            self._comp_of[agents] = c
+            comp_of[agents] = c
             for a in agents:
                 if pb.group[a] >= 0:
                     glocal[a] = groups.index(int(pb.group[a]))
             npos_max = max(npos_max, 2 * len(agents) + len(groups))
-        self._glocal = glocal
         self._comp_agents = [pb.comp_agents[pb.comp_ptr[c]:pb.comp_ptr[c + 1]].copy()
                              for c in range(nc)]
         self._comp_groups = [pb.comp_groups[pb.comp_gptr[c]:pb.comp_gptr[c + 1]].copy()
@@ -202,53 +201,60 @@ class Tracker:
         # which agents alone carry their group's offset (an extra unknown of their own)
         members = np.bincount(pb.group[pb.group >= 0], minlength=max(ng, 1))
         alone = (pb.group >= 0) & (members[np.maximum(pb.group, 0)] == 1)
-        self._unknowns = np.ascontiguousarray(np.where(alone, 3, 2), dtype=np.int64)
+        unknowns = np.ascontiguousarray(np.where(alone, 3, 2), dtype=np.int64)
         self._sigma = np.ascontiguousarray(body.sigma_matrix, dtype=np.float64)
-        self._nlos_table = self.settings.nlos_prior_table()
+        # The state, the body and the settings in the kernels' packed layout
+        # (solver.kernels.track): the attributes below are views of the buffers.
+        from solver.kernels import track as kt  # numba's import; nothing compiles here
+
         nb = max(ng, 1)
         n2 = 2 * npos_max
-        # posterior and predicted state (see solver.kernels.track)
-        self._U = np.zeros((na, 3))
-        self._E = np.zeros((na, 2, 3))
-        self._W = np.zeros((na, 2))
-        self._B = np.zeros(nb)
-        self._BR = np.zeros(nb)
-        self._P = np.zeros((nc, n2, n2))
-        self._Up = np.zeros((na, 3))
-        self._Ep = np.zeros((na, 2, 3))
-        self._Wp = np.zeros((na, 2))
-        self._Bp = np.zeros(nb)
-        self._BRp = np.zeros(nb)
-        self._Pp = np.zeros((nc, n2, n2))
-        self._scale_agent = np.ones(na)
-        self._scale_group = np.ones(nb)
-        self._pos = np.full((na, 3), np.nan)
-        self._cov = np.full((na, 3, 3), np.nan)
-        self._n_used = np.zeros(na, dtype=np.int64)
-        self._nis_a = np.zeros(na)
-        self._eta_a = np.zeros(na)
-        self._nis_g = np.zeros(nb)
-        self._eta_g = np.zeros(nb)
-        self._cost = np.zeros(nc)
-        self._raw_offsets = np.zeros(nb)
-        self._steps = np.full(nb, math.nan)  # the round's offset steps, m (NaN: none)
-        self._masked = np.empty((na, nr))
-        self._prior = np.empty((na, nr))
-        self._finite = np.zeros(na, dtype=np.int64)
-        self._surprise = np.zeros(na, dtype=np.int64)
-        self._no_quality = np.zeros((na, nr), dtype=np.uint8)
+        shapes = kt.slot_shapes(na, nr, nb, nc, n2)
+        body_int = {kt.C_COMP_PTR: pb.comp_ptr, kt.C_COMP_AGENTS: pb.comp_agents,
+                    kt.C_COMP_GPTR: pb.comp_gptr, kt.C_COMP_GROUPS: pb.comp_groups,
+                    kt.C_LOC: pb.loc, kt.C_PARENT: pb.parent, kt.C_GROUP: pb.group,
+                    kt.C_ANC_PTR: pb.anc_ptr, kt.C_ANC_IDX: pb.anc_idx}
+        body_float = {kt.K_ANCHORS: pb.anchors, kt.K_LENGTHS: pb.lengths, kt.K_BASE: pb.base}
+        for slot, arr in (body_int | body_float).items():
+            shapes[slot] = arr.shape
+        self._lay = np.zeros((kt.N_SLOTS, 4), dtype=np.int64)
+        self._fs, v = _packed(range(kt.F_U, kt.F_PRIOR + 1), shapes, self._lay, np.float64)
+        (self._U, self._E, self._W, self._B, self._BR, self._P, self._Up, self._Ep,
+         self._Wp, self._Bp, self._BRp, self._Pp, self._scale_agent, self._scale_group,
+         self._pos, self._cov, _, _, _, _, _, self._raw_offsets, self._steps, _, _) = v
+        self._scale_agent[:] = 1.0
+        self._scale_group[:] = 1.0
+        self._pos[:] = math.nan
+        self._cov[:] = math.nan
+        self._steps[:] = math.nan  # the round's offset steps, m (NaN: none)
+        self._is, v = _packed(range(kt.I_USED, kt.I_AGE + 1), shapes, self._lay, np.int64)
         #: cumulative rejected ranges per (agent, anchor), for the status
-        self.rejected = np.zeros((na, nr), dtype=np.int64)
+        self.rejected = v[1]
+        self._disagree, self._age = v[4], v[5]  # per component: rounds disagreeing, old
+        self._ci, v = _packed(range(kt.C_COMP_PTR, kt.C_SETTINGS + 1), shapes, self._lay,
+                              np.int64)
+        for slot, arr in body_int.items():
+            v[slot - kt.C_COMP_PTR][...] = arr
+        v[kt.C_GLOCAL - kt.C_COMP_PTR][:] = glocal
+        v[kt.C_COMP_OF - kt.C_COMP_PTR][:] = comp_of
+        v[kt.C_UNKNOWNS - kt.C_COMP_PTR][:] = unknowns
+        v[kt.C_SETTINGS - kt.C_COMP_PTR][kt.SI_REINIT_AFTER] = self.settings.reinit_after
+        self._cf, v = _packed(range(kt.K_ANCHORS, kt.K_SETTINGS + 1), shapes, self._lay,
+                              np.float64)
+        for slot, arr in body_float.items():
+            v[slot - kt.K_ANCHORS][...] = arr
+        v[kt.K_NLOS_TABLE - kt.K_ANCHORS][:] = self.settings.nlos_prior_table()
+        st = self.settings
+        v[kt.K_SETTINGS - kt.K_ANCHORS][:] = _settings_row(kt, st)
+        self._no_quality = np.zeros((na, nr), dtype=np.uint8)
         self._live = np.zeros(nc, dtype=bool)  # component has a track
         self._all_live = self._any_live = False  # of _live, after each update
         self._group_names = body.groups
-        self._age = np.zeros(nc, dtype=np.int64)  # rounds since (re)initialised
-        self._disagree = np.zeros(nc, dtype=np.int64)
         self._t: float | None = None
         self._predicted = False
         #: tracks started or restarted (per component) since construction
         self.tracks_started = 0
-        self._kern: Any = None
+        self._kt: Any = kt  # the kernels compile at their first call
         self._entries: dict[Any, Any] = {}
         self._state_names: dict[bytes, tuple[str, ...]] = {}
 
@@ -281,7 +287,7 @@ class Tracker:
 
     def _call(self, kernel: Any, *args: Any) -> Any:
         """``kernel(*args)`` through its compiled entry point after the first call:
-        numba's dispatcher would type each of the ~40 arguments on every call (≈ 20 µs
+        numba's dispatcher would type each of the ~25 arguments on every call (≈ 10 µs
         a round). Every call site passes the same types every time (contiguous float64
         / int64 / uint8 arrays, Python floats, ints and bools), which is what makes the
         cached entry point valid."""
@@ -294,13 +300,6 @@ class Tracker:
         if cres is not None:
             self._entries[kernel] = cres.entry_point
         return res
-
-    def _k(self):  # type: ignore[no-untyped-def]
-        if self._kern is None:
-            from solver.kernels import track  # deferred: numba import and compilation
-
-            self._kern = track
-        return self._kern
 
     # -- per round -----------------------------------------------------------------
     def predict(self, t_s: float,
@@ -316,10 +315,8 @@ class Tracker:
         if self._t is None or not self._any_live:
             self._predicted = False
             return None
-        s = self.settings
         dt = max(float(t_s - self._t), 0.0)
-        pb = self._pb
-        na = pb.n_agents
+        na = self._pb.n_agents
         az, po = np.empty(na), np.empty(na)
         steps = self._steps
         if offset_steps_m:
@@ -327,14 +324,12 @@ class Tracker:
                 steps[g] = offset_steps_m.get(name, math.nan)
         else:
             steps[:] = math.nan
-        self._call(self._k().predict, dt, self._U, self._E, self._W, self._B, self._BR,
-                   self._P, steps, pb.comp_ptr, pb.comp_agents, pb.comp_gptr, pb.comp_groups,
-                   s.angle_accel_psd, s.offset_accel_psd, s.offset_phase_std_m ** 2,
-                   self._scale_agent, self._scale_group,
-                   self._Up, self._Ep, self._Wp, self._Bp, self._BRp, self._Pp,
-                   self._live[self._comp_of], az, po)
+        self._call(self._kt.predict, dt, self._fs, self._ci, self._cf, self._lay,
+                   self._live, az, po)
         self._predicted = True
-        return Angles(azimuth=az, polar=po)
+        angles = _new_angles()
+        angles.__dict__.update(azimuth=az, polar=po)
+        return angles
 
     def update(self, t_s: float, measurements: Measurements, raw: SolveResult) -> TrackResult:
         """Combine the round's ranges with the prediction (call :meth:`predict` first).
@@ -344,18 +339,12 @@ class Tracker:
             measurements: the round's ranges (body order, m) and quality bytes.
             raw: the round's single-frame solve (warm-started from :meth:`predict`).
         """
-        k = self._k()
-        pb = self._pb
-        s = self.settings
         if not self._predicted:
             # no prediction for this round: no track can go on
             self._live[:] = False
         self._predicted = False
-        ranges = measurements.ranges_m
-        if ranges.dtype != np.float64 or not ranges.flags.c_contiguous:
-            ranges = np.ascontiguousarray(ranges, dtype=np.float64)
-        sigma = (self._sigma if measurements.sigma_m is None
-                 else np.ascontiguousarray(measurements.sigma_m, dtype=np.float64))
+        ranges = _f64(measurements.ranges_m)
+        sigma = self._sigma if measurements.sigma_m is None else _f64(measurements.sigma_m)
         quality = measurements.quality
         has_q = quality is not None
         if quality is None:
@@ -370,35 +359,24 @@ class Tracker:
                     self._start(c, raw)
                     reinit += 1
         offsets = self._raw_offsets
+        raw_offsets = raw.offsets_m
         for i, g in enumerate(self._group_names):
-            offsets[i] = raw.offsets_m.get(g, math.nan)
-        na = pb.n_agents
-        az, po, std = np.empty(na), np.empty(na), np.empty(na)
+            offsets[i] = raw_offsets.get(g, math.nan)
+        na = self._pb.n_agents
+        az, po = np.empty(na), np.empty(na)
         valid, coasting = np.empty(na, dtype=np.bool_), np.empty(na, dtype=np.bool_)
-        rejected_now = np.empty(na, dtype=np.int64)
+        used, rejected_now = np.empty(na, dtype=np.int64), np.empty(na, dtype=np.int64)
         pos, cov = np.empty((na, 3)), np.empty((na, 3, 3))
         codes = np.empty(na, dtype=np.int8)
         raw_res = np.empty(na)
-        used = np.empty(na, dtype=np.int64)
-        self._call(k.round_update, ranges, sigma, quality, has_q, self._nlos_table,
-                   s.nlos_prior_good, s.nlos_mean_m,
-                   self._Up, self._Ep, self._Wp, self._Bp, self._BRp, self._Pp,
-                   pb.comp_ptr, pb.comp_agents, pb.comp_gptr, pb.comp_groups, pb.loc,
-                   self._glocal, pb.parent, pb.group, pb.anc_ptr, pb.anc_idx, pb.anchors,
-                   pb.lengths, pb.base, self._comp_of, self._unknowns,
-                   self._U, self._E, self._W, self._B, self._BR, self._P, self._pos, self._cov,
-                   self._n_used, self.rejected, self._nis_a, self._eta_a, self._nis_g,
-                   self._eta_g, self._cost, self._scale_agent, self._scale_group,
-                   s.adapt_gain, s.adapt_min, s.adapt_max, self._live, self._disagree,
-                   self._age, _fits(raw), raw_valid,
-                   _f64(raw.positions_m), _f64(raw.covariance_m2), offsets, RAW_GATE_CHI2,
-                   s.reinit_after, s.max_position_std_m, self._masked, self._prior,
-                   self._finite, self._surprise, pos, cov, az, po, std, valid, coasting,
-                   rejected_now, codes, raw_res)
-        used[:] = self._n_used
+        n_live = self._call(self._kt.round_update, ranges, sigma, quality, has_q, _fits(raw),
+                            raw_valid, _f64(raw.positions_m), _f64(raw.covariance_m2),
+                            self._fs, self._is, self._ci, self._cf, self._lay, self._live,
+                            pos, cov, az, po, valid, coasting, used, rejected_now, codes,
+                            raw_res)
         self._t = float(t_s)
-        self._all_live = bool(self._live.all())
-        self._any_live = self._all_live or bool(self._live.any())
+        self._all_live = n_live == self._nc
+        self._any_live = n_live > 0
         # Built by filling __dict__ (see solver.api.fast_constructor): ≈ 6 µs less a round
         angles = _new_angles()
         angles.__dict__.update(azimuth=az, polar=po)
@@ -422,7 +400,7 @@ class Tracker:
         key = codes.tobytes()
         state = self._state_names.get(key)
         if state is None:
-            names = self._k().STATE_NAMES
+            names = self._kt.STATE_NAMES
             state = tuple(names[c] for c in codes.tolist())
             self._state_names[key] = state
         return state
@@ -478,6 +456,41 @@ def _fits(raw: SolveResult) -> bool:
     is not one to restart a track from)."""
     chi2 = raw.chi2_per_dof
     return raw.status in _RAW_FIT_STATUSES and (chi2 != chi2 or chi2 <= RAW_FIT_CHI2)
+
+
+def _packed(slots: range, shapes: dict[int, tuple[int, ...]], lay: IntArray,
+            dtype: type) -> tuple[NDArray[Any], list[NDArray[Any]]]:
+    """One zeroed buffer of ``dtype`` holding ``slots`` one after the other with their
+    ``shapes``, each slot's (start, sizes) written into its row of ``lay``; returns the
+    buffer and a view of each slot, in order."""
+    total = sum(math.prod(shapes[k]) for k in slots)
+    buf: NDArray[Any] = np.zeros(total, dtype=dtype)
+    views = []
+    start = 0
+    for k in slots:
+        shape = shapes[k]
+        n = math.prod(shape)
+        lay[k, 0] = start
+        lay[k, 1:1 + len(shape)] = shape
+        views.append(buf[start:start + n].reshape(shape))
+        start += n
+    return buf, views
+
+
+def _settings_row(kt: Any, s: TrackerSettings) -> list[float]:
+    """The float settings slot of the packed layout (:mod:`solver.kernels.track`)."""
+    row = [0.0] * kt.N_SETTINGS
+    row[kt.S_PRIOR_GOOD] = s.nlos_prior_good
+    row[kt.S_NLOS_MEAN] = s.nlos_mean_m
+    row[kt.S_ADAPT_GAIN] = s.adapt_gain
+    row[kt.S_ADAPT_MIN] = s.adapt_min
+    row[kt.S_ADAPT_MAX] = s.adapt_max
+    row[kt.S_GATE] = RAW_GATE_CHI2
+    row[kt.S_MAX_STD] = s.max_position_std_m
+    row[kt.S_Q_ANGLE] = s.angle_accel_psd
+    row[kt.S_Q_OFFSET] = s.offset_accel_psd
+    row[kt.S_PHASE_VAR] = s.offset_phase_std_m ** 2
+    return row
 
 
 def _f64(a: FloatArray) -> FloatArray:

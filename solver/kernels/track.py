@@ -86,6 +86,73 @@ SUSPECT_PRIOR = 0.2
 REJECT_GAMMA = 0.5
 
 
+# -- packed state ---------------------------------------------------------------------
+# The tracker's arrays reach the two entry points packed into a few flat buffers: numba
+# unboxes every array argument on each call (≈ 0.12 µs each), and 75 separate arrays
+# were ≈ 9 µs of a round. Each slot below is a row (start, n0, n1, n2) of the layout
+# array ``lay`` (unused trailing sizes 0); :class:`solver.track.Tracker` builds the
+# buffers with :data:`SLOT_SHAPES` and keeps numpy views of them as its state, so the
+# Python side and the kernels share the memory.
+
+#: float state (buffer ``fs``): posterior, prediction, scales, last outputs, scratch
+(F_U, F_E, F_W, F_B, F_BR, F_P, F_UP, F_EP, F_WP, F_BP, F_BRP, F_PP, F_SCALE_A, F_SCALE_G,
+ F_POS, F_COV, F_NIS_A, F_ETA_A, F_NIS_G, F_ETA_G, F_COST, F_RAW_OFFSETS, F_STEPS,
+ F_MASKED, F_PRIOR) = range(25)
+#: integer state (buffer ``is_``)
+I_USED, I_REJECTED, I_FINITE, I_SURPRISE, I_DISAGREE, I_AGE = range(25, 31)
+#: the body's integer arrays (``solver.production.pack_body``) and settings (``ci``)
+(C_COMP_PTR, C_COMP_AGENTS, C_COMP_GPTR, C_COMP_GROUPS, C_LOC, C_GLOCAL, C_PARENT, C_GROUP,
+ C_ANC_PTR, C_ANC_IDX, C_COMP_OF, C_UNKNOWNS, C_SETTINGS) = range(31, 44)
+#: the body's float arrays, the NLOS prior by quality byte and settings (``cf``)
+K_ANCHORS, K_LENGTHS, K_BASE, K_NLOS_TABLE, K_SETTINGS = range(44, 49)
+#: rows of ``lay``
+N_SLOTS = 49
+#: entries of the float settings slot
+(S_PRIOR_GOOD, S_NLOS_MEAN, S_ADAPT_GAIN, S_ADAPT_MIN, S_ADAPT_MAX, S_GATE, S_MAX_STD,
+ S_Q_ANGLE, S_Q_OFFSET, S_PHASE_VAR) = range(10)
+#: entries of the integer settings slot
+SI_REINIT_AFTER = 0
+N_SETTINGS, N_INT_SETTINGS = 10, 1
+
+
+def slot_shapes(na: int, nr: int, nb: int, nc: int, n2: int) -> dict[int, tuple[int, ...]]:
+    """Shape of every state slot for ``na`` agents, ``nr`` anchors, ``nb`` clock groups
+    (at least 1), ``nc`` components and ``n2`` state coordinates per component at most
+    (the body's slots take the shapes of its packed arrays)."""
+    return {
+        F_U: (na, 3), F_E: (na, 2, 3), F_W: (na, 2), F_B: (nb,), F_BR: (nb,),
+        F_P: (nc, n2, n2), F_UP: (na, 3), F_EP: (na, 2, 3), F_WP: (na, 2), F_BP: (nb,),
+        F_BRP: (nb,), F_PP: (nc, n2, n2), F_SCALE_A: (na,), F_SCALE_G: (nb,),
+        F_POS: (na, 3), F_COV: (na, 3, 3), F_NIS_A: (na,), F_ETA_A: (na,), F_NIS_G: (nb,),
+        F_ETA_G: (nb,), F_COST: (nc,), F_RAW_OFFSETS: (nb,), F_STEPS: (nb,),
+        F_MASKED: (na, nr), F_PRIOR: (na, nr),
+        I_USED: (na,), I_REJECTED: (na, nr), I_FINITE: (na,), I_SURPRISE: (na,),
+        I_DISAGREE: (nc,), I_AGE: (nc,),
+        C_GLOCAL: (na,), C_COMP_OF: (na,), C_UNKNOWNS: (na,), C_SETTINGS: (N_INT_SETTINGS,),
+        K_NLOS_TABLE: (256,), K_SETTINGS: (N_SETTINGS,),
+    }
+
+
+@kernel
+def _v1(buf: Arr, row: Arr) -> Arr:
+    """The slot of layout row ``row`` (a row of ``lay``) of ``buf`` as a 1-D view.
+    (A row, not a slot number: numba would compile one copy per literal number.)"""
+    return buf[row[0]:row[0] + row[1]]
+
+
+@kernel
+def _v2(buf: Arr, row: Arr) -> Arr:
+    """The slot of layout row ``row`` of ``buf`` as a 2-D view."""
+    return buf[row[0]:row[0] + row[1] * row[2]].reshape((row[1], row[2]))
+
+
+@kernel
+def _v3(buf: Arr, row: Arr) -> Arr:
+    """The slot of layout row ``row`` of ``buf`` as a 3-D view."""
+    n = row[1] * row[2] * row[3]
+    return buf[row[0]:row[0] + n].reshape((row[1], row[2], row[3]))
+
+
 @kernel
 def _rotate_along(u: Arr, t: Arr, angle: float, out_u: Arr, e: Arr) -> None:
     """Move unit vector u by ``angle`` (rad) along the great circle towards tangent unit
@@ -136,7 +203,7 @@ def _move(u: Arr, e: Arr, d0: float, d1: float, out_u: Arr) -> None:
 
 
 @kernel
-def predict(dt: float, U: Arr, E: Arr, W: Arr, B: Arr, BR: Arr, P: Arr, steps: Arr,
+def _predict_state(dt: float, U: Arr, E: Arr, W: Arr, B: Arr, BR: Arr, P: Arr, steps: Arr,
         comp_ptr: Arr, comp_agents: Arr, comp_gptr: Arr, comp_groups: Arr, q_angle: float,
         q_offset: float, phase_var: float, scale_agent: Arr, scale_group: Arr, Up: Arr,
         Ep: Arr, Wp: Arr, Bp: Arr, BRp: Arr, Pp: Arr, live_agent: Arr, az: Arr,
@@ -207,6 +274,28 @@ def predict(dt: float, U: Arr, E: Arr, W: Arr, B: Arr, BR: Arr, P: Arr, steps: A
                         Pp[c, j, k] = 0.0
                 Pp[c, i, i] = FREE_OFFSET_VAR_M2
                 Pp[c, npos + i, npos + i] = FREE_OFFSET_RATE_VAR
+
+
+@kernel
+def predict(dt: float, fs: Arr, ci: Arr, cf: Arr, lay: Arr, live: Arr, az: Arr,
+        po: Arr) -> None:
+    """:func:`_predict_state` on the packed state (``fs``: the offset steps in slot
+    :data:`F_STEPS`, the prediction into the ``*P`` slots) for the components whose
+    track is ``live``; predicted angles into ``az``/``po`` (rad)."""
+    comp_of = _v1(ci, lay[C_COMP_OF])
+    live_agent = np.empty(comp_of.shape[0], dtype=np.bool_)
+    for a in range(comp_of.shape[0]):
+        live_agent[a] = live[comp_of[a]]
+    st = _v1(cf, lay[K_SETTINGS])
+    _predict_state(dt, _v2(fs, lay[F_U]), _v3(fs, lay[F_E]), _v2(fs, lay[F_W]),
+                   _v1(fs, lay[F_B]), _v1(fs, lay[F_BR]), _v3(fs, lay[F_P]),
+                   _v1(fs, lay[F_STEPS]), _v1(ci, lay[C_COMP_PTR]),
+                   _v1(ci, lay[C_COMP_AGENTS]), _v1(ci, lay[C_COMP_GPTR]),
+                   _v1(ci, lay[C_COMP_GROUPS]), st[S_Q_ANGLE], st[S_Q_OFFSET],
+                   st[S_PHASE_VAR], _v1(fs, lay[F_SCALE_A]), _v1(fs, lay[F_SCALE_G]),
+                   _v2(fs, lay[F_UP]), _v3(fs, lay[F_EP]), _v2(fs, lay[F_WP]),
+                   _v1(fs, lay[F_BP]), _v1(fs, lay[F_BRP]), _v3(fs, lay[F_PP]), live_agent,
+                   az, po)
 
 
 @kernel
@@ -371,6 +460,11 @@ def update(ranges: Arr, sigma: Arr, prior_nlos: Arr, nlos_mean_m: float, Up: Arr
     hidx = np.empty(nmax, dtype=np.int64)  # a range row's non-zero columns ...
     hval = np.empty(nmax)  # ... and values
     gam = np.ones((na, nr))
+    gv = np.empty((nmax, nmax))  # the rates' regression on the positions, and scratch
+    dd = np.empty((nmax, nmax))
+    gd = np.empty((nmax, nmax))
+    dvel = np.empty(nmax)
+    info = np.empty((nmax, nmax))
     for a in range(na):
         n_used[a] = 0
     for c in range(comp_ptr.shape[0] - 1):
@@ -462,15 +556,15 @@ def update(ranges: Arr, sigma: Arr, prior_nlos: Arr, nlos_mean_m: float, Up: Arr
                         wh = wt * hval[i]
                         for j2 in range(nz_n):
                             Lp[ii, hidx[j2]] += wh * hval[j2]
-            # a copy (the factor overwrites Lp; a full-size slice would be a view)
-            info = Lp[:npos, :npos].copy()
+            if npos > SMALL_N:  # kept for the inverse (the factor overwrites Lp)
+                info[:npos, :npos] = Lp[:npos, :npos]
             if not cholesky_factor(Lp, npos, 0.0, False):
                 break
             cholesky_resolve(Lp, npos, rhs, dnew)
             if npos <= SMALL_N:
                 inverse_from_cholesky(Lp, npos, Linv, M)
             else:
-                M[:npos, :npos] = np.linalg.inv(info)
+                M[:npos, :npos] = np.linalg.inv(info[:npos, :npos].copy())
             moved = 0.0
             for i in range(npos):
                 moved = max(moved, abs(dnew[i] - dpos[i]))
@@ -501,24 +595,45 @@ def update(ranges: Arr, sigma: Arr, prior_nlos: Arr, nlos_mean_m: float, Up: Arr
             for j in range(npos):
                 Ppost[i, j] = factor * M[i, j]
         # the rates by regression on the positions: δv = P_vp P_pp⁻¹ δp, and
-        # P⁺ = P − G (P_pp − P⁺_pp) Gᵀ with G = [I; P_vp P_pp⁻¹]
-        gv = np.ascontiguousarray(Pp[c, npos:2 * npos, :npos]) @ prior_pp_inv
-        dd = prior_pp - np.ascontiguousarray(Ppost[:npos, :npos])
-        gd = gv @ dd
-        gvt = np.ascontiguousarray(gv.T)  # '@' wants contiguous operands
-        P[c, :npos, :npos] = prior_pp - dd
-        pv = np.ascontiguousarray(Pp[c, :npos, npos:2 * npos]) - dd @ gvt
-        P[c, :npos, npos:2 * npos] = pv
-        P[c, npos:2 * npos, :npos] = pv.T
-        P[c, npos:2 * npos, npos:2 * npos] = (
-            np.ascontiguousarray(Pp[c, npos:2 * npos, npos:2 * npos]) - gd @ gvt)
+        # P⁺ = P − G (P_pp − P⁺_pp) Gᵀ with G = [I; P_vp P_pp⁻¹]. Loops, not '@': on
+        # matrices of a few rows each BLAS call and its contiguous copies cost more
+        # than the arithmetic.
+        for i in range(npos):
+            for j in range(npos):
+                x = 0.0
+                for k in range(npos):
+                    x += Pp[c, npos + i, k] * prior_pp_inv[k, j]
+                gv[i, j] = x
+                dd[i, j] = prior_pp[i, j] - Ppost[i, j]
+        for i in range(npos):
+            for j in range(npos):
+                x = 0.0
+                for k in range(npos):
+                    x += gv[i, k] * dd[k, j]
+                gd[i, j] = x
+        for i in range(npos):
+            for j in range(npos):
+                P[c, i, j] = prior_pp[i, j] - dd[i, j]
+                x = 0.0
+                y = 0.0
+                for k in range(npos):
+                    x += dd[i, k] * gv[j, k]
+                    y += gd[i, k] * gv[j, k]
+                pv = Pp[c, i, npos + j] - x
+                P[c, i, npos + j] = pv
+                P[c, npos + j, i] = pv
+                P[c, npos + i, npos + j] = Pp[c, npos + i, npos + j] - y
         nfull = 2 * npos
         for i in range(nfull):  # symmetric against round-off
             for j in range(i):
                 x = 0.5 * (P[c, i, j] + P[c, j, i])
                 P[c, i, j] = x
                 P[c, j, i] = x
-        dvel = gv @ np.ascontiguousarray(dpos[:npos])
+        for i in range(npos):
+            x = 0.0
+            for k in range(npos):
+                x += gv[i, k] * dpos[k]
+            dvel[i] = x
         # normalised corrections against their expectation (adaptive process noise)
         # (the marginal prior of each agent's two angles: the inverse of its 2×2 block)
         for k in range(na_c):
@@ -726,41 +841,68 @@ def outputs(U: Arr, pos: Arr, cov: Arr, live_agent: Arr, max_std: float, n_used:
 
 
 @kernel
-def round_update(ranges: Arr, sigma: Arr, quality: Arr, has_quality: bool, nlos_table: Arr,
-        prior_good: float, nlos_mean_m: float, Up: Arr, Ep: Arr, Wp: Arr, Bp: Arr, BRp: Arr,
-        Pp: Arr, comp_ptr: Arr, comp_agents: Arr, comp_gptr: Arr, comp_groups: Arr, loc: Arr,
-        glocal: Arr, parent: Arr, group: Arr, anc_ptr: Arr, anc_idx: Arr, anchors: Arr,
-        lengths: Arr, base: Arr, comp_of: Arr, unknowns: Arr, U: Arr, E: Arr, W: Arr, B: Arr,
-        BR: Arr, P: Arr, pos: Arr, cov: Arr, n_used: Arr, rejected: Arr, nis_a: Arr,
-        eta_a: Arr, nis_g: Arr, eta_g: Arr, cost: Arr, scale_agent: Arr, scale_group: Arr,
-        adapt_gain: float, adapt_min: float, adapt_max: float, live: Arr, disagree: Arr,
-        age: Arr, raw_ok: bool, raw_valid: Arr, raw_pos: Arr, raw_cov: Arr, raw_offsets: Arr,
-        gate: float, reinit_after: int, max_std: float, masked: Arr, prior: Arr, finite: Arr,
-        surprise: Arr,
-        pos_out: Arr, cov_out: Arr, az: Arr, po: Arr, std: Arr, valid: Arr, coasting: Arr,
-        rejected_now: Arr, state: Arr, raw_res: Arr) -> None:
-    """One round after the tracks were started: :func:`prepare`, :func:`update`,
-    :func:`adapt` (agents and groups), :func:`check_lost`, :func:`outputs` (into copies
-    ``pos_out``/``cov_out`` of the state's positions and covariances) and
-    :func:`agent_residuals` of the raw solve, in one compiled call (each call from
-    Python costs microseconds of argument handling)."""
-    prepare(ranges, sigma, quality, has_quality, nlos_table, prior_good, masked, prior,
-            finite)
-    update(masked, sigma, prior, nlos_mean_m, Up, Ep, Wp, Bp, BRp, Pp, comp_ptr,
-           comp_agents, comp_gptr, comp_groups, loc, glocal, parent, group, anc_ptr, anc_idx,
-           anchors, lengths, base, U, E, W, B, BR, P, pos, cov, n_used, rejected, nis_a,
-           eta_a, nis_g, eta_g, cost, surprise)
-    if adapt_gain > 0.0:
-        adapt(nis_a, eta_a, scale_agent, adapt_gain, adapt_min, adapt_max)
-        adapt(nis_g, eta_g, scale_group, adapt_gain, adapt_min, adapt_max)
+def round_update(ranges: Arr, sigma: Arr, quality: Arr, has_quality: bool, raw_ok: bool,
+        raw_valid: Arr, raw_pos: Arr, raw_cov: Arr, fs: Arr, is_: Arr, ci: Arr, cf: Arr,
+        lay: Arr, live: Arr, pos_out: Arr, cov_out: Arr, az: Arr, po: Arr, valid: Arr,
+        coasting: Arr, used_out: Arr, rejected_now: Arr, state: Arr, raw_res: Arr) -> int:
+    """One round after the tracks were started, on the packed state (``fs``, ``is_``;
+    the raw solve's offsets in slot :data:`F_RAW_OFFSETS`) and the packed body and
+    settings (``ci``, ``cf``): :func:`prepare`, :func:`update`, :func:`adapt` (agents
+    and groups), :func:`check_lost`, :func:`outputs` (into copies ``pos_out``/``cov_out``
+    of the state's positions and covariances; ``used_out`` the ranges used per agent)
+    and :func:`agent_residuals` of the raw solve, in one compiled call (each call from
+    Python costs microseconds of argument handling). Returns the number of components
+    whose track is live after the round."""
+    st = _v1(cf, lay[K_SETTINGS])
+    masked = _v2(fs, lay[F_MASKED])
+    prior = _v2(fs, lay[F_PRIOR])
+    finite = _v1(is_, lay[I_FINITE])
+    n_used = _v1(is_, lay[I_USED])
+    surprise = _v1(is_, lay[I_SURPRISE])
+    age = _v1(is_, lay[I_AGE])
+    pos = _v2(fs, lay[F_POS])
+    cov = _v3(fs, lay[F_COV])
+    U = _v2(fs, lay[F_U])
+    comp_ptr = _v1(ci, lay[C_COMP_PTR])
+    comp_agents = _v1(ci, lay[C_COMP_AGENTS])
+    comp_of = _v1(ci, lay[C_COMP_OF])
+    group = _v1(ci, lay[C_GROUP])
+    anchors = _v2(cf, lay[K_ANCHORS])
+    prepare(ranges, sigma, quality, has_quality, _v1(cf, lay[K_NLOS_TABLE]),
+            st[S_PRIOR_GOOD], masked, prior, finite)
+    update(masked, sigma, prior, st[S_NLOS_MEAN], _v2(fs, lay[F_UP]), _v3(fs, lay[F_EP]),
+           _v2(fs, lay[F_WP]), _v1(fs, lay[F_BP]), _v1(fs, lay[F_BRP]), _v3(fs, lay[F_PP]),
+           comp_ptr, comp_agents, _v1(ci, lay[C_COMP_GPTR]), _v1(ci, lay[C_COMP_GROUPS]),
+           _v1(ci, lay[C_LOC]), _v1(ci, lay[C_GLOCAL]), _v1(ci, lay[C_PARENT]), group,
+           _v1(ci, lay[C_ANC_PTR]), _v1(ci, lay[C_ANC_IDX]), anchors,
+           _v1(cf, lay[K_LENGTHS]), _v2(cf, lay[K_BASE]), U, _v3(fs, lay[F_E]),
+           _v2(fs, lay[F_W]), _v1(fs, lay[F_B]), _v1(fs, lay[F_BR]), _v3(fs, lay[F_P]), pos,
+           cov, n_used, _v2(is_, lay[I_REJECTED]), _v1(fs, lay[F_NIS_A]),
+           _v1(fs, lay[F_ETA_A]), _v1(fs, lay[F_NIS_G]), _v1(fs, lay[F_ETA_G]),
+           _v1(fs, lay[F_COST]), surprise)
+    gain = st[S_ADAPT_GAIN]
+    if gain > 0.0:
+        adapt(_v1(fs, lay[F_NIS_A]), _v1(fs, lay[F_ETA_A]), _v1(fs, lay[F_SCALE_A]), gain,
+              st[S_ADAPT_MIN], st[S_ADAPT_MAX])
+        adapt(_v1(fs, lay[F_NIS_G]), _v1(fs, lay[F_ETA_G]), _v1(fs, lay[F_SCALE_G]), gain,
+              st[S_ADAPT_MIN], st[S_ADAPT_MAX])
     # the tracks alive in this round (one dropped by check_lost still published it)
     live_agent = np.empty(comp_of.shape[0], dtype=np.bool_)
     for a in range(comp_of.shape[0]):
         live_agent[a] = live[comp_of[a]]
-    check_lost(comp_ptr, comp_agents, live, disagree, age, n_used, surprise, raw_ok, raw_valid,
-               raw_pos, raw_cov, pos, cov, gate, reinit_after)
+    check_lost(comp_ptr, comp_agents, live, _v1(is_, lay[I_DISAGREE]), age, n_used,
+               surprise, raw_ok, raw_valid, raw_pos, raw_cov, pos, cov, st[S_GATE],
+               _v1(ci, lay[C_SETTINGS])[SI_REINIT_AFTER])
     pos_out[:, :] = pos
     cov_out[:, :, :] = cov
-    outputs(U, pos_out, cov_out, live_agent, max_std, n_used, finite, unknowns, comp_of,
-            live, age, az, po, std, valid, coasting, rejected_now, state)
-    agent_residuals(masked, sigma, raw_pos, group, raw_offsets, anchors, raw_res)
+    used_out[:] = n_used
+    std = np.empty(comp_of.shape[0])
+    outputs(U, pos_out, cov_out, live_agent, st[S_MAX_STD], n_used, finite,
+            _v1(ci, lay[C_UNKNOWNS]), comp_of, live, age, az, po, std, valid, coasting,
+            rejected_now, state)
+    agent_residuals(masked, sigma, raw_pos, group, _v1(fs, lay[F_RAW_OFFSETS]), anchors,
+                    raw_res)
+    n_live = 0
+    for c in range(live.shape[0]):
+        n_live += live[c]
+    return n_live
