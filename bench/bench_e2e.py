@@ -18,7 +18,10 @@ Zenoh; no decoding, no solving) over the same path at 1 kHz and at 100 Hz, so
 of pty + Zenoh on this machine, at the same rate where there is a relay run for it.
 
 Goals (issue 5): paper's arm at 1 kHz for 60 s with no skipped round and p99 ≤ 2 ms;
-CPU ≤ 5 % of a core at 100 Hz. ``--quick`` shortens every scenario (not the goal run).
+CPU ≤ 5 % of a core at 100 Hz. Goals of the lean real-time path (issue 13): CPU per
+round at 100 Hz ≤ 1.5 × the relay's (paper arm) and ≤ 3 × (full body, against a relay
+of the full body's frames), p50 ≤ the relay's + 150 µs (paper arm, 100 Hz).
+``--quick`` shortens every scenario (not the goal run).
 Only loopback: every endpoint is tcp/127.0.0.1 on a free port, multicast scouting off.
 """
 
@@ -95,6 +98,8 @@ class Result:
     status: dict[str, Any] | None = None
     #: the daemon's own CPU accounting (status "cpu") of its last status period with rounds
     daemon_cpu: dict[str, Any] | None = None
+    #: the built-in body of the run
+    body: str = ""
 
 
 def generate(body: str, rate_hz: float, n_rounds: int, seed: int) -> list[tuple[int, bytes]]:
@@ -210,7 +215,7 @@ def run_scenario(name: str, body: str, rate_hz: float, duration_s: float, *,
     a = np.array(lat) if lat else np.array([np.nan])
     cpu = c1 - c0
     return Result(
-        name=name, rate_hz=rate_hz, written=len(rounds), received=len(seqs),
+        name=name, body=body, rate_hz=rate_hz, written=len(rounds), received=len(seqs),
         skipped=skipped if not relay else len(rounds) - len(seqs),
         p50_us=float(np.percentile(a, 50)), p99_us=float(np.percentile(a, 99)),
         max_us=float(np.max(a)), cpu_us_per_round=cpu / max(1, len(rounds)) * 1e6,
@@ -296,6 +301,8 @@ def main() -> int:
         ("baseline relay, paper arm 100 Hz", "paper_arm", 100.0, 5.0 if q else 20.0, True),
         ("gateway, paper arm 100 Hz", "paper_arm", 100.0, 5.0 if q else 20.0, False),
         ("gateway, paper arm 1 kHz", "paper_arm", 1000.0, 5.0 if q else 60.0, False),
+        ("baseline relay, full body 100 Hz", "full_body", 100.0, 5.0 if q else 20.0, True),
+        ("gateway, full body 100 Hz", "full_body", 100.0, 5.0 if q else 20.0, False),
         ("gateway, full body 200 Hz", "full_body", 200.0, 5.0 if q else 20.0, False),
     ]
     gateway = {k: v for k, v in (("handoff_max_wait", args.handoff_max_wait),
@@ -309,15 +316,21 @@ def main() -> int:
         results.append(run_scenario(name, body, rate, dur, relay=relay,
                                     predictor=args.predictor,
                                     gateway=gateway, zenoh_config=args.zenoh_config))
-    # the baseline of a scenario: the bare relay at the same rate, else the first one
-    bases = {r.rate_hz: r for r in results if r.name.startswith("baseline")}
+    # the baseline of a scenario: the bare relay with the same body at the same rate,
+    # else the relay at the same rate, else the first relay
+    bases = {(r.body, r.rate_hz): r for r in results if r.name.startswith("baseline")}
+    by_rate = {rate: r for (_, rate), r in reversed(list(bases.items()))}
     first = next(iter(bases.values()), None)
+
+    def base_of(r: Result) -> Result | None:
+        return bases.get((r.body, r.rate_hz), by_rate.get(r.rate_hz, first))
+
     print()
     print(f"{'scenario':<34} {'rounds':>7} {'poses':>7} {'skip':>5} {'p50 us':>8} "
           f"{'p99 us':>8} {'max us':>8} {'cpu us/r':>9} {'cpu %':>6} {'p50/base':>9} "
           f"{'cpu/base':>9}")
     for r in results:
-        base = bases.get(r.rate_hz, first)
+        base = base_of(r)
         own = base is None or r.name.startswith("baseline")
         ratio = f"{'-':>9}" if own else f"{r.p50_us / base.p50_us:9.2f}"
         cpu_ratio = f"{'-':>9}" if own else f"{r.cpu_us_per_round / base.cpu_us_per_round:9.2f}"
@@ -365,6 +378,20 @@ def main() -> int:
         if r.name == "gateway, paper arm 100 Hz":
             print(f"goal CPU at 100 Hz <= 5 % of a core: "
                   f"{'met' if r.cpu_pct <= 5 else 'NOT met'} ({r.cpu_pct:.1f} %)")
+        # the lean-real-time-path issue: CPU per round against the same body's relay
+        # (paper arm 1.5 x, full body 3 x), the paper arm's p50 within 150 us of its relay
+        limit = {"gateway, paper arm 100 Hz": 1.5, "gateway, full body 100 Hz": 3.0}.get(r.name)
+        base = base_of(r)
+        if limit is not None and base is not None and base.body == r.body:
+            ratio = r.cpu_us_per_round / base.cpu_us_per_round
+            print(f"goal {r.name}: CPU per round <= {limit:g} x the relay's: "
+                  f"{'met' if ratio <= limit else 'NOT met'} ({ratio:.2f} x: "
+                  f"{r.cpu_us_per_round:.0f} against {base.cpu_us_per_round:.0f} us)")
+        if r.name == "gateway, paper arm 100 Hz" and base is not None:
+            extra = r.p50_us - base.p50_us
+            print(f"goal {r.name}: p50 latency <= the relay's + 150 us: "
+                  f"{'met' if extra <= 150 else 'NOT met'} (+{extra:.0f} us: "
+                  f"{r.p50_us:.0f} against {base.p50_us:.0f} us)")
     if args.json:
         Path(args.json).write_text(json.dumps([r.__dict__ for r in results], indent=2))
     return 0

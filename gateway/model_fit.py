@@ -49,10 +49,21 @@ _Item = tuple[float, Measurements, NDArray[np.bool_], FloatArray, FloatArray, li
 
 #: Cap on one squared normalised residual (σ²): a 5 σ range counts as 5 σ.
 CAP = 25.0
-#: Rounds evaluated together (numpy's per-call cost shared; at 100 Hz one second, and
-#: every status evaluates what is pending). Measured (paper arm, asynchronous, two busy
-#: cores): 50-66 µs a round, against 110-120 µs with 25 and ~300 µs one by one.
+#: Most rounds evaluated together (numpy's per-call cost shared; at 100 Hz one second,
+#: and every status evaluates what is pending). Measured (paper arm, asynchronous, two
+#: busy cores): 50-66 µs a round, against 110-120 µs with 25 and ~300 µs one by one.
 BATCH = 100
+#: Ranges (rounds × ranges per round) evaluated together at most, and the fewest rounds:
+#: the evaluation runs on the gateway's loop thread, and on the full body (128 ranges a
+#: round) 100 rounds at once took 20 ms, a stall of two rounds at 100 Hz; 10 take 2 ms.
+BATCH_RANGES = 800
+MIN_BATCH = 10
+#: Bodies with more ranges per round than this have only every k-th round evaluated,
+#: k = ⌈ranges / STRIDE_RANGES⌉ (the full body, 128 ranges: every fourth), so the check costs a
+#: bounded share of a round (full body ≈ 200 µs a round evaluated). The χ² window then
+#: holds fewer rounds; each range is still a χ² term, and the full body has ≈ 250 rounds
+#: of 128 ranges in a 10 s window at 100 Hz.
+STRIDE_RANGES = 32
 
 _log = logging.getLogger(__name__)
 
@@ -98,12 +109,23 @@ class ModelFit:
         self._expected = np.zeros(nr)
         self._last_log_t: float | None = None
         self.alarms = 0
+        n_ranges = max(body.n_agents * nr, 1)
+        self._batch = int(np.clip(BATCH_RANGES // n_ranges, MIN_BATCH, BATCH))
+        #: every k-th round is evaluated (see :data:`STRIDE_RANGES`)
+        self.stride = -(-n_ranges // STRIDE_RANGES)
+        self._count = 0
 
     def update(self, t_s: float, meas: Measurements, raw: SolveResult) -> None:
         """Add one round: its hub time (s), ranges and single-round solve. Rounds are
-        evaluated in batches of :data:`BATCH` (and before every :meth:`status`)."""
+        evaluated in batches of at most :data:`BATCH` (fewer on a large body, see
+        :data:`BATCH_RANGES`) and before every :meth:`status`; on a large body only
+        every :attr:`stride`-th round is kept."""
+        self._count += 1
+        if self._count < self.stride:
+            return
+        self._count = 0
         self._pending.append(self._item(t_s, meas, raw))
-        if len(self._pending) >= BATCH:
+        if len(self._pending) >= self._batch:
             self._flush()
 
     def round_terms(self, meas: Measurements, raw: SolveResult) -> tuple[FloatArray,
@@ -115,8 +137,11 @@ class ModelFit:
 
     def _item(self, t_s: float, meas: Measurements, raw: SolveResult) -> _Item:
         """What :meth:`_terms` needs of a round (references: the pipeline makes fresh
-        arrays every round)."""
-        return (t_s, meas, raw.valid if raw.status != "lost" else self._none_valid,
+        arrays every round). A solve that did not converge (cut by its deadline or the
+        iteration cap, or lost) contributes nothing: its residuals measure the solve, not
+        the body (a live full body at 100 Hz, 2 % of its solves cut by the deadline,
+        raised a false alarm at two anchors with them)."""
+        return (t_s, meas, raw.valid if raw.converged else self._none_valid,
                 raw.angles.azimuth, raw.angles.polar,
                 [raw.offsets_m.get(g, 0.0) for g in self._groups])
 
@@ -144,11 +169,14 @@ class ModelFit:
         jl, _ = m.jacobians(m.nominal, u, tangent_bases(u), with_global=False)
         w = (use / sigma).reshape(t, -1)
         x = jl * w[:, :, None]
-        a = np.einsum("tmi,tmj->tij", x, x)
+        # batched BLAS (matmul) rather than einsum, and the inverse of the small normal
+        # matrix rather than a solve with one right-hand side per range: on the full body
+        # (128 ranges) 100 rounds took 42 ms with einsum and solve
+        a = np.matmul(np.swapaxes(x, 1, 2), x)
         # unknowns no used range sees (an agent left out): a ridge keeps them out of h
         ridge = 1e-12 * np.maximum(np.einsum("tii->ti", a).max(axis=1), 1.0)
         a[:, np.arange(m.n_local), np.arange(m.n_local)] += ridge[:, None]
-        h = np.einsum("tmi,tmi->tm", x, np.linalg.solve(a, np.swapaxes(x, 1, 2)).swapaxes(1, 2))
+        h = (np.matmul(x, np.linalg.inv(a)) * x).sum(axis=2)
         ex = np.where(use.reshape(t, -1), np.clip(1.0 - h, 0.0, 1.0), 0.0)
         z2 = np.minimum(z.reshape(t, -1) ** 2, CAP)
         nr = self.body.n_anchors
