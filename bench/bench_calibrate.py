@@ -4,10 +4,14 @@
 Per clock case and seed, the simulated hub (``sim_device``, the bytes a hub sends) makes
 two sessions of one simulated wearer (``sim_device.wearer``: limbs ±2 cm, anchors moved
 up to 1 cm, receive delays ±25 ticks; with asynchronous clocks transmit delays ±25 ticks
-as well, which the agents' offsets absorb), 60 s at 100 Hz each, the arm in ``random``
-motion. The first is calibrated (:func:`gateway.calibration.run_calibration`, exactly
-what the command runs) from the nominal ``paper_arm``; the second is tracked through
-the gateway's replay with the nominal, the true and the calibrated body.
+as well, which the agents' offsets absorb), 60 s at 100 Hz each: the first with the arm
+moving as the procedure of ``docs/calibration.md`` asks (``--motion calibration``:
+raised sideways and forwards above the shoulder, reaching across and out, loops, the
+elbow bent and stretched; ``--motion random`` for the simulator's random motion), the
+second in ``random`` motion. The first is calibrated
+(:func:`gateway.calibration.run_calibration`, exactly what the command runs) from the
+nominal ``paper_arm``; the second is tracked through the gateway's replay with the
+nominal, the true and the calibrated body.
 
 Printed and checked:
 
@@ -31,7 +35,8 @@ body's, ≥ 95 % within 3σ over 20 seeds (``--seeds``; the default runs fewer t
 time and says so).
 
 Usage: ``python bench/bench_calibrate.py [--cases synchronous,asynchronous] [--seeds 3]
-[--rounds 6000] [--json bench/out/calibrate.json] [--plot docs/img/calibration-residuals.png]``
+[--rounds 6000] [--motion calibration] [--json bench/out/calibrate.json]
+[--plot docs/img/calibration-residuals.png]``
 
 The plot: the second session's per-round range residual with the nominal and the
 calibrated body (first synchronous wearer).
@@ -66,6 +71,9 @@ from solver.calibrate import BundleModel  # noqa: E402
 
 #: Rounds dropped at the start of a tracked session (tracks starting).
 WARMUP = 100
+#: The motion of the session calibrated from: the procedure of docs/calibration.md
+#: (``uwb-sim --motion calibration``); the tracked second session is ``random``.
+CALIBRATION_MOTION = "calibration"
 #: Metres per tick only matter for BundleModel's packing here (θ layout).
 _M_PER_TICK = 1.0
 
@@ -75,8 +83,8 @@ def _log(msg: str) -> None:
 
 
 def _session(case: str, seed: int, wearer_seed: int, rounds: int,
-             pert: WearerPerturbation) -> tuple[bytes, list[Any], Body]:
-    hub = SimulatedHub(SimConfig(body="paper_arm", clock_case=case, motion="random",
+             pert: WearerPerturbation, motion: str) -> tuple[bytes, list[Any], Body]:
+    hub = SimulatedHub(SimConfig(body="paper_arm", clock_case=case, motion=motion,
                                  seed=seed, wearer=pert, wearer_seed=wearer_seed))
     data, truths = hub.stream(rounds)
     return data, truths, hub.body
@@ -157,17 +165,18 @@ def _invariant_sigmas(body: Body, theta: np.ndarray, cov: np.ndarray,
     return np.sqrt(np.clip(np.einsum("ip,pq,iq->i", jac, cov, jac), 0.0, None))
 
 
-def run_case(case: str, seed: int, rounds: int, plot: Path | None = None) -> dict[str, Any]:
-    """One wearer: calibrate on session 1, track session 2; the figures as a dict. With
-    ``plot``, the second session's residuals with the nominal and the calibrated body
-    are drawn there."""
+def run_case(case: str, seed: int, rounds: int, plot: Path | None = None,
+             motion: str = CALIBRATION_MOTION) -> dict[str, Any]:
+    """One wearer: calibrate on session 1 (the wearer moving as ``motion``), track
+    session 2 (``random`` motion); the figures as a dict. With ``plot``, the second
+    session's residuals with the nominal and the calibrated body are drawn there."""
     delays_tx = 25.0 if case != "synchronous" else 0.0
     pert = WearerPerturbation(limbs=0.02, anchors=0.01, rx_delays=25.0, tx_delays=delays_tx)
     nominal = builtin_body("paper_arm").with_clock_case(case)
     cfg = replace(default_config(), body=nominal)
     _log(f"[{case} seed {seed}] simulating two sessions of {rounds} rounds")
-    d1, _, true_body = _session(case, 1000 + seed, seed, rounds, pert)
-    d2, truths2, _ = _session(case, 2000 + seed, seed, rounds, pert)
+    d1, _, true_body = _session(case, 1000 + seed, seed, rounds, pert, motion)
+    d2, truths2, _ = _session(case, 2000 + seed, seed, rounds, pert, "random")
     with tempfile.TemporaryDirectory() as tmp:
         cap = Path(tmp) / "session1.bin"
         cap.write_bytes(d1)
@@ -257,6 +266,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seeds", type=int, default=3,
                     help="wearers per case (the issue's σ-honesty target asks 20)")
     ap.add_argument("--rounds", type=int, default=6000)
+    ap.add_argument("--motion", default=CALIBRATION_MOTION,
+                    help="the wearer's motion in the session calibrated from (default: "
+                         "the documented procedure, 'calibration'; 'random' for the "
+                         "simulator's random motion)")
     ap.add_argument("--json", default=str(ROOT / "bench" / "out" / "calibrate.json"))
     ap.add_argument("--plot", default=str(ROOT / "docs" / "img" / "calibration-residuals.png"),
                     help="residual plot of the first synchronous wearer ('' for none)")
@@ -268,7 +281,7 @@ def main(argv: list[str] | None = None) -> int:
         for seed in range(1, args.seeds + 1):
             plot = Path(args.plot) if (args.plot and seed == 1
                                        and case == "synchronous") else None
-            r = run_case(case, seed, args.rounds, plot)
+            r = run_case(case, seed, args.rounds, plot, args.motion)
             case_runs.append(r)
             rm = r["rmse_m"]
             print(f"{case:12s} seed {seed}: max error length {r['max_error']['length_mm']:.2f} "

@@ -46,7 +46,7 @@ FloatArray = NDArray[np.float64]
 #: The built-in motions' polar angles stay in [POLE_MARGIN, π − POLE_MARGIN], rad.
 POLE_MARGIN = 0.2
 #: Names of the built-in motions.
-MOTIONS = ("still", "walk", "reach", "fig4", "random", "punch", "swing")
+MOTIONS = ("still", "walk", "reach", "fig4", "random", "punch", "swing", "calibration")
 #: The fast ones among them (wrist speeds of 5 m/s and more).
 FAST_MOTIONS = ("punch", "swing")
 
@@ -430,6 +430,64 @@ class SwingMotion(_RotationMotion):
         return alpha, z, z.copy()
 
 
+class CalibrationMotion(_RotationMotion):
+    """The calibration routine of ``docs/calibration.md`` (step 2), one arm after the
+    other: each arm through the whole range of its joints, slowly, in ``period_s``
+    (60 s; the right arm half a period behind the left).
+
+    In order, from hanging: raised sideways above the shoulder (abduction to 126°) and
+    down; turned 34° towards the midline and raised forwards above the shoulder (115°,
+    elbow bent 11°) and down; reaching across the chest and out to the side (63°
+    forward, turned 46° in, then out); two large loops (forward 17–69°, abduction
+    17–69°, turned 26° in); the elbow bent and stretched twice (0–92°) with the upper
+    arm 20° forward; hanging. Every limb is turned towards the midline whenever it
+    points forward, so no direction passes near z, the poles of the angles; the
+    fastest joint turns at ≈ 0.9 rad/s (minimum-jerk blends between the poses). Legs,
+    feet and head hold their rest pose. Why this motion: a limb length is only told
+    apart from the anchors' positions by ranges from many directions (``random`` keeps
+    the arm within ±52° of hanging and determined the lengths to 2–3 mm in 60 s, this
+    routine to 0.3–2.2 mm; ``bench/bench_calibrate.py``).
+    """
+
+    # time in the routine (s): forward swing α of the upper arm, twist towards the
+    # midline, abduction, elbow flexion (rad); the loops' quarter points in between
+    KNOTS = (
+        (0.0, 0.0, 0.0, 0.0, 0.0), (3.0, 0.0, 0.0, 0.0, 0.0), (7.0, 0.0, 0.0, 2.2, 0.0),
+        (8.5, 0.0, 0.0, 2.2, 0.0), (12.0, 0.0, 0.0, 0.0, 0.0), (14.0, 0.0, 0.6, 0.0, 0.0),
+        (19.0, 2.0, 0.6, 0.0, 0.2), (20.5, 2.0, 0.6, 0.0, 0.2), (25.0, 0.3, 0.6, 0.0, 0.0),
+        (28.0, 1.1, 0.8, 0.0, 0.0), (31.0, 1.1, -0.8, 0.0, 0.0), (34.0, 0.7, 0.45, 0.3, 0.0),
+        (35.75, 1.2, 0.45, 0.7, 0.0), (37.5, 0.7, 0.45, 1.2, 0.0), (39.25, 0.3, 0.45, 0.7, 0.0),
+        (41.0, 0.7, 0.45, 0.3, 0.0), (42.75, 1.2, 0.45, 0.7, 0.0), (44.5, 0.7, 0.45, 1.2, 0.0),
+        (46.25, 0.3, 0.45, 0.7, 0.0), (48.0, 0.35, 0.6, 0.0, 0.0), (50.0, 0.35, 0.6, 0.0, 1.6),
+        (52.0, 0.35, 0.6, 0.0, 0.0), (54.0, 0.35, 0.6, 0.0, 1.6), (56.0, 0.35, 0.6, 0.0, 0.0),
+        (58.0, 0.0, 0.0, 0.0, 0.0),
+    )
+
+    def __init__(self, body: Body, period_s: float = 60.0) -> None:
+        super().__init__(body)
+        self.period_s = period_s
+        scale = period_s / 60.0
+        self._knots = [[(k[0] * scale, k[i]) for k in self.KNOTS] for i in range(1, 5)]
+
+    def rotations(self, t_s: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
+        """See :meth:`_RotationMotion.rotations`."""
+        alpha = self._zeros(t_s)
+        gamma = self._zeros(t_s)
+        zeta = self._zeros(t_s)
+        for j, role in enumerate(self.roles):
+            if role.kind != "arm":
+                continue
+            t = t_s - (0.0 if role.side > 0 else 0.5 * self.period_s)
+            swing, inward, abduct, flex = (_keyframes(t, self.period_s, k)
+                                           for k in self._knots)
+            alpha[:, j] = swing if role.level == 0 else swing + flex
+            # towards the midline is −x for the left arm (side +1): Ry turns +z to +x
+            gamma[:, j] = -role.side * inward
+            # abduction lifts the left arm (side +1) towards +x: Rz by −ζ
+            zeta[:, j] = -role.side * abduct
+        return alpha, gamma, zeta
+
+
 # --- recorded motions ---------------------------------------------------------------------
 
 class FileMotion(Motion):
@@ -605,4 +663,6 @@ def make_motion(name: str, body: Body, seed: int = 0) -> Motion:
         return PunchMotion(body)
     if key == "swing":
         return SwingMotion(body)
+    if key == "calibration":
+        return CalibrationMotion(body)
     raise MotionError(f"no built-in motion {name!r}; choose one of {', '.join(MOTIONS)}")

@@ -96,7 +96,7 @@ def test_builtin_motions_are_smooth_and_stay_off_the_poles(
         assert np.linalg.norm(p[j] - parent) == pytest.approx(length, rel=1e-9)
 
 
-@pytest.mark.parametrize("motion", ["walk", "reach", "fig4", "random"])
+@pytest.mark.parametrize("motion", ["walk", "reach", "fig4", "random", "calibration"])
 def test_moving_motions_actually_move_the_wrist(bodies: dict[str, object], motion: str) -> None:
     body = bodies["paper_arm"]
     m = make_motion(motion, body, seed=1)  # type: ignore[arg-type]
