@@ -445,8 +445,9 @@ class CalibrationMotion(_RotationMotion):
     fastest joint turns at ≈ 0.9 rad/s (minimum-jerk blends between the poses). Legs,
     feet and head hold their rest pose. Why this motion: a limb length is only told
     apart from the anchors' positions by ranges from many directions (``random`` keeps
-    the arm within ±52° of hanging and determined the lengths to 2–3 mm in 60 s, this
-    routine to 0.3–2.2 mm; ``bench/bench_calibrate.py``).
+    the arm within ±52° of hanging: calibrated from it, two of three simulated wearers
+    tracked 1.2–1.6× worse than with their true body, from this routine 1.04–1.11×;
+    ``bench/bench_calibrate.py``).
     """
 
     # time in the routine (s): forward swing α of the upper arm, twist towards the
