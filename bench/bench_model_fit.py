@@ -6,8 +6,9 @@ daemon publishes it; no wall clock decides anything).
 
 Printed: per clock case, the correct body's alarms over ``--minutes`` (target 0) and
 the window ratio χ²/expected (≈ 1); per displaced anchor (each anchor, moved 1 cm along
-x, y and z in turn), the first status that names it (target ≤ 10 s) and which anchors
-were named; the cost of ``ModelFit.update`` per round against the whole
+x, y and z in turn), the first status that names it (target ≤ 10 s), which anchors
+were named at some point, and the first suspect of the last status with its estimated
+displacement; the cost of ``ModelFit.update`` per round against the whole
 ``Pipeline.process`` in the same run (the baseline).
 
 Usage: ``python bench/bench_model_fit.py [--minutes 10] [--cases asynchronous,synchronous]``
@@ -90,6 +91,7 @@ def main(argv: list[str] | None = None) -> int:
               f"the pipeline's time per round", flush=True)
         ok &= not alarms
         worst = 0.0
+        tops: list[bool] = []
         for anchor, a in enumerate(body.anchors):
             for axis in range(3):
                 checks, _, _ = _session(body, _moved(body, anchor, axis, 0.01), 30.0,
@@ -97,14 +99,21 @@ def main(argv: list[str] | None = None) -> int:
                 first = next((t for t, st in checks if a.name in st["suspect_anchors"]),
                              None)
                 named = sorted({n for _, st in checks for n in st["suspect_anchors"]})
+                last = checks[-1][1]
+                top = last["suspect_anchors"][0] if last["suspect_anchors"] else None
+                est = ("" if top is None else " (estimated shift " + ", ".join(
+                    f"{1e3 * v:+.1f}" for v in last["per_anchor"][top]["shift_m"]) + " mm)")
+                tops.append(top == a.name)
                 print(f"{case}: {a.name} moved 1 cm along {'xyz'[axis]}: flagged at "
                       f"{'never' if first is None else f'{first:.0f} s'}; named over 30 s: "
-                      f"{', '.join(named) or 'none'}", flush=True)
+                      f"{', '.join(named) or 'none'}; first suspect at 30 s: "
+                      f"{top or 'none'}{est}", flush=True)
                 worst = max(worst, first if first is not None else float("inf"))
         good = worst <= 10.0
         print(f"{case}: {'PASS' if good else 'FAIL'} every 1 cm displacement flagged "
               f"within 10 s (worst {worst:.0f} s); {'PASS' if not alarms else 'FAIL'} no "
-              f"alarm on the correct body over {args.minutes:g} min")
+              f"alarm on the correct body over {args.minutes:g} min; the moved anchor "
+              f"named first in {sum(tops)} of {len(tops)}")
         ok &= good
     return 0 if ok else 1
 

@@ -9,10 +9,11 @@ from typing import Any
 
 import numpy as np
 import pytest
+from scipy.stats import chi2
 
 from gateway.calibration import model_fit_checks
 from gateway.config import default_config
-from gateway.model_fit import ModelFit
+from gateway.model_fit import ModelFit, ModelFitSettings
 from sim_device.hub import SimConfig, SimulatedHub
 from solver.api import Measurements
 from solver.body import Body, builtin_body
@@ -62,6 +63,34 @@ def test_a_displaced_anchor_is_flagged_within_10_s(anchor: int, shift: tuple[flo
     # one log line for the whole episode (rate-limited), naming what to do
     lines = [r.getMessage() for r in caplog.records if "model_fit" in r.getMessage()]
     assert len(lines) == 1 and "recalibrate" in lines[0]
+
+
+def test_a_displacement_the_offsets_absorb_is_found_by_the_anchor_test() -> None:
+    """Asynchronous clocks, the arm walking, R1 moved 1 cm along z: the agents' free
+    offsets and the angles absorb most of it, so the omnibus χ² stays within its noise;
+    the anchor's own displacement test flags it, names R1 first and estimates the
+    shift."""
+    nominal = builtin_body("paper_arm")  # asynchronous
+    checks = _checks(nominal, _moved(nominal, 0, (0.0, 0.0, 0.01)), 30.0, seed=22)
+    first = next((t for t, st in checks if st["per_anchor"]["R1"]["moved"]), None)
+    assert first is not None and first <= 10.0
+    last = checks[-1][1]
+    assert last["suspect_anchors"][0] == "R1"
+    assert last["per_anchor"]["R1"]["ratio"] < 1.3  # what the χ² alone sees
+    shift = np.array(last["per_anchor"]["R1"]["shift_m"])
+    assert np.linalg.norm(shift - [0.0, 0.0, 0.01]) < 0.004, shift
+
+
+def test_the_anchor_test_is_quiet_on_a_correct_body() -> None:
+    """No anchor taken for moved; the statistic alone stays below its alarm level (it
+    runs above χ²(3) over a 10 s window, see the module docstring), and so does the
+    estimated displacement where the window sees it well."""
+    body = builtin_body("paper_arm")
+    checks = _checks(body, body, 60.0, seed=13)
+    per = [st["per_anchor"][a.name] for _, st in checks for a in body.anchors]
+    assert not any(p["moved"] for p in per)
+    limit = chi2.isf(ModelFitSettings().shift_alpha, 3)
+    assert max(p["shift_test"] for p in per) < limit
 
 
 def test_expectation_is_the_fit_degrees_of_freedom() -> None:
