@@ -265,6 +265,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--cases", default="synchronous,asynchronous")
     ap.add_argument("--seeds", type=int, default=3,
                     help="wearers per case (the issue's σ-honesty target asks 20)")
+    ap.add_argument("--first-seed", type=int, default=1,
+                    help="seeds first-seed … first-seed + seeds − 1 (to split a long run)")
     ap.add_argument("--rounds", type=int, default=6000)
     ap.add_argument("--motion", default=CALIBRATION_MOTION,
                     help="the wearer's motion in the session calibrated from (default: "
@@ -278,7 +280,7 @@ def main(argv: list[str] | None = None) -> int:
     ok = True
     for case in args.cases.split(","):
         case_runs = []
-        for seed in range(1, args.seeds + 1):
+        for seed in range(args.first_seed, args.first_seed + args.seeds):
             plot = Path(args.plot) if (args.plot and seed == 1
                                        and case == "synchronous") else None
             r = run_case(case, seed, args.rounds, plot, args.motion)

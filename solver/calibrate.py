@@ -60,6 +60,9 @@ IntArray = NDArray[np.int64]
 
 #: Parameter kinds, in the order of θ.
 KINDS = ("length", "anchor", "rx_delay", "tx_delay")
+#: How much of the accepted share of ranges the projection of the final solve may cost
+#: (see ``_solve_in``): a projection along weak directions changes the fit by far less.
+PROJECTION_SLACK = 0.02
 #: Unit of each kind (the report's).
 UNITS = {"length": "m", "anchor": "m", "rx_delay": "ticks", "tx_delay": "ticks"}
 #: Verdicts per parameter.
@@ -673,16 +676,32 @@ def _solve_in(st: _State, basis: FloatArray, cs: CalibrationSettings,
               prior_nlos: FloatArray) -> tuple[int, float]:
     """Solve with θ − nominal restricted to the span of ``basis`` (orthonormal columns in
     resolution units): project, refit the locals (annealing from 5 σ), then Gauss–Newton
-    in the subspace. Returns (steps, cost)."""
+    in the subspace. Returns (steps, cost).
+
+    The projection sets the directions outside ``basis`` (weak at θ: the information
+    there) back to nominal. That is a small move when they are weak everywhere between
+    θ and the nominal; when θ came from far away (a refinement started from a body in
+    another basin) it can land where the ranges no longer fit and every range is taken
+    for NLOS (measured: cost 0, median residual 42 mm). So the move is halved, down to
+    none, until the share of ranges accepted stays within ``PROJECTION_SLACK`` of
+    what it was; the Gauss–Newton then moves θ along ``basis`` only."""
     m = st.model
     d = np.asarray(cs.resolution)[_kind_index(m)]
-    delta = (st.theta - m.nominal) / d
-    st.theta = m.nominal + d * (basis @ (basis.T @ delta))
+    share0 = _accepted_share(st, _weights(st, cs, 1.0, prior_nlos)[1])
+    saved = (st.theta.copy(), st.u.copy(), st.b.copy())
+    delta = (saved[0] - m.nominal) / d
+    target = m.nominal + d * (basis @ (basis.T @ delta))
     zero_space = np.zeros((m.n_global, 0))
     steps = 0
-    for scale in (5.0, 2.5, 1.0):
-        w, _ = _weights(st, cs, scale, prior_nlos)
-        steps += _locals_only(st, w, cs, zero_space)[0]
+    for frac in (1.0, 0.5, 0.25, 0.0):
+        st.theta = saved[0] + frac * (target - saved[0])
+        st.u, st.b = saved[1].copy(), saved[2].copy()
+        for scale in (5.0, 2.5, 1.0):
+            w, _ = _weights(st, cs, scale, prior_nlos)
+            steps += _locals_only(st, w, cs, zero_space)[0]
+        if frac == 0.0 or _accepted_share(
+                st, _weights(st, cs, 1.0, prior_nlos)[1]) >= share0 - PROJECTION_SLACK:
+            break
     space = d[:, None] * basis
     cost = math.nan
     for _ in range(3):
@@ -805,6 +824,11 @@ def _align_rotation(st: _State) -> None:
 def _locals_only(st: _State, w: FloatArray, cs: CalibrationSettings,
                  zero_space: FloatArray) -> tuple[int, float]:
     return _gauss_newton(st, w, cs, None, zero_space, np.ones(st.model.n_global))
+
+
+def _accepted_share(st: _State, gamma: FloatArray) -> float:
+    """Share of the usable ranges accepted as line of sight (γ ≥ ½)."""
+    return float(np.mean(gamma[st.finite] >= 0.5)) if st.finite.any() else 0.0
 
 
 def _accepted_rms(st: _State, gamma: FloatArray) -> float:
