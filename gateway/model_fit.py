@@ -73,14 +73,14 @@ CAP = 25.0
 BATCH = 100
 #: Ranges (rounds × ranges per round) evaluated together at most, and the fewest rounds:
 #: the evaluation runs on the gateway's loop thread, and on the full body (128 ranges a
-#: round) 100 rounds at once took 20 ms, a stall of two rounds at 100 Hz; 10 take 2 ms.
+#: round) 100 rounds at once took 28 ms, a stall of three rounds at 100 Hz; 10 take 2.7 ms.
 BATCH_RANGES = 800
 MIN_BATCH = 10
 #: Bodies with more ranges per round than this have only every k-th round evaluated,
-#: k = ⌈ranges / STRIDE_RANGES⌉ (the full body, 128 ranges: every fourth), so the check costs a
-#: bounded share of a round (full body ≈ 200 µs a round evaluated). The χ² window then
-#: holds fewer rounds; each range is still a χ² term, and the full body has ≈ 250 rounds
-#: of 128 ranges in a 10 s window at 100 Hz.
+#: k = ⌈ranges / STRIDE_RANGES⌉ (the full body, 128 ranges: every fourth), so the check
+#: costs a bounded share of a round (full body ≈ 270 µs per round evaluated, with the
+#: anchors' displacement tests). The window then holds fewer rounds; each range is still
+#: a χ² term, and the full body has ≈ 250 rounds of 128 ranges in 10 s at 100 Hz.
 STRIDE_RANGES = 32
 
 _log = logging.getLogger(__name__)
