@@ -581,7 +581,7 @@ def calibrate(body: Body, data: CalibrationData | Sequence[CalibrationData],
         iterations += n
         say(f"calibrate: pass {k + 1}/{len(schedule)}: "
             f"{'delays' if space is not None else 'body'}, robust width {scale:g} σ, "
-            f"{n} steps, cost {cost:.6g}, accepted {float(np.mean(gamma[st.finite] >= 0.5)):.1%}")
+            f"{n} steps, cost {cost:.6g}, accepted {_accepted_share(st, gamma):.1%}")
         if k >= len(cs.anneal) + len(cs.geometry_anneal) - 1 and \
                 abs(prev - cost) <= cs.tol * max(cost, 1.0):
             converged = True

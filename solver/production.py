@@ -537,7 +537,7 @@ class ProductionSolver:
             return entry(*args)
         res = dispatcher(*args)
         if common:
-            self._entries[dispatcher.__name__] = _compiled_entry(dispatcher, args)
+            self._entries[dispatcher.__name__] = compiled_entry(dispatcher, args)
         return res
 
     def _result(self, out: Outputs) -> SolveResult:
@@ -570,7 +570,7 @@ class ProductionSolver:
         return res
 
 
-def _compiled_entry(dispatcher: Any, args: tuple[Any, ...]) -> Any:
+def compiled_entry(dispatcher: Any, args: tuple[Any, ...]) -> Any:
     """The compiled entry point of ``dispatcher`` for exactly these argument types.
 
     Only for arguments whose numba types never change between calls (the caller checks

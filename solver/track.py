@@ -294,11 +294,12 @@ class Tracker:
         entry = self._entries.get(kernel)
         if entry is not None:
             return entry(*args)
+        from solver.production import compiled_entry
+
         res = kernel(*args)
-        sig = tuple(kernel.typeof_pyval(a) for a in args)
-        cres = kernel.overloads.get(sig)
-        if cres is not None:
-            self._entries[kernel] = cres.entry_point
+        entry = compiled_entry(kernel, args)
+        if entry is not None:
+            self._entries[kernel] = entry
         return res
 
     # -- per round -----------------------------------------------------------------
