@@ -38,7 +38,7 @@ REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO))
 sys.path.insert(0, str(REPO / "bench"))
 
-from bench_e2e import cpu_s, generate  # noqa: E402
+from bench_e2e import cpu_s, generate, stop_process  # noqa: E402
 
 from gateway.zenoh_io import client_config, free_loopback_port  # noqa: E402
 
@@ -115,12 +115,7 @@ def start_once(name: str, body: str, rate_hz: float, cache_dir: Path, timeout_s:
         stop.set()
         sub.undeclare()
         session.close()
-        proc.terminate()
-        try:
-            proc.wait(15)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
+        stop_process(proc)
         writer.join(5)
         os.close(master)
         os.close(slave)

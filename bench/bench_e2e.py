@@ -60,6 +60,19 @@ def cpu_s(pid: int) -> float:
     return (int(fields[11]) + int(fields[12])) / CLK_TCK
 
 
+def stop_process(proc: subprocess.Popen[Any], grace_s: float = 15.0) -> None:
+    """Ask a child process to stop (SIGTERM), kill it after ``grace_s`` seconds, reap
+    it; nothing to do when it has exited already."""
+    if proc.poll() is not None:
+        return
+    proc.terminate()
+    try:
+        proc.wait(grace_s)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.wait()
+
+
 def thread_cpu_s(pid: int) -> dict[str, float]:
     """User + system CPU seconds per thread name of a process ("main" for the main
     thread; threads of one name, such as Zenoh's workers, summed)."""
@@ -185,12 +198,7 @@ def run_scenario(name: str, body: str, rate_hz: float, duration_s: float, *,
             sub_status.undeclare()
     finally:
         session.close()
-        proc.terminate()
-        try:
-            proc.wait(15)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
+        stop_process(proc)
         os.close(master)
         os.close(slave)
         tmp.cleanup()

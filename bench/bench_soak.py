@@ -53,6 +53,9 @@ import orjson
 
 REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO))
+sys.path.insert(0, str(REPO / "bench"))
+
+from bench_e2e import stop_process  # noqa: E402
 
 from gateway.client import Pose, Status, subscribe  # noqa: E402
 from gateway.zenoh_io import client_config, free_loopback_port  # noqa: E402
@@ -347,13 +350,8 @@ def run(args: argparse.Namespace, out: Path) -> tuple[Recording, list[str], int]
             except Exception as exc:
                 log(f"closing a subscription: {exc}")
         for p in (sim, daemon):
-            if p is not None and p.poll() is None:
-                p.terminate()
-                try:
-                    p.wait(15)
-                except subprocess.TimeoutExpired:
-                    p.kill()
-                    p.wait()
+            if p is not None:
+                stop_process(p)
         dlog.close()
         slog.close()
 
