@@ -206,7 +206,8 @@ class ModelFit:
         # batched BLAS (matmul) rather than einsum, and the inverse of the small normal
         # matrix rather than a solve with one right-hand side per range: on the full body
         # (128 ranges) 100 rounds took 42 ms with einsum and solve
-        a = np.matmul(np.swapaxes(x, 1, 2), x)
+        xt = np.swapaxes(x, 1, 2)
+        a = np.matmul(xt, x)
         # unknowns no used range sees (an agent left out): a ridge keeps them out of h
         ridge = 1e-12 * np.maximum(np.einsum("tii->ti", a).max(axis=1), 1.0)
         a[:, np.arange(m.n_local), np.arange(m.n_local)] += ridge[:, None]
@@ -219,7 +220,6 @@ class ModelFit:
         # the displacement test: residuals (capped as above) and each anchor's Jacobian
         # −e·w, projected off the round's unknowns (I − H)
         zc = np.clip(zf, -math.sqrt(CAP), math.sqrt(CAP))
-        xt = np.swapaxes(x, 1, 2)
         zp = zc - np.matmul(x, np.matmul(a_inv, np.matmul(xt, zc[:, :, None])))[:, :, 0]
         diff = m.positions(m.nominal, u)[:, :, None, :] - self._anchors[None, None]
         jac = -diff / np.linalg.norm(diff, axis=-1, keepdims=True) * w.reshape(

@@ -154,6 +154,15 @@ def _v3(buf: Arr, row: Arr) -> Arr:
 
 
 @kernel
+def _live_agents(live: Arr, comp_of: Arr) -> Arr:
+    """Per agent: its component's track is live (``live`` per component)."""
+    out = np.empty(comp_of.shape[0], dtype=np.bool_)
+    for a in range(comp_of.shape[0]):
+        out[a] = live[comp_of[a]]
+    return out
+
+
+@kernel
 def _rotate_along(u: Arr, t: Arr, angle: float, out_u: Arr, e: Arr) -> None:
     """Move unit vector u by ``angle`` (rad) along the great circle towards tangent unit
     vector t; parallel-transport the basis ``e`` (2, 3) with it, so that rates in basis
@@ -283,9 +292,7 @@ def predict(dt: float, fs: Arr, ci: Arr, cf: Arr, lay: Arr, live: Arr, az: Arr,
     :data:`F_STEPS`, the prediction into the ``*P`` slots) for the components whose
     track is ``live``; predicted angles into ``az``/``po`` (rad)."""
     comp_of = _v1(ci, lay[C_COMP_OF])
-    live_agent = np.empty(comp_of.shape[0], dtype=np.bool_)
-    for a in range(comp_of.shape[0]):
-        live_agent[a] = live[comp_of[a]]
+    live_agent = _live_agents(live, comp_of)
     st = _v1(cf, lay[K_SETTINGS])
     _predict_state(dt, _v2(fs, lay[F_U]), _v3(fs, lay[F_E]), _v2(fs, lay[F_W]),
                    _v1(fs, lay[F_B]), _v1(fs, lay[F_BR]), _v3(fs, lay[F_P]),
@@ -887,9 +894,7 @@ def round_update(ranges: Arr, sigma: Arr, quality: Arr, has_quality: bool, raw_o
         adapt(_v1(fs, lay[F_NIS_G]), _v1(fs, lay[F_ETA_G]), _v1(fs, lay[F_SCALE_G]), gain,
               st[S_ADAPT_MIN], st[S_ADAPT_MAX])
     # the tracks alive in this round (one dropped by check_lost still published it)
-    live_agent = np.empty(comp_of.shape[0], dtype=np.bool_)
-    for a in range(comp_of.shape[0]):
-        live_agent[a] = live[comp_of[a]]
+    live_agent = _live_agents(live, comp_of)
     check_lost(comp_ptr, comp_agents, live, _v1(is_, lay[I_DISAGREE]), age, n_used,
                surprise, raw_ok, raw_valid, raw_pos, raw_cov, pos, cov, st[S_GATE],
                _v1(ci, lay[C_SETTINGS])[SI_REINIT_AFTER])
