@@ -19,7 +19,7 @@ from __future__ import annotations
 import logging
 from collections.abc import Mapping
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -70,6 +70,9 @@ from drivers.ranges import (
     RangeConfig,
     RoundRanges,
 )
+
+if TYPE_CHECKING:
+    from drivers.interpreted import InterpretedDriver
 
 _log = logging.getLogger("drivers.decoder")
 _range_log = logging.getLogger("drivers.ranges")
@@ -417,6 +420,52 @@ class CompiledDriver:
         ist[L.CONFIRMED] = 0
         ist[L.SEEN] = 0
         self._slen[L.ROW_HELLO] = 0
+
+    def continue_from(self, old: InterpretedDriver) -> None:
+        """Carry on the stream ``old`` decoded so far, as if this driver had decoded it
+        (call between two chunks, before this driver's first ``feed``).
+
+        Taken over: the counters of both stages, the unfinished frame, the seq window
+        with the wire bytes it tells repeats by, the frames held for confirmation and
+        the last HELLO (so nothing is lost, counted twice or solved twice across the
+        hand-over), and the continuous time base. Not taken over: the clock groups' rate
+        trackers, which relock within ``lock_observations`` rounds (until then a
+        group's rounds carry the unlocked estimate, as after a start).
+        """
+        st = old.decoder.state()
+        ist, store, slen, ringn = self._dec[0], self._dec[1], self._dec[2], self._dec[3]
+        ist[L.CNT: L.RCNT] = [st.counters[k] for k in COUNTER_KEYS]
+        rc = old.range_counters()
+        ist[L.RCNT: L.IST_LEN] = [rc[k] for k in RANGE_COUNTER_KEYS]
+
+        def put(row: int, enc: bytes) -> None:
+            store[row, : len(enc)] = np.frombuffer(enc, np.uint8)
+            slen[row] = len(enc)
+
+        n = len(st.unfinished)
+        store[L.ROW_BUF, :n] = np.frombuffer(st.unfinished, np.uint8)
+        ist[L.BUFLEN] = n
+        ist[L.DISCARD] = st.discarding
+        ist[L.PARTIAL] = st.partial_ok
+        ist[L.LASTSEQ] = -1 if st.last_seq is None else st.last_seq
+        ist[L.LASTHUB] = -1 if st.last_hub_ticks is None else st.last_hub_ticks
+        ist[L.CONFIRMED] = st.confirmed
+        ist[L.SEEN] = st.seen
+        cmeta = self._dec[4]
+        for c, (seq, ftype, hub, overruled, enc) in enumerate(st.held):
+            put(L.ROW_CAND + c, enc)
+            cmeta[c, [L.CM_SEQ, L.CM_TYPE, L.CM_HUB, L.CM_OVERRULED]] = seq, ftype, hub, overruled
+        ist[L.NCAND] = len(st.held)
+        for slot, versions in enumerate(st.ring):
+            # the accepted frame and the newest others, as the kernel keeps them
+            kept = versions[:1] + versions[1:][-(L.RING_VERSIONS - 1):]
+            for v, enc in enumerate(kept):
+                put(L.ROW_RING + slot * L.RING_VERSIONS + v, enc)
+            ringn[slot] = len(kept)
+        put(L.ROW_HELLO, st.last_hello)
+        last_raw, total = old.converter.time_base()
+        ist[L.LASTRAW] = -1 if last_raw is None else last_raw
+        ist[L.TOTAL] = total
 
     @property
     def pending(self) -> int:

@@ -127,6 +127,41 @@ class DecodedFrame:
     conflict: bool = False
 
 
+@dataclass(frozen=True, slots=True)
+class DecoderState:
+    """What a :class:`StreamDecoder` carries from one chunk to the next, as plain values:
+    what another decoder needs to continue the same stream (:meth:`StreamDecoder.state`,
+    ``drivers.compiled.CompiledDriver.continue_from``).
+
+    Attributes:
+        counters: the counters, keys as in :data:`COUNTER_KEYS`.
+        unfinished: the wire bytes of the unfinished frame (no delimiter yet).
+        discarding: inside an oversize run (dropped up to the next 0x00).
+        partial_ok: after a resync: the first frame may be a tail.
+        last_seq, last_hub_ticks: seq and hub_time (ticks) of the newest accepted frame,
+            None before the first.
+        confirmed: the newest seq rests on more than the first frame.
+        seen: bit k: seq (newest - k) was accepted, k = 0..SEQ_WINDOW.
+        ring: slot ``seq % RING``: the wire bytes accepted with that seq (valid while its
+            bit of ``seen`` is set), the accepted frame first.
+        held: the far-off frames held for confirmation, oldest first, each as
+            ``(seq, frame type, hub_time ticks, frames that overruled it, wire bytes)``.
+        last_hello: the wire bytes of the last accepted HELLO.
+    """
+
+    counters: dict[str, int]
+    unfinished: bytes
+    discarding: bool
+    partial_ok: bool
+    last_seq: int | None
+    last_hub_ticks: int | None
+    confirmed: bool
+    seen: int
+    ring: tuple[tuple[bytes, ...], ...]
+    held: tuple[tuple[int, int, int, int, bytes], ...]
+    last_hello: bytes
+
+
 @dataclass(slots=True)
 class _Candidate:
     """A valid frame with a far-off seq, held until a later frame confirms it."""
@@ -266,6 +301,17 @@ class StreamDecoder:
     def counters(self) -> dict[str, int]:
         """A copy of the counters, keys as in :data:`COUNTER_KEYS`."""
         return dict(self._counts)
+
+    def state(self) -> DecoderState:
+        """What this decoder carries to its next chunk (see :class:`DecoderState`)."""
+        return DecoderState(
+            counters=self.counters(), unfinished=bytes(self._buf),
+            discarding=self._discarding, partial_ok=self._partial_ok,
+            last_seq=self._last_seq, last_hub_ticks=self._last_hub_ticks,
+            confirmed=self._confirmed, seen=self._seen, ring=tuple(self._raw),
+            held=tuple((c.frame.seq, int(c.frame.type), c.frame.hub_time, c.overruled, c.enc)
+                       for c in self._candidates),
+            last_hello=self._last_hello)
 
     def resync(self) -> None:
         """Drop the unfinished frame; the bytes up to the next 0x00 are decoded, but if

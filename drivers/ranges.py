@@ -507,6 +507,11 @@ class RangeConverter:
         """Continuous hub time of the latest frame, seconds (None before the first)."""
         return None if self._last_raw is None else self._total_ticks * TICK_S
 
+    def time_base(self) -> tuple[int | None, int]:
+        """The continuous time base: the latest frame's raw hub_time (None before the
+        first) and its continuous value, ticks (what a successor continues from)."""
+        return self._last_raw, self._total_ticks
+
     # --- conversion ------------------------------------------------------------------
     def feed(self, decoded: DecodedFrame) -> RoundRanges | None:
         """Take any decoded frame: ranges for a round, None for the others.

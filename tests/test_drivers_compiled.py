@@ -22,6 +22,7 @@ from hypothesis import strategies as st
 from drivers.compiled import CompiledDriver, FeedResult
 from drivers.decoder import SEQ_MOD, DecodedFrame, StreamDecoder
 from drivers.errors import FrameError, RangeError
+from drivers.interpreted import InterpretedDriver, InterpretedFeed
 from drivers.kernels import layout as L
 from drivers.kernels.cobs import decode as cobs_kernel
 from drivers.kernels.crc import crc32 as crc_kernel
@@ -79,7 +80,7 @@ class Oracle:
         return (*head, f)
 
 
-def _compiled_records(res: FeedResult) -> list[Record]:
+def _compiled_records(res: FeedResult | InterpretedFeed) -> list[Record]:
     out: list[Record] = []
     for k, ev in enumerate(res.frames.tolist()):
         head = (ev[L.EV_TYPE], ev[L.EV_SEQ], ev[L.EV_HUB], ev[L.EV_LOST], bool(ev[L.EV_REBOOT]),
@@ -101,29 +102,35 @@ def _compiled_records(res: FeedResult) -> list[Record]:
 def run_both(config: RangeConfig, stream: bytes, cuts: Sequence[int] = (),
              resync_at: Sequence[int] = (), reset_at: Sequence[int] = (),
              skip_conflicts: bool = True) -> tuple[list[Record], CompiledDriver]:
-    """Feed both drivers the same chunks; assert they agree after every chunk."""
+    """Feed the three drivers (the oracle, the compiled one and the interpreted one) the
+    same chunks; assert they agree after every chunk."""
     oracle = Oracle(config, skip_conflicts)
     fast = CompiledDriver(config, skip_conflicts=skip_conflicts)
+    slow = InterpretedDriver(config, skip_conflicts=skip_conflicts)
     points = sorted({0, len(stream), *(c % (len(stream) + 1) for c in cuts)})
     got: list[Record] = []
     for k, (a, b) in enumerate(itertools.pairwise(points)):
         if k in resync_at:
             oracle.dec.resync()
             fast.resync()
+            slow.resync()
         if k in reset_at:
             oracle.dec.reset_seq()
             fast.reset_seq()
+            slow.reset_seq()
         want = oracle.feed(stream[a:b])
         res = fast.feed(stream[a:b])
         have = _compiled_records(res)
         assert have == want
+        assert _compiled_records(slow.feed(stream[a:b])) == want
         reasons = [e.reason for e in res.errors]
         assert reasons == oracle.errors
         oracle.errors.clear()
         assert all(isinstance(e, FrameError) and str(e) for e in res.errors)
         got += have
-    assert fast.counters() == oracle.dec.counters()
-    assert fast.range_counters() == oracle.conv.counters()
+    assert fast.counters() == oracle.dec.counters() == slow.counters()
+    assert fast.range_counters() == oracle.conv.counters() == slow.range_counters()
+    assert slow.hub_time_s == oracle.conv.hub_time_s and slow.buffered == fast.buffered
     assert fast.pending == oracle.dec.pending
     assert fast.buffered == oracle.dec.buffered
     assert fast.hub_time_s == oracle.conv.hub_time_s
@@ -250,6 +257,60 @@ def test_paper_arm_streams_decode_and_convert_as_the_python_driver(
         case: tuple[HubModel, bytes, list[int], list[int], list[int]], skip: bool) -> None:
     hub, stream, cuts, resync, reset = case
     run_both(hub.config(), stream, cuts, resync, reset, skip_conflicts=skip)
+
+
+def _same_round_apart_from_clocks(have: Record, want: Record, grouped: set[int]) -> bool:
+    """Two ``_ranges_record`` rounds alike in everything but what the clock groups'
+    rate trackers decide: the ranges of agents in a clock group, the clocks, the steps."""
+    seq, t, ids, rng, q, groups, _clocks, _sg, _steps, unknown, reboot, late = have
+    w = want
+    if (seq, t, ids, q, groups, unknown, reboot, late) != (w[0], w[1], w[2], w[4], w[5],
+                                                           w[9], w[10], w[11]):
+        return False
+    m = len(rng) // 8 // max(1, len(ids))
+    a = np.frombuffer(rng, np.float64).reshape(len(ids), m)
+    b = np.frombuffer(w[3], np.float64).reshape(len(ids), m)
+    keep = [k for k, rid in enumerate(ids) if rid not in grouped]
+    return a[keep].tobytes() == b[keep].tobytes()
+
+
+@given(cases(full=False), st.integers(0, 12), st.booleans())
+@_SETTINGS
+def test_a_compiled_driver_continues_the_interpreted_ones_stream(
+        case: tuple[HubModel, bytes, list[int], list[int], list[int]], swap: int,
+        skip: bool) -> None:
+    """The daemon's hand-over (docs/daemon.md, "First start"): the interpreted driver
+    decodes the first chunks, a compiled one ``continue_from`` it for the rest. Every
+    frame, counter and the time base are as one driver's over the whole stream; only
+    what the clock groups' rate trackers relearn may differ (grouped agents' ranges and
+    the clock counters)."""
+    hub, stream, cuts, _resync, _reset = case
+    config = hub.config()
+    grouped = {rid for rid, c in config.agents.items() if c.group is not None}
+    oracle = Oracle(config, skip)
+    driver: InterpretedDriver | CompiledDriver = InterpretedDriver(config, skip_conflicts=skip)
+    points = sorted({0, len(stream), *(c % (len(stream) + 1) for c in cuts)})
+    for k, (a, b) in enumerate(itertools.pairwise(points)):
+        if k == swap:
+            assert isinstance(driver, InterpretedDriver)
+            fast = CompiledDriver(config, skip_conflicts=skip)
+            fast.continue_from(driver)
+            driver = fast
+        want = oracle.feed(stream[a:b])
+        have = _compiled_records(driver.feed(stream[a:b]))
+        assert len(have) == len(want)
+        for h, w in zip(have, want, strict=True):
+            assert h[:7] == w[:7]
+            if isinstance(w[7], tuple):
+                assert _same_round_apart_from_clocks(h[7], w[7], grouped), (h, w)
+            else:
+                assert h == w
+    assert driver.counters() == oracle.dec.counters()
+    clocks = {"clock_rejects", "clock_relocks"}
+    assert ({k: v for k, v in driver.range_counters().items() if k not in clocks}
+            == {k: v for k, v in oracle.conv.counters().items() if k not in clocks})
+    assert driver.hub_time_s == oracle.conv.hub_time_s
+    assert driver.buffered == oracle.dec.buffered
 
 
 @given(cases(full=True))
