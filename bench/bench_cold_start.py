@@ -6,13 +6,17 @@ into a pseudo-terminal from the moment the daemon is started; the daemon (the re
 ``uwb-gateway run``, a subprocess) reads it; this process subscribes to its poses.
 Measured twice with the same numba cache directory, which starts empty:
 
-* **cold**: a fresh install: every kernel the daemon runs is compiled;
+* **cold**: a fresh install: every kernel the daemon runs is compiled (on the first start
+  by a child process while the interim path serves: docs/daemon.md, "First start");
 * **warm** (the baseline): the same start with the cache the cold run wrote.
 
-Printed per run: seconds from the daemon's start to its first pose arriving here, and the
-daemon's CPU time (user + system, /proc) until then; the cold run's CPU less the warm
-run's is the compile work of a fresh install. Targets (lean-real-time-path issue): first
-pose ≤ 5 s after a cold start, compile CPU ≤ 20 s.
+Printed per run: seconds from the daemon's start to its first pose arriving here and to
+the first status saying the compiled path serves (``path``), the daemon's own CPU time
+(user + system, /proc) until each, and that of its children (the background compile,
+reaped by then); the cold run's children's CPU less the warm run's is the compile work
+of a fresh install (the daemon's own CPU meanwhile is the interim path serving).
+Targets (lean-real-time-path issue): first pose ≤ 5 s after a cold start, compile CPU
+≤ 20 s.
 
 Usage: ``python bench/bench_cold_start.py [--body paper_arm] [--rate 100] [--timeout 600]
 [--json FILE]``. Only loopback: this process listens on tcp/127.0.0.1 (a free port,
@@ -49,12 +53,23 @@ TARGET_COMPILE_CPU_S = 20.0
 
 @dataclass(frozen=True)
 class Start:
-    """One start of the daemon: which, seconds to the first pose (None: none within the
-    timeout) and the daemon's CPU seconds until then (or until the timeout)."""
+    """One start of the daemon: which, seconds to the first pose and to the compiled path
+    (None: not within the timeout), and the CPU seconds of the daemon and its exited
+    children until each (or until the timeout)."""
 
     name: str
     first_pose_s: float | None
     cpu_s: float
+    compiled_s: float | None
+    compiled_cpu_s: float
+    children_cpu_s: float
+
+
+def children_cpu_s(pid: int) -> float:
+    """User + system CPU seconds of the children a process has reaped."""
+    with open(f"/proc/{pid}/stat") as fh:
+        fields = fh.read().rsplit(")", 1)[1].split()
+    return (int(fields[13]) + int(fields[14])) / os.sysconf("SC_CLK_TCK")
 
 
 def _writer(master: int, rounds: list[bytes], period_s: float, stop: threading.Event) -> None:
@@ -82,8 +97,15 @@ def start_once(name: str, body: str, rate_hz: float, cache_dir: Path, timeout_s:
     gid = "coldstart"
     session = zenoh.open(client_config(mode="peer", listen=[ep]))
     first: list[float] = []
+    compiled: list[float] = []
     sub = session.declare_subscriber(f"uwb/{gid}/pose",
                                      lambda s: first or first.append(time.perf_counter()))
+
+    def on_status(sample: zenoh.Sample) -> None:
+        if not compiled and json.loads(sample.payload.to_bytes()).get("path") == "compiled":
+            compiled.append(time.perf_counter())
+
+    status_sub = session.declare_subscriber(f"uwb/{gid}/status", on_status)
     master, slave = pty.openpty()
     tty.setraw(slave)
     stop = threading.Event()
@@ -99,7 +121,7 @@ def start_once(name: str, body: str, rate_hz: float, cache_dir: Path, timeout_s:
     t0 = time.perf_counter()
     proc = subprocess.Popen(argv, env=env, cwd=str(REPO), stdin=subprocess.DEVNULL)
     writer.start()
-    cpu = 0.0
+    cpu = cpu_at_compiled = children = 0.0
     try:
         next_report = t0 + 10.0
         while not first and proc.poll() is None and time.perf_counter() - t0 < timeout_s:
@@ -111,8 +133,22 @@ def start_once(name: str, body: str, rate_hz: float, cache_dir: Path, timeout_s:
                 next_report += 10.0
         if first and proc.poll() is None:
             cpu = cpu_s(proc.pid)
+            print(f"  {name}: first pose after {first[0] - t0:.2f} s", file=sys.stderr,
+                  flush=True)
+        while not compiled and proc.poll() is None and time.perf_counter() - t0 < timeout_s:
+            time.sleep(0.02)
+            cpu_at_compiled = cpu_s(proc.pid)
+            if time.perf_counter() >= next_report:
+                print(f"  {name}: {time.perf_counter() - t0:.0f} s, serving on the interim "
+                      f"path (daemon CPU {cpu_at_compiled:.1f} s) while a child compiles",
+                      file=sys.stderr, flush=True)
+                next_report += 10.0
+        if compiled and proc.poll() is None:
+            cpu_at_compiled = cpu_s(proc.pid)
+            children = children_cpu_s(proc.pid)
     finally:
         stop.set()
+        status_sub.undeclare()
         sub.undeclare()
         session.close()
         stop_process(proc)
@@ -120,7 +156,8 @@ def start_once(name: str, body: str, rate_hz: float, cache_dir: Path, timeout_s:
         os.close(master)
         os.close(slave)
         tmp.cleanup()
-    return Start(name, first[0] - t0 if first else None, cpu)
+    return Start(name, first[0] - t0 if first else None, cpu,
+                 compiled[0] - t0 if compiled else None, cpu_at_compiled, children)
 
 
 def main() -> int:
@@ -140,13 +177,17 @@ def main() -> int:
             print(f"{name} start ...", file=sys.stderr, flush=True)
             runs.append(start_once(name, args.body, args.rate, Path(cache), args.timeout,
                                    rounds))
-    print(f"\n{'start':<6} {'first pose s':>13} {'daemon CPU s':>13}")
+    def cell(s: float | None) -> str:
+        return "none" if s is None else f"{s:.2f}"
+
+    print(f"\n{'start':<6} {'first pose s':>13} {'CPU s':>7} {'compiled path s':>16} "
+          f"{'CPU s':>7} {'children CPU s':>15}")
     for r in runs:
-        fp = "none" if r.first_pose_s is None else f"{r.first_pose_s:.2f}"
-        print(f"{r.name:<6} {fp:>13} {r.cpu_s:13.2f}")
+        print(f"{r.name:<6} {cell(r.first_pose_s):>13} {r.cpu_s:7.2f} "
+              f"{cell(r.compiled_s):>16} {r.compiled_cpu_s:7.2f} {r.children_cpu_s:15.2f}")
     cold, warm = runs
-    compile_cpu = cold.cpu_s - warm.cpu_s
-    print(f"\ncompile CPU of a fresh install (cold − warm): {compile_cpu:.1f} s "
+    compile_cpu = cold.children_cpu_s - warm.children_cpu_s
+    print(f"\ncompile CPU of a fresh install (children, cold − warm): {compile_cpu:.1f} s "
           f"(target ≤ {TARGET_COMPILE_CPU_S:g} s): "
           f"{'met' if compile_cpu <= TARGET_COMPILE_CPU_S else 'NOT met'}")
     ok = cold.first_pose_s is not None and cold.first_pose_s <= TARGET_FIRST_POSE_S
@@ -157,6 +198,8 @@ def main() -> int:
     print(f"first pose after a cold start: {shown(cold.first_pose_s)} (target ≤ "
           f"{TARGET_FIRST_POSE_S:g} s): {'met' if ok else 'NOT met'}; after a warm start: "
           f"{shown(warm.first_pose_s)}")
+    print(f"compiled path serving after a cold start: {shown(cold.compiled_s)}; after a "
+          f"warm start: {shown(warm.compiled_s)}")
     if args.json:
         args.json.write_text(json.dumps([asdict(r) for r in runs], indent=2))
     return 0

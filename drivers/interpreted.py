@@ -196,13 +196,15 @@ class InterpretedDriver:
                         item = exc
                         row[L.EV_ROUND] = L.REFUSED
                         row[L.EV_F0] = f.n_anchors
-            else:
+            elif isinstance(f, HubStatus):
                 conv.feed(d)
                 item = f
-                fields = ((f.n_anchors, f.anchor_ok, f.blinks_lost, f.temperature)
-                          if isinstance(f, HubStatus)
-                          else (f.hub_serial, f.firmware_version, f.n_anchors))
-                row[L.EV_F0: L.EV_F0 + len(fields)] = fields
+                row[L.EV_F0: L.EV_F0 + 4] = (f.n_anchors, f.anchor_ok, f.blinks_lost,
+                                             f.temperature)
+            elif isinstance(f, Hello):
+                conv.feed(d)
+                item = f
+                row[L.EV_F0: L.EV_F0 + 3] = (f.hub_serial, f.firmware_version, f.n_anchors)
             items.append(item)
         return InterpretedFeed(ev, tuple(items))
 

@@ -322,6 +322,12 @@ class SolverConfig:
         "period assumed until it has been measured (the first 3 rounds; the 4th has a "
         "measured period)",
         lo=1e-5, hi=10.0, unit="s")
+    interim: bool = setting(
+        True,
+        "on a first start (the compiled path not yet in numba's cache), serve at once with "
+        "the interim path (numpy/scipy solver, Python driver, no tracker) while a child "
+        "process compiles, then swap the compiled path in; false: publish nothing until "
+        "it is compiled (a minute or more). docs/daemon.md, \"First start\"")
     options: Mapping[str, Any] = setting(
         doc="keyword options passed to the solver's constructor, e.g. `{ robust = \"huber\" }`; "
             "an unknown option or bad value is an error. Keys of `[solver]` itself "

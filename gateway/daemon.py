@@ -28,10 +28,16 @@ import time
 from types import FrameType
 from typing import TYPE_CHECKING, Any
 
-from drivers.compiled import warm_up as warm_up_driver
 from gateway import __version__
 from gateway.config import GatewayConfig
 from gateway.errors import RecordError
+from gateway.first_start import (
+    BackgroundCompile,
+    compiled_ready,
+    is_full_set,
+    mark_compiled,
+    warm_up,
+)
 from gateway.handoff import NewestWins
 from gateway.loop import RoundLoop
 from gateway.messages import dumps
@@ -91,6 +97,15 @@ class Daemon:
         self.reader: Reader | None = None
         self.zenoh: GatewayZenoh | None = None
         self._foxglove_addr = foxglove
+        # the first start's interim path (docs/daemon.md, "First start"): the compiled
+        # pipeline waiting for its background compile, the compile child, the thread that
+        # then loads it from the cache, and what the status says of it
+        self._given_pipeline = pipeline is not None
+        self._compiled: Pipeline | None = None
+        self._compile: BackgroundCompile | None = None
+        self._loader: threading.Thread | None = None
+        self._load_result: float | BaseException | None = None
+        self.first_start: dict[str, Any] | None = None
         self.foxglove: FoxgloveOut | None = None
         self._foxglove_server: WebSocketServer | None = None
         self.started_unix_s = time.time()
@@ -181,6 +196,8 @@ class Daemon:
             "deadline_misses": lp.deadline_misses,
             "period_s": period,
             "deadline_s": self.pipeline.deadline_budget_s(period),
+            "path": self.pipeline.stage,
+            "first_start": None if self.first_start is None else dict(self.first_start),
             "predictor_resets": dict(self.pipeline.resets),
             "tracker": self.pipeline.tracker_status(),
             "model_fit": self.pipeline.model_fit.status(),
@@ -218,8 +235,13 @@ class Daemon:
         lat = st["latency_us"]
         p99 = lat.get("p99")
         rounds = st["rounds"]
+        fs = st.get("first_start")
         return (
-            f"serial {st['serial']['state']}; rounds {rounds['published']} published, "
+            ("interim path while the solver compiles (first start); "
+             if st.get("path") == "interim" else "")
+            + (f"compiling failed ({fs['error']}); "
+               if fs is not None and fs.get("state") == "failed" else "")
+            + f"serial {st['serial']['state']}; rounds {rounds['published']} published, "
             f"{rounds['skipped']} skipped, {rounds['deadline_misses']} late; "
             f"latency p99 {'-' if p99 is None else f'{p99:.0f} us'}; "
             f"frame errors {sum(st['decoder_errors'].values())}, gaps {st['seq_gaps']}"
@@ -280,30 +302,15 @@ class Daemon:
         # are not skipped behind the JIT. The first start compiles (no cache yet), which
         # can take longer than systemd's start timeout on a small box: keep extending it.
         # A stop signal meanwhile ends the start-up at once (see install_signal_handlers).
-        _log.info("loading the solver %s (the first start compiles it: a minute or more)",
-                  cfg.solver.name)
-        try:
-            self._starting = True
-            if not self.stop_event.is_set():
-                # (and the driver's decoder, compiled too: drivers.compiled.warm_up)
-                with StartupExtension(self.notifier, "compiling the solver (first start; "
-                                                     "cached for the next ones)"):
-                    warm_s = self.pipeline.warm_up() + warm_up_driver()
-        except _StopDuringStartup:
-            pass  # the stop event is set: handled just below
-        except Exception:
-            # The interrupt can land inside numba's own error handling or cache saving,
-            # which then fails with an error of its own ("no compiled object yet"): once
-            # a stop was asked for, that is the stop, not a broken solver.
-            if not self.stop_event.is_set():
-                raise
-        finally:
-            self._starting = False
-        if self.stop_event.is_set():
-            _log.info("stopped before the solver was ready")
-            self.notifier.close()
-            return 0
-        _log.info("solver %s ready in %.2f s", cfg.solver.name, warm_s)
+        warm_s: float | None = 0.0
+        if cfg.solver.interim and not self._given_pipeline and not compiled_ready():
+            warm_s = self._start_interim()
+        if self._compile is None:
+            warm_s = self._warm_up_compiled()
+            if warm_s is None:
+                return 0
+        if self._compile is None:
+            _log.info("solver %s ready in %.2f s", cfg.solver.name, warm_s)
         # Everything allocated so far (modules, compiled code, configuration) lives for the
         # whole run: keep it out of the collector's way so full collections stay short.
         gc.collect()
@@ -318,7 +325,8 @@ class Daemon:
                                          max_file_bytes=cfg.record.max_file_bytes,
                                          max_files=cfg.record.max_files)
             self.reader = Reader(cfg, self.handoff, self.recorder, self.stop_event,
-                                 self._transport_factory)
+                                 self._transport_factory,
+                                 interpreted=self.pipeline.stage == "interim")
             self.reader.start()
             self.cpu.watch("reader", self.reader.thread.ident)
             self.cpu.watch("loop", threading.get_ident())
@@ -330,6 +338,144 @@ class Daemon:
             self.notifier.stopping()
             self._shutdown()
         return rc
+
+    def _start_interim(self) -> float:
+        """Serve with the interim path while a child compiles the compiled one (see
+        :mod:`gateway.first_start`); returns the seconds this took. A child that cannot
+        be started leaves the compile to :meth:`_warm_up_compiled` (logged)."""
+        t0 = time.perf_counter()
+        try:
+            self._compile = BackgroundCompile(self.cfg)
+        except OSError as exc:
+            _log.warning("cannot compile in the background (%s): compiling before serving",
+                         exc)
+            return 0.0
+        _log.info("first start: the compiled path of solver %s is not in numba's cache; "
+                  "serving with the interim path while a child process compiles it",
+                  self.cfg.solver.name)
+        self._compiled = self.pipeline
+        self.pipeline = Pipeline(self.cfg, interim=True)
+        self.loop.pipeline = self.pipeline
+        self.first_start = {"state": "compiling", "interim_rounds": 0, "compile_s": None,
+                            "load_s": None, "error": None}
+        return time.perf_counter() - t0
+
+    def _warm_up_compiled(self) -> float | None:
+        """Compile or load the compiled path before serving; the seconds it took, or None
+        when a stop came first. A cold cache is compiled by the child process of the
+        interim path, waited for here (so a stop ends it at once: the compile is in the
+        child), then loaded; a cache whose stamp says it is compiled is loaded here."""
+        cfg = self.cfg
+        _log.info("loading the solver %s (the first start compiles it: a minute or more)",
+                  cfg.solver.name)
+        status = "compiling the solver (first start; cached for the next ones)"
+        warm_s = 0.0
+        if not self._given_pipeline and not compiled_ready():
+            with StartupExtension(self.notifier, status):
+                child = self._compile_in_child()
+            if child is None:
+                _log.info("stopped before the solver was ready")
+                self.notifier.close()
+                return None
+            warm_s += child
+        try:
+            self._starting = True
+            if not self.stop_event.is_set():
+                with StartupExtension(self.notifier, status):
+                    warm_s += warm_up(self.pipeline)
+        except _StopDuringStartup:
+            pass  # the stop event is set: handled just below
+        except Exception:
+            # The interrupt can land inside numba's own error handling or cache saving,
+            # which then fails with an error of its own ("no compiled object yet"): once
+            # a stop was asked for, that is the stop, not a broken solver.
+            if not self.stop_event.is_set():
+                raise
+        finally:
+            self._starting = False
+        if self.stop_event.is_set():
+            _log.info("stopped before the solver was ready")
+            self.notifier.close()
+            return None
+        if not self._given_pipeline and is_full_set(cfg):
+            mark_compiled(warm_s)
+        return warm_s
+
+    def _compile_in_child(self) -> float | None:
+        """Run the background compile and wait for it; its seconds, or None after a stop
+        (the child is ended). A child that cannot start or fails leaves the compile to
+        the warm-up in this process (logged), which then reports any real error."""
+        try:
+            child = BackgroundCompile(self.cfg)
+        except OSError as exc:
+            _log.warning("cannot compile in a child process (%s): compiling here", exc)
+            return 0.0
+        while child.poll() == "running":
+            if self.stop_event.wait(0.2):
+                child.stop()
+                return None
+        if child.poll() == "failed":
+            _log.warning("compiling in a child process failed; compiling here. Its last "
+                         "output:\n%s", child.error())
+        return child.seconds or 0.0
+
+    def _advance_first_start(self) -> None:
+        """Between rounds on the interim path: once the child has compiled, load the
+        compiled path from the cache in a thread; once loaded, swap it in (the pipeline
+        here, the driver in the reader before its next chunk)."""
+        c = self._compile
+        fs = self.first_start
+        assert c is not None and fs is not None
+        fs["interim_rounds"] = self.loop.published
+        state = c.poll()
+        if state == "running":
+            return
+        if state == "failed":
+            if fs["state"] != "failed":
+                fs.update(state="failed", compile_s=round(c.seconds or 0.0, 2),
+                          error=(c.error().splitlines() or ["no output"])[-1])
+                _log.error("compiling the solver in the background failed; the interim "
+                           "path goes on serving. The child's last output:\n%s", c.error())
+            return
+        if self._loader is None:
+            fs.update(state="loading", compile_s=round(c.seconds or 0.0, 2))
+            self._loader = threading.Thread(target=self._load_compiled, name="uwb-load",
+                                            daemon=True)
+            self._loader.start()
+            return
+        if self._loader.is_alive():
+            return
+        result = self._load_result
+        if isinstance(result, BaseException):
+            self._compile = None
+            fs.update(state="failed", error=f"loading the compiled path: {result!r}")
+            _log.error("loading the compiled path failed (%r); the interim path goes on "
+                       "serving", result)
+            return
+        compiled = self._compiled
+        assert compiled is not None and isinstance(result, float)
+        for reason, n in self.pipeline.resets.items():
+            compiled.resets[reason] += n
+        self.pipeline = compiled
+        self.loop.pipeline = compiled
+        if self.reader is not None:
+            self.reader.hand_over()
+        self._compile = None
+        self._compiled = None
+        fs.update(state="done", load_s=round(result, 2))
+        _log.info("the compiled path serves from round %d on (compiled in the background "
+                  "in %.1f s, loaded in %.2f s)", self.loop.published + 1, c.seconds or 0.0,
+                  result)
+
+    def _load_compiled(self) -> None:
+        """The loader thread: the compiled path from numba's cache (what the child put
+        there), its seconds or the exception in :attr:`_load_result`."""
+
+        try:
+            assert self._compiled is not None
+            self._load_result = warm_up(self._compiled)
+        except BaseException as exc:  # reported by the loop, which keeps serving
+            self._load_result = exc
 
     def _start_foxglove(self, host: str, port: int) -> None:
         """Serve the rounds and the status on a Foxglove WebSocket (docs/foxglove.md).
@@ -360,6 +506,8 @@ class Daemon:
             item = self.handoff.get(wait)
             if item is not None:
                 self.loop.run_one(item)
+            if self._compile is not None:
+                self._advance_first_start()
             now = time.monotonic()
             if self.reader is not None and not self.reader.thread.is_alive() \
                     and not self.stop_event.is_set():
@@ -376,6 +524,10 @@ class Daemon:
     def _shutdown(self) -> None:
         self.stop_event.set()
         self.handoff.close()
+        if self._compile is not None:
+            self._compile.stop()
+        if self._loader is not None:
+            self._loader.join(10.0)
         if self.reader is not None and self.reader.thread.is_alive():
             self.reader.wake()
             self.reader.thread.join(2.0)

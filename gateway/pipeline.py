@@ -24,8 +24,20 @@ from drivers.ranges import RoundRanges
 from gateway.config import GatewayConfig
 from gateway.result import RoundResult
 from solver.api import Angles, Measurements, Solver
+from solver.body import Body
 from solver.predict import Predictor
 from solver.track import Tracker
+
+
+def interim_solver(body: Body) -> Solver:
+    """The solver of the interim path: the maximum-likelihood reference
+    (:class:`solver.ml.MlSolver`) refining from the warm start alone, with its global
+    search for cold starts. It runs on numpy and scipy, so it serves while numba compiles
+    the production solver; it reaches the same minimum, at 5-40 ms a round instead of
+    20-200 µs (``docs/daemon.md``)."""
+    from solver.ml import MlSolver
+
+    return MlSolver(body, global_search=False, n_starts=0, tol=1e-9)
 
 
 class Pipeline:
@@ -34,19 +46,27 @@ class Pipeline:
     Args:
         cfg: the configuration (body, solver, predictor settings).
         solver, predictor: pre-built parts (tests, benchmarks); built from ``cfg`` if None.
+        interim: the daemon's first-start path (``docs/daemon.md``, "First start"), which
+            needs no compiler: the configured solver replaced by :func:`interim_solver`,
+            no tracker, the configured predictor for the warm starts.
 
     Raises:
         solver.errors.UnknownSolverError: no solver or predictor by the configured name.
     """
 
     def __init__(self, cfg: GatewayConfig, solver: Solver | None = None,
-                 predictor: Predictor | None = None) -> None:
+                 predictor: Predictor | None = None, *, interim: bool = False) -> None:
         self.cfg = cfg
         self.body = cfg.body
+        #: "interim" (no compiled code, see ``interim``) or "compiled"
+        self.stage = "interim" if interim else "compiled"
         if solver is None:
-            from solver.registry import make_solver
+            if interim:
+                solver = interim_solver(cfg.body)
+            else:
+                from solver.registry import make_solver
 
-            solver = make_solver(cfg.solver.name, cfg.body, **dict(cfg.solver.options))
+                solver = make_solver(cfg.solver.name, cfg.body, **dict(cfg.solver.options))
         if predictor is None:
             from solver.predict import make_predictor
 
@@ -54,7 +74,7 @@ class Pipeline:
         self.solver = solver
         self.predictor = predictor
         self.tracker: Tracker | None = None
-        if cfg.tracker.enabled:
+        if cfg.tracker.enabled and not interim:
             self.tracker = Tracker(cfg.body, cfg.tracker.settings())
         # A body with a mirror plane: each round's twin enters its position_std. With the
         # tracker only in a track's first round: later its prior tells the twins apart.

@@ -9,7 +9,10 @@ the same :meth:`Reader.feed` with a capture's bytes, so both paths decode alike.
 Decoding and range conversion are one compiled call per chunk
 (:class:`drivers.compiled.CompiledDriver`, the Python ``StreamDecoder`` and
 ``RangeConverter`` in compiled kernels, same counters); the daemon compiles it at
-start-up with the solver (:func:`drivers.compiled.warm_up`).
+start-up with the solver (:func:`drivers.compiled.warm_up`). On a first start the
+reader begins with the interpreted driver (:class:`drivers.interpreted.
+InterpretedDriver`) and the daemon hands it a compiled one once that is ready
+(:meth:`Reader.hand_over`).
 """
 
 from __future__ import annotations
@@ -27,6 +30,7 @@ from typing import Protocol
 from drivers.compiled import CompiledDriver
 from drivers.decoder import RateLimitedLog
 from drivers.errors import DriverError, PortSettingsError, TransportError
+from drivers.interpreted import Driver, InterpretedDriver
 from drivers.kernels.layout import EV_REBOOT, EV_ROUND, EV_TYPE, NOT_CONVERTED, REFUSED
 from drivers.protocol import FrameType, Hello, HubStatus
 from drivers.ranges import RangeConfig, RoundRanges
@@ -122,11 +126,14 @@ class Reader:
         recorder: gets every received chunk before decoding (None: no record).
         stop: set to end the thread.
         transport_factory: replaces :func:`drivers.transport.open_transport`.
+        interpreted: start with the interpreted driver (a first start, before the
+            compiled one is ready; see :meth:`hand_over`).
     """
 
     def __init__(self, cfg: GatewayConfig, handoff: RoundSink,
                  recorder: Recorder | None, stop: threading.Event,
-                 transport_factory: TransportFactory | None = None) -> None:
+                 transport_factory: TransportFactory | None = None, *,
+                 interpreted: bool = False) -> None:
         self.cfg = cfg
         self.handoff = handoff
         self.recorder = recorder
@@ -134,7 +141,9 @@ class Reader:
         # a conflicting round (a second frame with a solved seq) is not converted: one
         # of the two is not the hub's, and that seq was solved already (counted in the
         # decoder's seq_conflicts)
-        self.driver = CompiledDriver(RangeConfig.from_body(cfg.body), skip_conflicts=True)
+        self.driver: Driver = (InterpretedDriver if interpreted else CompiledDriver)(
+            RangeConfig.from_body(cfg.body), skip_conflicts=True)
+        self._next_driver: CompiledDriver | None = None
         self.period = PeriodEstimator(max_step_s=max(cfg.predictor.reset_gap_s, 0.05))
         self._limits_period: float | None = None  # the period the hand-off limits are for
         self.epoch = 0
@@ -246,10 +255,36 @@ class Reader:
                     _log.exception("processing %d received bytes failed", len(chunk))
                     self.driver.resync()
 
+    def hand_over(self) -> CompiledDriver:
+        """Have a compiled driver take the stream over from the interpreted one before
+        the next chunk (in the reader's thread, so no chunk is decoded by both or by
+        neither; :meth:`CompiledDriver.continue_from`). Returns that driver.
+
+        Raises:
+            RuntimeError: the reader's driver is not the interpreted one.
+        """
+        if not isinstance(self.driver, InterpretedDriver):
+            raise RuntimeError("the reader already runs the compiled driver")
+        nxt = CompiledDriver(RangeConfig.from_body(self.cfg.body), skip_conflicts=True)
+        self._next_driver = nxt
+        return nxt
+
+    def _take_next_driver(self, nxt: CompiledDriver) -> None:
+        old = self.driver
+        assert isinstance(old, InterpretedDriver)
+        nxt.continue_from(old)
+        self.driver = nxt
+        self._next_driver = None
+        _log.info("the reader runs the compiled driver from byte %d on",
+                  nxt.counters()["bytes"])
+
     def feed(self, chunk: bytes, received_ns: int, received_unix_s: float) -> int:
         """Record, decode and convert one chunk; rounds go to the hand-off. Returns the
         number of rounds handed off."""
         handed = 0
+        nxt = self._next_driver
+        if nxt is not None:
+            self._take_next_driver(nxt)
         if self.recorder is not None:
             self.recorder.write(chunk)
         res = self.driver.feed(chunk)

@@ -18,7 +18,7 @@ from typing import Any
 
 import pytest
 
-from gateway.cli.child import ChildProcess
+from gateway.child import ChildProcess
 from gateway.zenoh_io import free_loopback_port as free_port
 
 REPO = Path(__file__).resolve().parent.parent
@@ -210,9 +210,28 @@ class NotifySocket:
         self.sock.close()
 
 
+_compiled_caches: set[str] = set()
+
+
+def ensure_compiled(env: dict[str, str]) -> None:
+    """Compile the daemon's compiled path into ``env``'s numba cache unless its stamp says
+    it is there (``python -m gateway.first_start --if-needed``), once per cache and test
+    session: a daemon started on it then serves the compiled path from its first round,
+    as every test but the first-start ones expects (those use a cache of their own)."""
+    cache = env["NUMBA_CACHE_DIR"]
+    if cache in _compiled_caches:
+        return
+    r = subprocess.run([sys.executable, "-m", "gateway.first_start", "--if-needed"],
+                       env=env, cwd=REPO, capture_output=True, text=True, timeout=1800)
+    assert r.returncode == 0, f"compiling the daemon's compiled path failed:\n{r.stderr}"
+    _compiled_caches.add(cache)
+
+
 def subprocess_env(extra: dict[str, str] | None = None) -> dict[str, str]:
     """Environment for daemon/simulator subprocesses: the venv's bin first, a shared numba
-    cache so JIT compilation happens once per machine, and unbuffered output."""
+    cache so JIT compilation happens once per machine (:func:`ensure_compiled`), and
+    unbuffered output. ``extra`` is applied last (a test's own ``NUMBA_CACHE_DIR`` is not
+    compiled into)."""
     env = dict(os.environ)
     env["PATH"] = f"{VENV_BIN}{os.pathsep}{env.get('PATH', '')}"
     env.setdefault("NUMBA_CACHE_DIR", str(Path(tempfile.gettempdir()) / "uwb-test-numba-cache"))
@@ -220,13 +239,14 @@ def subprocess_env(extra: dict[str, str] | None = None) -> dict[str, str]:
     env.pop("NOTIFY_SOCKET", None)
     env.pop("WATCHDOG_USEC", None)
     env.pop("WATCHDOG_PID", None)
+    ensure_compiled(env)
     if extra:
         env.update(extra)
     return env
 
 
 class Proc(ChildProcess):
-    """The product's :class:`~gateway.cli.child.ChildProcess`, run from the repository, whose
+    """The product's :class:`~gateway.child.ChildProcess`, run from the repository, whose
     waits fail the test (with the child's output) instead of returning None."""
 
     def __init__(self, argv: list[str], env: dict[str, str], name: str) -> None:
@@ -275,14 +295,9 @@ def read_truth(path: Path) -> list[dict[str, Any]]:
 
 @pytest.fixture(scope="session")
 def warm_solver_cache() -> None:
-    """Compile the production solver into the shared numba cache once per test session,
-    so each daemon started afterwards loads it instead of compiling."""
-    code = ("from gateway.config import default_config\n"
-            "from gateway.pipeline import Pipeline\n"
-            "print(Pipeline(default_config()).warm_up())\n")
-    r = subprocess.run([sys.executable, "-c", code], env=subprocess_env(), cwd=str(REPO),
-                       capture_output=True, text=True, timeout=600)
-    assert r.returncode == 0, r.stderr
+    """Compile the daemon's compiled path into the shared numba cache once per test
+    session (before the first daemon starts, so no test waits on it mid-way)."""
+    ensure_compiled(subprocess_env())
 
 
 class Sim:

@@ -4,8 +4,12 @@ pose messages; and the daemon's reader on real bytes from the simulator."""
 from __future__ import annotations
 
 import contextlib
+import os
+import subprocess
+import sys
 import threading
 from dataclasses import replace
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -20,6 +24,8 @@ from gateway.reader import PeriodEstimator, Reader, RoundItem
 from gateway.result import RoundResult
 from sim_device.hub import SimConfig, SimulatedHub
 from solver.kinematics import distances, positions
+
+REPO = Path(__file__).resolve().parent.parent
 
 
 class CountingPredictor:
@@ -363,3 +369,62 @@ def test_the_reader_hands_off_what_the_python_driver_gives() -> None:
     assert reader.driver.counters() == dec.counters()
     assert reader.driver.range_counters() == conv.counters()
     assert reader.rounds == len(got)
+
+
+_INTERIM_SCRIPT = """
+import sys
+from numba.core import event
+
+compiled = []
+
+
+class Listener(event.Listener):
+    def on_start(self, ev):
+        compiled.append(str(ev.data.get("dispatcher")))
+
+    def on_end(self, ev):
+        pass
+
+
+event.register("numba:compile", Listener())
+from dataclasses import replace
+
+from drivers.interpreted import InterpretedDriver
+from drivers.kernels.layout import EV_ROUND, EV_TYPE
+from drivers.ranges import RangeConfig
+from gateway.config import default_config
+from gateway.messages import Delivery, PoseEncoder
+from gateway.pipeline import Pipeline
+from sim_device.hub import SimConfig, SimulatedHub
+
+hub = SimulatedHub(SimConfig(body=sys.argv[1], seed=3, rate_hz=100))
+cfg = replace(default_config(), body=hub.body)
+pipe = Pipeline(cfg, interim=True)
+assert pipe.tracker is None and pipe.stage == "interim"
+driver = InterpretedDriver(RangeConfig.from_body(cfg.body), skip_conflicts=True)
+encoder = PoseEncoder(cfg.body, "t")
+res = driver.feed(hub.stream(60)[0])
+n = valid = 0
+for k, ev in enumerate(res.frames.tolist()):
+    if ev[EV_TYPE] == 1 and ev[EV_ROUND] >= 0:
+        out = pipe.process(res.round_ranges(k))
+        encoder.encode(out, Delivery(skipped=0, latency_us=0.0, wait_us=0.0), None)
+        n += 1
+        valid += int(out.solution.valid.all())
+pipe.model_fit.status()
+print(n, valid, len(compiled), compiled[:3])
+"""
+
+
+@pytest.mark.parametrize("body", ["paper_arm", "full_body"])
+def test_the_interim_path_runs_without_compiling_anything(body: str, tmp_path: Path) -> None:
+    """The first start's interim path (docs/daemon.md) must never wait for numba: in a
+    fresh process with an empty cache, decoding, solving, the model fit and encoding
+    sixty rounds compile nothing (numba's compile events), and the poses are valid."""
+    env = dict(os.environ, NUMBA_CACHE_DIR=str(tmp_path / "empty"))
+    r = subprocess.run([sys.executable, "-c", _INTERIM_SCRIPT, body], env=env,
+                       capture_output=True, text=True, timeout=600, cwd=REPO)
+    assert r.returncode == 0, r.stderr[-3000:]
+    n, valid, n_compiled, _names = r.stdout.split(maxsplit=3)
+    assert int(n) == 60 and int(n_compiled) == 0, r.stdout
+    assert int(valid) >= 55, r.stdout

@@ -23,7 +23,7 @@ from pathlib import Path
 from types import FrameType
 from typing import TYPE_CHECKING, Any
 
-from gateway.cli.child import ChildProcess
+from gateway.child import ChildProcess
 from gateway.cli.view import DEFAULT_HTTP
 from gateway.config import KNOWN_PREDICTORS
 

@@ -1,8 +1,9 @@
 """A child process whose output lines are collected by a thread.
 
-Used by the demo to run the simulator and the daemon, and by the end-to-end tests for
-the same job. A thread drains the combined stdout/stderr so the child never blocks on a
-full pipe, and the lines stay available for readiness checks and error reports.
+Used by the daemon for its background compile (:mod:`gateway.first_start`), by the demo
+to run the simulator and the daemon, and by the end-to-end tests for the same job. A
+thread drains the combined stdout/stderr so the child never blocks on a full pipe, and
+the lines stay available for readiness checks and error reports.
 """
 
 from __future__ import annotations
