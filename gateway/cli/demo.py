@@ -161,8 +161,7 @@ def main(args: argparse.Namespace) -> int:
             gw = ChildProcess([sys.executable, "-m", "gateway.cli", "run", "--config", str(cfg),
                                "--port", str(link), "--listen", ep], env, "gateway")
             watcher = Watcher("demo", connect=[ep], truth=truth)
-            print("demo: waiting for the gateway (the very first start compiles the "
-                  "solver, which can take a minute)...")
+            print("demo: waiting for the gateway...")
             t_wait = time.monotonic()
             end = t_wait + args.startup_timeout
             next_note = t_wait + 10.0
@@ -224,6 +223,13 @@ def main(args: argparse.Namespace) -> int:
                   "anchors; there the tracked pose is known to be worse than the "
                   "single-round solve and most rounds are marked not valid (docs/"
                   "tracking.md, 'Where it stops'); --shadowing off shows clear links")
+        if gw is not None and any("first start:" in line for line in gw.lines):
+            swapped = any("the compiled path serves" in line for line in gw.lines)
+            print("  note: the gateway's first start on this machine served the interim path "
+                  "(no tracker) while the solver compiled in the background"
+                  + ("; the compiled path took over during the run" if swapped else
+                     "; run the demo again for the compiled path")
+                  + " (docs/daemon.md, 'First start')")
         print(f"  processes: gateway exit {gw_rc}, simulator exit {sim_rc}")
         if view is None:
             print("  (the same in the browser: uwb-gateway demo --view, or make demo-view)")
