@@ -287,10 +287,13 @@ class Watcher:
             if st is not None:
                 # the loop is too slow for the round rate: it skips rounds to stay fresh
                 behind = "  BEHIND" if st.keeping_up is False else ""
+                # a first start: poses from the interim path until the compiled one serves
+                interim = ("  INTERIM PATH (first start, compiling)"
+                           if st.fields.get("path") == "interim" else "")
                 lines.append(
                     f"    skipped {st.skipped or 0}  late {st.deadline_misses or 0}  "
                     f"frame errors {st.frame_errors or 0}  seq gaps {st.seq_gaps or 0}  "
-                    f"reboots {st.hub_reboots or 0}{behind}"
+                    f"reboots {st.hub_reboots or 0}{behind}{interim}"
                 )
         if self.malformed:
             lines.append(f"  malformed samples skipped: {self.malformed} (last: "
