@@ -298,18 +298,17 @@ class Daemon:
 
         for finding in body_geometry(cfg.body).findings:  # errors refused by the config
             _log.warning("body %s: %s", cfg.body.name, finding.message)
-        # Compile / load the solver before anything is announced, so the first rounds
-        # are not skipped behind the JIT. The first start compiles (no cache yet), which
-        # can take longer than systemd's start timeout on a small box: keep extending it.
-        # A stop signal meanwhile ends the start-up at once (see install_signal_handlers).
-        warm_s: float | None = 0.0
+        # The compiled path is loaded before anything is announced, so the first rounds
+        # are not skipped behind the JIT. A first start (nothing in numba's cache yet)
+        # serves the interim path at once while a child compiles it (docs/daemon.md,
+        # "First start"); with [solver] interim = false it waits for the child, telling
+        # systemd to extend its start timeout, and a stop signal ends the wait at once.
         if cfg.solver.interim and not self._given_pipeline and not compiled_ready():
-            warm_s = self._start_interim()
+            self._start_interim()
         if self._compile is None:
             warm_s = self._warm_up_compiled()
             if warm_s is None:
                 return 0
-        if self._compile is None:
             _log.info("solver %s ready in %.2f s", cfg.solver.name, warm_s)
         # Everything allocated so far (modules, compiled code, configuration) lives for the
         # whole run: keep it out of the collector's way so full collections stay short.
@@ -339,17 +338,16 @@ class Daemon:
             self._shutdown()
         return rc
 
-    def _start_interim(self) -> float:
+    def _start_interim(self) -> None:
         """Serve with the interim path while a child compiles the compiled one (see
-        :mod:`gateway.first_start`); returns the seconds this took. A child that cannot
-        be started leaves the compile to :meth:`_warm_up_compiled` (logged)."""
-        t0 = time.perf_counter()
+        :mod:`gateway.first_start`). A child that cannot be started leaves the compile to
+        :meth:`_warm_up_compiled` (logged)."""
         try:
             self._compile = BackgroundCompile(self.cfg)
         except OSError as exc:
             _log.warning("cannot compile in the background (%s): compiling before serving",
                          exc)
-            return 0.0
+            return
         _log.info("first start: the compiled path of solver %s is not in numba's cache; "
                   "serving with the interim path while a child process compiles it",
                   self.cfg.solver.name)
@@ -358,7 +356,6 @@ class Daemon:
         self.loop.pipeline = self.pipeline
         self.first_start = {"state": "compiling", "interim_rounds": 0, "compile_s": None,
                             "load_s": None, "error": None}
-        return time.perf_counter() - t0
 
     def _warm_up_compiled(self) -> float | None:
         """Compile or load the compiled path before serving; the seconds it took, or None
@@ -462,6 +459,7 @@ class Daemon:
             self.reader.hand_over()
         self._compile = None
         self._compiled = None
+        gc.freeze()  # the compiled path's objects live for the run, as at a normal start
         fs.update(state="done", load_s=round(result, 2))
         _log.info("the compiled path serves from round %d on (compiled in the background "
                   "in %.1f s, loaded in %.2f s)", self.loop.published + 1, c.seconds or 0.0,
