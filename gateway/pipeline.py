@@ -28,16 +28,21 @@ from solver.body import Body
 from solver.predict import Predictor
 from solver.track import Tracker
 
+#: The interim solver's cap on function evaluations per round (scipy's ``max_nfev``): the
+#: paper arm needs 5-6 with clear links and 16-23 under body shadowing (the NLOS bias
+#: slows the fit down), more than ``[solver] max_iterations`` (LM iterations) allows.
+INTERIM_MAX_EVALUATIONS = 100
+
 
 def interim_solver(body: Body) -> Solver:
     """The solver of the interim path: the maximum-likelihood reference
-    (:class:`solver.ml.MlSolver`) refining from the warm start alone, with its global
-    search for cold starts. It runs on numpy and scipy, so it serves while numba compiles
-    the production solver; it reaches the same minimum, at 5-40 ms a round instead of
-    20-200 µs (``docs/daemon.md``)."""
+    (:class:`solver.ml.MlSolver`) refining from the warm start alone (tolerance 1e-6,
+    well below the ranges' noise), with its global search for cold starts. It runs on
+    numpy and scipy, so it serves while numba compiles the production solver; it reaches
+    the same minimum, at 2.5-15 ms a round instead of 20-200 µs (``docs/daemon.md``)."""
     from solver.ml import MlSolver
 
-    return MlSolver(body, global_search=False, n_starts=0, tol=1e-9)
+    return MlSolver(body, global_search=False, n_starts=0, tol=1e-6)
 
 
 class Pipeline:
@@ -60,6 +65,8 @@ class Pipeline:
         self.body = cfg.body
         #: "interim" (no compiled code, see ``interim``) or "compiled"
         self.stage = "interim" if interim else "compiled"
+        self._max_iterations = (INTERIM_MAX_EVALUATIONS if interim
+                                else cfg.solver.max_iterations)
         if solver is None:
             if interim:
                 solver = interim_solver(cfg.body)
@@ -217,7 +224,7 @@ class Pipeline:
         initial = (tracker.predict(t, rr.offset_steps_m) if tracker is not None
                    else self.predictor.predict(t))
         t0 = time.perf_counter()
-        result = self.solver.solve(meas, initial, max_iterations=self.cfg.solver.max_iterations,
+        result = self.solver.solve(meas, initial, max_iterations=self._max_iterations,
                                    deadline=deadline)
         solve_s = time.perf_counter() - t0
         track = None

@@ -217,18 +217,21 @@ def main(args: argparse.Namespace) -> int:
                     f"{n} {b * 100:.2f} cm" for n, b in bound.items()))
         except (OSError, ValueError) as exc:
             print(f"  (no CRLB reference: {exc})")
-        if args.shadowing == "on" and not args.no_tracker:
+        first_start = gw is not None and any("first start:" in line for line in gw.lines)
+        if args.shadowing == "on" and not args.no_tracker and not first_start:
             # what the numbers above mean: heavy shadowing is where the tracker stops
             print("  note: with body shadowing the torso blocks most links to the front "
                   "anchors; there the tracked pose is known to be worse than the "
                   "single-round solve and most rounds are marked not valid (docs/"
                   "tracking.md, 'Where it stops'); --shadowing off shows clear links")
-        if gw is not None and any("first start:" in line for line in gw.lines):
+        if first_start and gw is not None:
             swapped = any("the compiled path serves" in line for line in gw.lines)
             print("  note: the gateway's first start on this machine served the interim path "
                   "(no tracker) while the solver compiled in the background"
                   + ("; the compiled path took over during the run" if swapped else
-                     "; run the demo again for the compiled path")
+                     ". The compile stops with the gateway and goes on at its next start "
+                     "(numba keeps what it finished): a run with --duration 150, or "
+                     "python -m gateway.first_start beforehand, shows the compiled path")
                   + " (docs/daemon.md, 'First start')")
         print(f"  processes: gateway exit {gw_rc}, simulator exit {sim_rc}")
         if view is None:
