@@ -6,14 +6,15 @@ numba compiles the solver, tracker and driver kernels the first time they run (a
 machine code in its on-disk cache. A daemon that waited for that would publish nothing
 for a minute or more. Instead (``docs/daemon.md``, "First start"):
 
-* :func:`compiled_ready` tells from a stamp file whether a full warm-up of this
-  configuration's compiled path completed with the present kernel sources, numba, Python
-  and CPU (numba's cache is keyed on the same);
+* :func:`compiled_ready` tells from a stamp file whether the compiled path was warmed up
+  in full (every kernel family, :func:`compile_set`) with the present kernel sources,
+  numba, Python and CPU (numba's cache is keyed on the same);
 * if not, the daemon serves with the interim path (:class:`drivers.interpreted.
   InterpretedDriver`, ``Pipeline(interim=True)``: numpy and scipy, nothing compiled),
   while :class:`BackgroundCompile` runs this module (``python -m gateway.first_start
-  CONFIG.pickle``) in a child process at a lower priority: it does exactly the daemon's
-  warm-up, which compiles into the shared cache, writes the stamp and exits;
+  CONFIG.pickle``) in a child process at a lower priority: it does the daemon's warm-up
+  for the configuration (and for the default solver and tracker when the configuration
+  leaves either out), which compiles into the shared cache, writes the stamp and exits;
 * the daemon then loads the compiled path from that cache (about 1.5 s, in a thread)
   and swaps it in between two rounds.
 
