@@ -433,7 +433,8 @@ class CompiledDriver:
         group's rounds carry the unlocked estimate, as after a start).
         """
         st = old.decoder.state()
-        ist, store, slen, ringn = self._dec[0], self._dec[1], self._dec[2], self._dec[3]
+        ist, slen = self._ist, self._slen
+        store, ringn, cmeta = self._dec[1], self._dec[3], self._dec[4]
         ist[L.CNT: L.RCNT] = [st.counters[k] for k in COUNTER_KEYS]
         rc = old.range_counters()
         ist[L.RCNT: L.IST_LEN] = [rc[k] for k in RANGE_COUNTER_KEYS]
@@ -451,7 +452,6 @@ class CompiledDriver:
         ist[L.LASTHUB] = -1 if st.last_hub_ticks is None else st.last_hub_ticks
         ist[L.CONFIRMED] = st.confirmed
         ist[L.SEEN] = st.seen
-        cmeta = self._dec[4]
         for c, (seq, ftype, hub, overruled, enc) in enumerate(st.held):
             put(L.ROW_CAND + c, enc)
             cmeta[c, [L.CM_SEQ, L.CM_TYPE, L.CM_HUB, L.CM_OVERRULED]] = seq, ftype, hub, overruled

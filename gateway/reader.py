@@ -141,8 +141,9 @@ class Reader:
         # a conflicting round (a second frame with a solved seq) is not converted: one
         # of the two is not the hub's, and that seq was solved already (counted in the
         # decoder's seq_conflicts)
+        self._ranges = RangeConfig.from_body(cfg.body)
         self.driver: Driver = (InterpretedDriver if interpreted else CompiledDriver)(
-            RangeConfig.from_body(cfg.body), skip_conflicts=True)
+            self._ranges, skip_conflicts=True)
         self._next_driver: CompiledDriver | None = None
         self.period = PeriodEstimator(max_step_s=max(cfg.predictor.reset_gap_s, 0.05))
         self._limits_period: float | None = None  # the period the hand-off limits are for
@@ -265,7 +266,7 @@ class Reader:
         """
         if not isinstance(self.driver, InterpretedDriver):
             raise RuntimeError("the reader already runs the compiled driver")
-        nxt = CompiledDriver(RangeConfig.from_body(self.cfg.body), skip_conflicts=True)
+        nxt = CompiledDriver(self._ranges, skip_conflicts=True)
         self._next_driver = nxt
         return nxt
 
