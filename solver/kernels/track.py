@@ -232,7 +232,9 @@ def _predict_state(dt: float, U: Arr, E: Arr, W: Arr, B: Arr, BR: Arr, P: Arr, s
     for a in range(na):
         w0 = W[a, 0]
         w1 = W[a, 1]
-        Ep[a, :, :] = E[a, :, :]
+        for r in range(E.shape[1]):
+            for q in range(E.shape[2]):
+                Ep[a, r, q] = E[a, r, q]
         Wp[a, 0] = w0
         Wp[a, 1] = w1
         _move(U[a], Ep[a], dt * w0, dt * w1, Up[a])
@@ -488,7 +490,9 @@ def update(ranges: Arr, sigma: Arr, prior_nlos: Arr, nlos_mean_m: float, Up: Arr
                                 glocal, parent, base, lengths, anchors, Up, Ep, Bp, Pp,
                                 dpos, u_it, pos, ju, M)
         prior_pp = Pp[c, :npos, :npos].copy()
-        L[:npos, :npos] = prior_pp
+        for i in range(npos):
+            for j in range(npos):
+                L[i, j] = prior_pp[i, j]
         if not cholesky_factor(L, npos, 0.0, False):
             # a broken prior (should not happen): keep the prediction
             continue
@@ -503,7 +507,9 @@ def update(ranges: Arr, sigma: Arr, prior_nlos: Arr, nlos_mean_m: float, Up: Arr
             _forward(c, comp_ptr, comp_agents, loc, parent, base, lengths, Up, Ep, dpos,
                      u_it, pos, ju)
             # normal equations: (Λ + HᵀWH) δ = HᵀW (z − h(δᵢ) + H δᵢ)
-            Lp[:npos, :npos] = prior_pp_inv[:npos, :npos]
+            for i in range(npos):
+                for j in range(npos):
+                    Lp[i, j] = prior_pp_inv[i, j]
             for i in range(npos):
                 rhs[i] = 0.0
             cost = 0.0
@@ -564,14 +570,19 @@ def update(ranges: Arr, sigma: Arr, prior_nlos: Arr, nlos_mean_m: float, Up: Arr
                         for j2 in range(nz_n):
                             Lp[ii, hidx[j2]] += wh * hval[j2]
             if npos > SMALL_N:  # kept for the inverse (the factor overwrites Lp)
-                info[:npos, :npos] = Lp[:npos, :npos]
+                for i in range(npos):
+                    for j in range(npos):
+                        info[i, j] = Lp[i, j]
             if not cholesky_factor(Lp, npos, 0.0, False):
                 break
             cholesky_resolve(Lp, npos, rhs, dnew)
             if npos <= SMALL_N:
                 inverse_from_cholesky(Lp, npos, Linv, M)
             else:
-                M[:npos, :npos] = np.linalg.inv(info[:npos, :npos].copy())
+                inv = np.linalg.inv(info[:npos, :npos].copy())
+                for i in range(npos):
+                    for j in range(npos):
+                        M[i, j] = inv[i, j]
             moved = 0.0
             for i in range(npos):
                 moved = max(moved, abs(dnew[i] - dpos[i]))
@@ -670,7 +681,9 @@ def update(ranges: Arr, sigma: Arr, prior_nlos: Arr, nlos_mean_m: float, Up: Arr
         # commit: directions moved, bases transported, rates updated
         for k in range(na_c):
             a = comp_agents[k0 + k]
-            E[a, :, :] = Ep[a, :, :]
+            for r in range(E.shape[1]):
+                for q in range(E.shape[2]):
+                    E[a, r, q] = Ep[a, r, q]
             # the retraction normalise(ū + δ) the update used is the geodesic step of
             # length atan|δ| in the same direction: the committed direction is exactly
             # the one the positions were computed with
@@ -898,9 +911,15 @@ def round_update(ranges: Arr, sigma: Arr, quality: Arr, has_quality: bool, raw_o
     check_lost(comp_ptr, comp_agents, live, _v1(is_, lay[I_DISAGREE]), age, n_used,
                surprise, raw_ok, raw_valid, raw_pos, raw_cov, pos, cov, st[S_GATE],
                _v1(ci, lay[C_SETTINGS])[SI_REINIT_AFTER])
-    pos_out[:, :] = pos
-    cov_out[:, :, :] = cov
-    used_out[:] = n_used
+    # element loops, not array assignments: numba's array-to-array assignment carries
+    # a shape check whose error message (string formatting) is compiled into every
+    # kernel above this one (drivers.kernels.decoder._put says the same)
+    for a in range(pos.shape[0]):
+        used_out[a] = n_used[a]
+        for i in range(pos.shape[1]):
+            pos_out[a, i] = pos[a, i]
+            for j in range(cov.shape[2]):
+                cov_out[a, i, j] = cov[a, i, j]
     std = np.empty(comp_of.shape[0])
     outputs(U, pos_out, cov_out, live_agent, st[S_MAX_STD], n_used, finite,
             _v1(ci, lay[C_UNKNOWNS]), comp_of, live, age, az, po, std, valid, coasting,
