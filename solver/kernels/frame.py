@@ -55,7 +55,7 @@ def begin_frame(frame: FrameData, ws: Workspace, cstats: np.ndarray) -> None:
     cstats[:, :] = 0.0
 
 
-@kernel
+@inline_kernel
 def init_all(pb: KernelBody, cfg: Settings, ranges: np.ndarray, ws: Workspace, U: np.ndarray,
              cstats: np.ndarray) -> None:
     """Cold start: global initialiser for every component."""
@@ -64,7 +64,7 @@ def init_all(pb: KernelBody, cfg: Settings, ranges: np.ndarray, ws: Workspace, U
         cstats[c, CS_ITERS] += it0
 
 
-@kernel
+@inline_kernel
 def iterate_all(pb: KernelBody, cfg: Settings, ranges: np.ndarray, ws: Workspace,
                 budget: int, U: np.ndarray, cstats: np.ndarray) -> bool:
     """Up to ``budget`` LM iterations for every still-active component (ws.active);
@@ -113,7 +113,7 @@ def research_comp(c: int, pb: KernelBody, cfg: Settings, ranges: np.ndarray, ws:
         cstats[c, CS_STATUS] = ST_LOST
 
 
-@kernel
+@inline_kernel
 def reinit_all(pb: KernelBody, cfg: Settings, ranges: np.ndarray, ws: Workspace,
                max_iter: int, U: np.ndarray, cstats: np.ndarray) -> None:
     """Lost-track test of every component (warm starts only); a failing one is searched
@@ -124,7 +124,7 @@ def reinit_all(pb: KernelBody, cfg: Settings, ranges: np.ndarray, ws: Workspace,
             research_comp(c, pb, cfg, ranges, ws, max_iter, obj, U, cstats)
 
 
-@kernel
+@inline_kernel
 def finalize_all(pb: KernelBody, cfg: Settings, ranges: np.ndarray, ws: Workspace,
                  U: np.ndarray, out: Outputs) -> None:
     """Outputs of every component (:func:`finalize_comp`), then the frame summary."""
@@ -133,7 +133,7 @@ def finalize_all(pb: KernelBody, cfg: Settings, ranges: np.ndarray, ws: Workspac
     summarise(out.cstats, out.valid, out.summary)
 
 
-@kernel
+@inline_kernel
 def solve_frame_ws(pb: KernelBody, cfg: Settings, frame: FrameData, U: np.ndarray,
                    cold: bool, max_iter: int, deadline_s: float, chunk: int, ws: Workspace,
                    out: Outputs) -> None:
