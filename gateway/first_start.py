@@ -2,7 +2,7 @@
 in the background while the interim path serves.
 
 numba compiles the solver, tracker and driver kernels the first time they run (about
-90 s of CPU on the 2-core reference machine, minutes on a small board) and keeps the
+80 s of CPU on the 2-core reference machine, minutes on a small board) and keeps the
 machine code in its on-disk cache. A daemon that waited for that would publish nothing
 for a minute or more. Instead (``docs/daemon.md``, "First start"):
 
