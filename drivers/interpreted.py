@@ -21,7 +21,7 @@ from __future__ import annotations
 import logging
 from collections.abc import Mapping
 from dataclasses import dataclass
-from typing import Protocol
+from typing import Protocol, TypeVar
 
 import numpy as np
 from numpy.typing import NDArray
@@ -37,6 +37,8 @@ from drivers.ranges import (
     RangeConverter,
     RoundRanges,
 )
+
+_T = TypeVar("_T")
 
 
 class Feed(Protocol):
@@ -99,16 +101,19 @@ class InterpretedFeed:
     frames: NDArray[np.int64]
     items: tuple[RoundRanges | RangeError | HubStatus | Hello | None, ...]
 
+    def _item(self, k: int, kind: type[_T], what: str) -> _T:
+        item = self.items[k]
+        if not isinstance(item, kind):
+            raise ValueError(f"frame {k} of this feed is not {what}")
+        return item
+
     def round_ranges(self, k: int) -> RoundRanges:
         """Frame row ``k`` (a converted round) as ``RangeConverter.convert`` returned it.
 
         Raises:
             ValueError: frame ``k`` is not a converted round.
         """
-        item = self.items[k]
-        if not isinstance(item, RoundRanges):
-            raise ValueError(f"frame {k} of this feed is not a converted round")
-        return item
+        return self._item(k, RoundRanges, "a converted round")
 
     def hub_status(self, k: int) -> HubStatus:
         """Frame row ``k`` (a HUB_STATUS).
@@ -116,10 +121,7 @@ class InterpretedFeed:
         Raises:
             ValueError: frame ``k`` is not a HUB_STATUS.
         """
-        item = self.items[k]
-        if not isinstance(item, HubStatus):
-            raise ValueError(f"frame {k} of this feed is not a HUB_STATUS")
-        return item
+        return self._item(k, HubStatus, "a HUB_STATUS")
 
     def hello(self, k: int) -> Hello:
         """Frame row ``k`` (a HELLO).
@@ -127,10 +129,7 @@ class InterpretedFeed:
         Raises:
             ValueError: frame ``k`` is not a HELLO.
         """
-        item = self.items[k]
-        if not isinstance(item, Hello):
-            raise ValueError(f"frame {k} of this feed is not a HELLO")
-        return item
+        return self._item(k, Hello, "a HELLO")
 
     def range_error(self, k: int) -> RangeError:
         """The error of frame row ``k``, a round the configuration refused.
@@ -138,10 +137,7 @@ class InterpretedFeed:
         Raises:
             ValueError: frame ``k`` is not a refused round.
         """
-        item = self.items[k]
-        if not isinstance(item, RangeError):
-            raise ValueError(f"frame {k} of this feed is not a refused round")
-        return item
+        return self._item(k, RangeError, "a refused round")
 
 
 class InterpretedDriver:
