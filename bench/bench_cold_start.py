@@ -65,13 +65,6 @@ class Start:
     children_cpu_s: float
 
 
-def children_cpu_s(pid: int) -> float:
-    """User + system CPU seconds of the children a process has reaped."""
-    with open(f"/proc/{pid}/stat") as fh:
-        fields = fh.read().rsplit(")", 1)[1].split()
-    return (int(fields[13]) + int(fields[14])) / os.sysconf("SC_CLK_TCK")
-
-
 def _writer(master: int, rounds: list[bytes], period_s: float, stop: threading.Event) -> None:
     """Write one round per period until told to stop (or out of rounds)."""
     t0 = time.perf_counter()
@@ -145,7 +138,7 @@ def start_once(name: str, body: str, rate_hz: float, cache_dir: Path, timeout_s:
                 next_report += 10.0
         if compiled and proc.poll() is None:
             cpu_at_compiled = cpu_s(proc.pid)
-            children = children_cpu_s(proc.pid)
+            children = cpu_s(proc.pid, children=True)
     finally:
         stop.set()
         status_sub.undeclare()

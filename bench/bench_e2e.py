@@ -53,11 +53,13 @@ CLK_TCK = os.sysconf("SC_CLK_TCK")
 
 
 
-def cpu_s(pid: int) -> float:
-    """User + system CPU seconds of a process."""
+def cpu_s(pid: int, *, children: bool = False) -> float:
+    """User + system CPU seconds of a process (``children``: of the children it has
+    reaped instead)."""
     with open(f"/proc/{pid}/stat") as fh:
         fields = fh.read().rsplit(")", 1)[1].split()
-    return (int(fields[11]) + int(fields[12])) / CLK_TCK
+    k = 13 if children else 11
+    return (int(fields[k]) + int(fields[k + 1])) / CLK_TCK
 
 
 def stop_process(proc: subprocess.Popen[Any], grace_s: float = 15.0) -> None:

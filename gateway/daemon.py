@@ -369,12 +369,8 @@ class Daemon:
         warm_s = 0.0
         if not self._given_pipeline and not compiled_ready():
             with StartupExtension(self.notifier, status):
-                child = self._compile_in_child()
-            if child is None:
-                _log.info("stopped before the solver was ready")
-                self.notifier.close()
-                return None
-            warm_s += child
+                # None: a stop ended the child; the stop event is set, handled below
+                warm_s += self._compile_in_child() or 0.0
         try:
             self._starting = True
             if not self.stop_event.is_set():
@@ -468,7 +464,6 @@ class Daemon:
     def _load_compiled(self) -> None:
         """The loader thread: the compiled path from numba's cache (what the child put
         there), its seconds or the exception in :attr:`_load_result`."""
-
         try:
             assert self._compiled is not None
             self._load_result = warm_up(self._compiled)

@@ -296,8 +296,9 @@ def read_truth(path: Path) -> list[dict[str, Any]]:
 @pytest.fixture(scope="session")
 def warm_solver_cache() -> None:
     """Compile the daemon's compiled path into the shared numba cache once per test
-    session (before the first daemon starts, so no test waits on it mid-way)."""
-    ensure_compiled(subprocess_env())
+    session (before the first daemon starts, so no test waits on it mid-way):
+    :func:`subprocess_env` runs :func:`ensure_compiled`."""
+    subprocess_env()
 
 
 class Sim:
